@@ -1,0 +1,100 @@
+# Every key is validated by src/dmlram/params.py at the start of each stage.
+seed: 0
+
+# Datasets the pipeline runs on; each must have an entry under `data`.
+datasets: [sim_kuka, sim_bridge]
+
+data:
+  on_bad_episode: drop          # drop | fail: what fetch does with an episode that breaks the contract
+  sim_kuka:                     # PyBullet KUKA iiwa picking a block out of a tray (like OXE kuka)
+    source: sim
+    scene: kuka
+    episodes: 40
+    max_steps: 40
+    image_size: 224
+    action_noise: 0.1
+    seed: 0
+  sim_bridge:                   # PyBullet Franka Panda tabletop pick-and-place (like BridgeData)
+    source: sim
+    scene: bridge
+    episodes: 40
+    max_steps: 40
+    image_size: 224
+    action_noise: 0.1
+    seed: 0
+  bridge:                       # Open X-Embodiment bridge 0.1.0 (not run by default)
+    source: rlds
+    path: gs://gresearch/robotics/bridge/0.1.0
+    layout: oxe_bridge
+    splits: [train, test]
+    max_episodes: 200
+    camera: image
+    image_size: 224
+    resize: pad
+  kuka:                         # Open X-Embodiment kuka 0.1.0 (not run by default)
+    source: rlds
+    path: gs://gresearch/robotics/kuka/0.1.0
+    layout: oxe_kuka
+    splits: [train]
+    max_episodes: 200
+    camera: image
+    image_size: 224
+    resize: pad
+  bridge_debug:                 # the real 25-episode Bridge slice in ../shared/data
+    source: rlds
+    path: ../shared/data/bridge_debug/bridge_dataset/1.0.0
+    layout: bridge_dataset
+    splits: [train]
+    max_episodes: 25
+    camera: image_0
+    image_size: 64
+    resize: pad
+
+window:
+  state_history: 3              # states t-2..t fed to the state models
+  val_fraction: 0.15
+  test_fraction: 0.2
+  folds: 5                      # K-fold by episode on train, for out-of-fold predictions
+
+image:
+  compare: [vgg16, resnet, vit] # backbones featurized and trained (Tables II and V)
+  backbone: vgg16               # the headline pair's backbone (must be in compare)
+  weights: auto                 # auto | imagenet | random | path/to/state_dict.pth
+  precision: auto               # auto | fp32 | bf16 (auto: bf16 where the hardware has it)
+  device: auto                  # auto | cpu | cuda
+  batch_size: 32
+  head:
+    hidden: 256
+    dropout: 0.1
+    lr: 0.001
+    weight_decay: 0.0001
+    epochs: 200
+    patience: 15
+    batch_size: 256
+
+state:
+  compare: [rf, sgd]            # regressors trained (Tables III and VI)
+  regressor: rf                 # the headline pair's regressor (must be in compare)
+  rf:
+    n_estimators: 100
+    max_depth: 12
+    min_samples_leaf: 2
+    max_features: 0.5
+  sgd:
+    alpha: 0.0001
+    max_iter: 1000
+    tol: 0.0001
+    eta0: 0.01
+
+fusion:
+  channels: 16
+  kernel_size: 3
+  lr: 0.003
+  weight_decay: 0.0001
+  epochs: 300
+  patience: 20
+  batch_size: 256
+
+evaluate:
+  bootstrap: 1000               # resamples of test episodes for the 95% intervals
+  ci: 0.95

@@ -1,0 +1,36 @@
+"""fetch@D: write data/raw/<D>/steps.parquet and meta.json from the dataset's source."""
+
+import argparse
+import logging
+import os
+from pathlib import Path
+
+from tqdm import tqdm
+
+from dmlram.contract import write_episodes
+from dmlram.errors import stage_main
+from dmlram.params import load_params
+from dmlram.plots import contact_sheet
+from dmlram.sources import open_source
+
+log = logging.getLogger("fetch")
+
+
+@stage_main
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("dataset")
+    args = parser.parse_args()
+    params = load_params()
+    cfg = params.dataset(args.dataset)
+    source = open_source(args.dataset, cfg, workers=os.cpu_count() or 1)  # checks input before work
+    out = Path("data/raw") / args.dataset
+    log.info("%s: %s source, up to %d episodes -> %s", args.dataset, cfg.source, source.total, out)
+    episodes = tqdm(source.episodes(), total=source.total, desc=f"fetch {args.dataset}", unit="ep")
+    meta = write_episodes(out, source.meta, episodes, params.data.on_bad_episode)
+    log.info("%s: kept %d episodes (%d steps), dropped %d", args.dataset, meta["episodes"], meta["steps"], len(meta["dropped"]))
+    contact_sheet(out / "steps.parquet", meta, Path("plots") / args.dataset / "episodes.png")
+
+
+if __name__ == "__main__":
+    main()
