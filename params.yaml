@@ -62,15 +62,17 @@ image:
   weights: auto                 # auto | imagenet | random | path/to/state_dict.pth
   precision: auto               # auto | fp32 | bf16 (auto: bf16 where the hardware has it)
   device: auto                  # auto | cpu | cuda
+  input_size: 64                # backbone input (crop) size; null = the weights' native 224.
+                                # 64 keeps the default run in minutes on a 2-core CPU without AMX
   batch_size: 32
   head:
-    hidden: 256
+    hidden: 128
     dropout: 0.1
-    lr: 0.001
+    lr: 0.002
     weight_decay: 0.0001
     epochs: 200
     patience: 15
-    batch_size: 256
+    batch_size: 512
 
 state:
   compare: [rf, sgd]            # regressors trained (Tables III and VI)
@@ -91,9 +93,9 @@ fusion:
   kernel_size: 3
   lr: 0.003
   weight_decay: 0.0001
-  epochs: 300
-  patience: 20
-  batch_size: 256
+  epochs: 200
+  patience: 15
+  batch_size: 512
 
 evaluate:
   bootstrap: 1000               # resamples of test episodes for the 95% intervals

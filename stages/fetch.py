@@ -5,7 +5,7 @@ import logging
 import os
 from pathlib import Path
 
-from tqdm import tqdm
+from dmlram.progress import progress
 
 from dmlram.contract import write_episodes
 from dmlram.errors import stage_main
@@ -26,7 +26,7 @@ def main() -> None:
     source = open_source(args.dataset, cfg, workers=os.cpu_count() or 1)  # checks input before work
     out = Path("data/raw") / args.dataset
     log.info("%s: %s source, up to %d episodes -> %s", args.dataset, cfg.source, source.total, out)
-    episodes = tqdm(source.episodes(), total=source.total, desc=f"fetch {args.dataset}", unit="ep")
+    episodes = progress(source.episodes(), total=source.total, desc=f"fetch {args.dataset}", unit="ep")
     meta = write_episodes(out, source.meta, episodes, params.data.on_bad_episode)
     log.info("%s: kept %d episodes (%d steps), dropped %d", args.dataset, meta["episodes"], meta["steps"], len(meta["dropped"]))
     contact_sheet(out / "steps.parquet", meta, Path("plots") / args.dataset / "episodes.png")

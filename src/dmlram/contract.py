@@ -184,6 +184,13 @@ class StepsWriter:
         return False
 
 
+def file_metadata(path, key: bytes) -> dict | None:
+    """A JSON entry of a Parquet file's key-value metadata (where ParquetWriter puts it)."""
+    pf = pq.ParquetFile(path)
+    raw = (pf.metadata.metadata or {}).get(key) or (pf.schema_arrow.metadata or {}).get(key)
+    return json.loads(raw) if raw is not None else None
+
+
 def _fixed_list(values: np.ndarray, dim: int) -> pa.FixedSizeListArray:
     flat = pa.array(np.asarray(values, np.float32).reshape(-1))
     return pa.FixedSizeListArray.from_arrays(flat, dim)

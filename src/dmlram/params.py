@@ -102,6 +102,7 @@ class ImageParams(_Strict):
     weights: str = "auto"
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    input_size: Optional[PosInt] = 64
     batch_size: PosInt = 32
     head: HeadParams = HeadParams()
 

@@ -18,7 +18,6 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
-from sklearn.model_selection import KFold, train_test_split
 
 from .atomic import atomic_path
 from .contract import vectors
@@ -37,6 +36,8 @@ def split_counts(n: int, val_fraction: float, test_fraction: float, has_test: bo
 
 def assign_splits(episodes: pd.DataFrame, window, seed: int, dataset: str) -> pd.DataFrame:
     """episodes: one row per episode with `episode` and `source_split`. Adds split and fold."""
+    from sklearn.model_selection import KFold, train_test_split  # here: sklearn costs 2 s to import
+
     eps = episodes.sort_values("episode").reset_index(drop=True)
     own_test = eps["source_split"].isin(SOURCE_TEST_SPLITS).to_numpy()
     pool = eps.loc[~own_test, "episode"].to_numpy()

@@ -29,7 +29,6 @@ from ..contract import Episode, encode_image
 CONTROL_HZ = 10
 PHYSICS_HZ = 240
 SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
-MAX_STEP_XYZ = 0.03  # m per control step the policy may command
 MAX_STEP_YAW = 0.15  # rad per control step
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 
@@ -49,6 +48,7 @@ class Robot:
     home_joints: tuple[float, ...]
     tcp_drop: float  # ee link height above the fingertips' centre, pointing down
     grasp_yaw: float  # gripper yaw, relative to the object's, that closes across its y axis
+    max_step_xyz: float  # m per control step the policy may command (the iiwa grasp fails faster)
 
 
 KUKA = Robot(
@@ -63,6 +63,7 @@ KUKA = Robot(
     home_joints=(0.006418, 0.413184, -0.011401, -1.589317, 0.005379, 1.137684, -0.006539),
     tcp_drop=0.255,
     grasp_yaw=math.pi / 2,
+    max_step_xyz=0.03,
 )
 PANDA = Robot(
     name="franka_panda",
@@ -76,6 +77,7 @@ PANDA = Robot(
     home_joints=(0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785),
     tcp_drop=0.0,
     grasp_yaw=0.0,
+    max_step_xyz=0.04,
 )
 
 
@@ -237,8 +239,9 @@ class Scene:
             goal, yaw, grip, hold = plan[phase]
             images.append(self._image())
             states.append(self._state())
-            delta = np.clip(goal + tcp - self.ee_target, -MAX_STEP_XYZ, MAX_STEP_XYZ)
-            delta = delta + rng.normal(0, self.noise * MAX_STEP_XYZ, 3) * (np.abs(delta) > 1e-3).any()
+            step = self.robot.max_step_xyz
+            delta = np.clip(goal + tcp - self.ee_target, -step, step)
+            delta = delta + rng.normal(0, self.noise * step, 3) * (np.abs(delta) > 1e-3).any()
             dyaw = float(np.clip(yaw - self.yaw_target, -MAX_STEP_YAW, MAX_STEP_YAW))
             action = np.array([*delta, 0.0, 0.0, dyaw, grip], dtype=np.float32)
             actions.append(action)

@@ -1,0 +1,54 @@
+"""Model 2: classical regressors from the state window to the standardised action.
+
+Input: the window's last `window.state_history` states (standardised with train statistics,
+oldest first), plus their step-to-step differences (a velocity-like feature a tree cannot form
+from the raw values on its own). Both are documented in README.
+  rf  -> RandomForestRegressor, multi-output
+  sgd -> StandardScaler + SGDRegressor per action dimension (the paper's "gradient descent")
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.ensemble import RandomForestRegressor
+from sklearn.linear_model import SGDRegressor
+from sklearn.multioutput import MultiOutputRegressor
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+
+from .windows import Windows
+
+
+def state_features(state_window: np.ndarray, history: int) -> np.ndarray:
+    """state_window: (N, history * S) standardised states, oldest first."""
+    n = len(state_window)
+    parts = [state_window]
+    if history > 1:
+        parts.append(np.diff(state_window.reshape(n, history, -1), axis=1).reshape(n, -1))
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def make_regressor(name: str, state_params, seed: int):
+    if name == "rf":
+        p = state_params.rf
+        return RandomForestRegressor(n_estimators=p.n_estimators, max_depth=p.max_depth,
+                                     min_samples_leaf=p.min_samples_leaf, max_features=p.max_features,
+                                     n_jobs=-1, random_state=seed)
+    p = state_params.sgd
+    return make_pipeline(StandardScaler(), MultiOutputRegressor(
+        SGDRegressor(alpha=p.alpha, max_iter=p.max_iter, tol=p.tol, eta0=p.eta0, random_state=seed)))
+
+
+class StateModel:
+    def __init__(self, name: str, windows: Windows, state_params):
+        self.name = name
+        self.x = state_features(windows.state, windows.norm["state_history"])
+        self.y = windows.target
+        self.params = state_params
+
+    def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int):
+        model = make_regressor(self.name, self.params, seed)  # no early stopping: val is unused
+        return model.fit(self.x[train_rows], self.y[train_rows])
+
+    def predict(self, model, rows: np.ndarray) -> np.ndarray:
+        return model.predict(self.x[rows]).astype(np.float32)

@@ -1,0 +1,86 @@
+"""Seeded mini-batch training with early stopping on the validation episodes, shared by the
+image head and the fusion CNN, with the curves logged by dvclive."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass
+class Fitted:
+    model: nn.Module
+    best_epoch: int
+    best_val: float
+    history: list[dict] = field(default_factory=list)  # per epoch: train_loss, val_loss
+
+
+def fit(
+    model: nn.Module,
+    forward: Callable[[nn.Module, np.ndarray], torch.Tensor],
+    target: torch.Tensor,
+    train_idx: np.ndarray,
+    val_idx: np.ndarray,
+    hp,
+    seed: int,
+) -> Fitted:
+    """Train `model` on rows `train_idx` (MSE on `target`), keep the weights of the epoch with
+    the lowest validation loss, stop after `hp.patience` epochs without improvement."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    opt = torch.optim.AdamW(model.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
+    loss_fn = nn.MSELoss()
+    best, best_epoch, best_state, history, waited = float("inf"), 0, None, [], 0
+    for epoch in range(hp.epochs):
+        model.train()
+        order = rng.permutation(train_idx)
+        total = 0.0
+        for start in range(0, len(order), hp.batch_size):
+            idx = order[start:start + hp.batch_size]
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(forward(model, idx), target[idx])
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(idx)
+        val = evaluate_loss(model, forward, target, val_idx)
+        history.append({"epoch": epoch, "train_loss": total / len(order), "val_loss": val})
+        if val < best - 1e-6:
+            best, best_epoch, best_state, waited = val, epoch, copy.deepcopy(model.state_dict()), 0
+        else:
+            waited += 1
+            if waited >= hp.patience:
+                break
+    model.load_state_dict(best_state)
+    model.eval()
+    return Fitted(model, best_epoch, best, history)
+
+
+@torch.no_grad()
+def evaluate_loss(model, forward, target, idx) -> float:
+    model.eval()
+    return float(nn.functional.mse_loss(forward(model, idx), target[idx]))
+
+
+@torch.no_grad()
+def predict(model, forward, idx: np.ndarray, batch: int = 4096) -> np.ndarray:
+    model.eval()
+    return np.concatenate([forward(model, idx[s:s + batch]).numpy() for s in range(0, len(idx), batch)]) \
+        if len(idx) else np.zeros((0, 0), np.float32)
+
+
+def log_curves(folder, history: list[dict], extra: dict | None = None) -> None:
+    """Write the training curves with dvclive (without it touching dvc.yaml or making an experiment)."""
+    from dvclive import Live
+
+    with Live(str(folder), dvcyaml=None, save_dvc_exp=False, report=None) as live:
+        for row in history:
+            live.log_metric("train_loss", row["train_loss"])
+            live.log_metric("val_loss", row["val_loss"])
+            live.next_step()
+        for key, value in (extra or {}).items():
+            live.summary[key] = value

@@ -1,0 +1,61 @@
+import copy
+import os
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_BRIDGE = ROOT.parent / "shared" / "data" / "bridge_debug" / "bridge_dataset" / "1.0.0"
+
+os.environ.setdefault("DVC_NO_ANALYTICS", "1")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+
+def base_params() -> dict:
+    return yaml.safe_load((ROOT / "params.yaml").read_text())
+
+
+def tiny_params(**overrides) -> dict:
+    """The project's params.yaml shrunk to seconds: one tiny sim dataset, small images, random weights."""
+    p = base_params()
+    p["datasets"] = ["tiny"]
+    p["data"] = {
+        "on_bad_episode": "drop",
+        "tiny": {"source": "sim", "scene": "bridge", "episodes": 8, "max_steps": 12, "image_size": 32,
+                 "action_noise": 0.1, "seed": 0},
+    }
+    p["window"]["folds"] = 3
+    p["image"].update({"compare": ["resnet"], "backbone": "resnet", "weights": "random", "input_size": 32,
+                       "batch_size": 16, "precision": "fp32", "device": "cpu"})
+    p["image"]["head"].update({"hidden": 16, "epochs": 5, "patience": 2})
+    p["state"].update({"compare": ["rf"], "regressor": "rf"})
+    p["state"]["rf"]["n_estimators"] = 5
+    p["fusion"].update({"channels": 4, "epochs": 5, "patience": 2})
+    p["evaluate"]["bootstrap"] = 50
+    for key, value in overrides.items():
+        target = p
+        *path, last = key.split(".")
+        for part in path:
+            target = target[part]
+        target[last] = value
+    return p
+
+
+@pytest.fixture
+def params():
+    return copy.deepcopy(tiny_params())
+
+
+@pytest.fixture(scope="session")
+def tiny_steps(tmp_path_factory):
+    """A tiny simulated dataset written through the contract, shared by the tests that read one."""
+    from dmlram.contract import write_episodes
+    from dmlram.params import validate_params
+    from dmlram.sources import open_source
+
+    cfg = validate_params(tiny_params()).dataset("tiny")
+    out = tmp_path_factory.mktemp("raw") / "tiny"
+    source = open_source("tiny", cfg)
+    meta = write_episodes(out, source.meta, source.episodes())
+    return out / "steps.parquet", meta
