@@ -17,12 +17,11 @@ import psutil
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
-from torchvision.io import ImageReadMode, decode_image
 from .progress import progress
 
 from .atomic import atomic_path
 from .backbones import SPECS, build_embedder, preprocess_for, resolve_device, resolve_precision, resolve_weights
-from .contract import file_metadata, iter_images, read_meta
+from .contract import decode_image, file_metadata, iter_images, read_meta
 from .errors import ContractError
 
 log = logging.getLogger(__name__)
@@ -68,7 +67,8 @@ class Embedder:
 
 
 def decode_batch(images: list[bytes]) -> torch.Tensor:
-    return torch.stack([decode_image(torch.frombuffer(bytearray(b), dtype=torch.uint8), ImageReadMode.RGB) for b in images])
+    """Encoded frames to a uint8 NCHW batch."""
+    return torch.from_numpy(np.stack([decode_image(b) for b in images])).permute(0, 3, 1, 2)
 
 
 def featurize(steps_path, out_path, embedder: Embedder, batch_size: int) -> dict:

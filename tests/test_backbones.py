@@ -1,0 +1,95 @@
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from dmlram import backbones
+from dmlram.backbones import SPECS, build_embedder, checkpoint_path, resolve_weights
+from dmlram.errors import WeightsError
+from dmlram.features import Embedder, featurize, read_features
+
+
+@pytest.fixture
+def torch_cache(tmp_path, monkeypatch):
+    """An empty torch cache, and no network: downloads fail as they do offline."""
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    torch.hub.set_dir(str(tmp_path / "hub"))
+
+    def offline(*a, **k):
+        raise OSError("offline")
+
+    monkeypatch.setattr(type(SPECS["resnet"].weights), "get_state_dict", offline)
+    yield tmp_path
+    torch.hub.set_dir(str(tmp_path / "hub"))
+
+
+def test_imagenet_offline_without_file_names_file_and_cache(torch_cache):
+    with pytest.raises(WeightsError) as err:
+        resolve_weights("resnet", "imagenet")
+    path = checkpoint_path("resnet")
+    assert path.name in str(err.value) and str(path.parent) in str(err.value)
+    assert path.name == "resnet50-11ad3fa6.pth"
+
+
+def test_state_dict_in_cache_is_really_loaded(torch_cache):
+    torch.manual_seed(123)
+    reference = SPECS["resnet"].build()
+    path = checkpoint_path("resnet")
+    path.parent.mkdir(parents=True)
+    torch.save(reference.state_dict(), path)
+    weights = resolve_weights("resnet", "auto")
+    assert weights.used == "imagenet"
+    model = build_embedder("resnet", weights, 32, seed=0)
+    assert torch.equal(model.conv1.weight, reference.conv1.weight)
+
+
+def test_auto_falls_back_to_random_and_says_so(torch_cache, caplog):
+    with caplog.at_level(logging.WARNING):
+        weights = resolve_weights("vgg16", "auto")
+    assert weights.used == "random" and "auto fallback" in weights.detail
+    assert "RANDOM weights" in caplog.text
+
+
+def test_wrong_architecture_file_is_rejected(tmp_path):
+    path = tmp_path / "vit.pth"
+    torch.save(SPECS["vit"].build().state_dict(), path)
+    weights = resolve_weights("resnet", str(path))
+    with pytest.raises(WeightsError, match="does not fit torchvision's resnet50"):
+        build_embedder("resnet", weights, 32, seed=0)
+    (tmp_path / "junk.pth").write_bytes(b"junk")
+    with pytest.raises(WeightsError, match="cannot be read as a torch state dict"):
+        resolve_weights("resnet", str(tmp_path / "junk.pth"))
+
+
+def test_random_weights_are_seeded():
+    w = resolve_weights("resnet", "random")
+    a, b, c = (build_embedder("resnet", w, 32, seed=s).conv1.weight for s in (0, 0, 1))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+@pytest.mark.parametrize("name", ["resnet", "vit"])
+def test_embedding_dims(name):
+    e = Embedder(name, "random", 32, "fp32", "cpu", seed=0)
+    out = e.embed(torch.randint(0, 255, (2, 3, 40, 40), dtype=torch.uint8))
+    assert out.shape == (2, SPECS[name].dim) and np.isfinite(out).all()
+
+
+def test_bf16_agrees_with_fp32():
+    images = torch.randint(0, 255, (4, 3, 48, 48), dtype=torch.uint8)
+    fp32 = Embedder("resnet", "random", 32, "fp32", "cpu", seed=0).embed(images)
+    bf16 = Embedder("resnet", "random", 32, "bf16", "cpu", seed=0).embed(images)
+    cos = (fp32 * bf16).sum(1) / (np.linalg.norm(fp32, axis=1) * np.linalg.norm(bf16, axis=1))
+    assert cos.min() >= 0.99, cos
+
+
+def test_each_frame_embedded_once(tiny_steps, tmp_path, monkeypatch):
+    path, meta = tiny_steps
+    e = Embedder("resnet", "random", 32, "fp32", "cpu", seed=0)
+    seen = []
+    original = e.embed
+    monkeypatch.setattr(e, "embed", lambda batch: seen.append(len(batch)) or original(batch))
+    info = featurize(path, tmp_path / "f.parquet", e, batch_size=7)
+    emb, back = read_features(tmp_path / "f.parquet")
+    assert sum(seen) == meta["steps"] == len(emb) == info["frames"]
+    assert back["weights_used"] == "random" and back["precision"] == "float32" and back["input_size"] == 32
