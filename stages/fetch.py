@@ -26,8 +26,8 @@ def main() -> None:
     source = open_source(args.dataset, cfg, workers=os.cpu_count() or 1)  # checks input before work
     out = Path("data/raw") / args.dataset
     log.info("%s: %s source, up to %d episodes -> %s", args.dataset, cfg.source, source.total, out)
-    episodes = progress(source.episodes(), total=source.total, desc=f"fetch {args.dataset}", unit="ep")
-    meta = write_episodes(out, source.meta, episodes, params.data.on_bad_episode)
+    with progress(source.episodes(), total=source.total, desc=f"fetch {args.dataset}", unit="ep") as episodes:
+        meta = write_episodes(out, source.meta, episodes, params.data.on_bad_episode)
     log.info("%s: kept %d episodes (%d steps), dropped %d", args.dataset, meta["episodes"], meta["steps"], len(meta["dropped"]))
     contact_sheet(out / "steps.parquet", meta, Path("plots") / args.dataset / "episodes.png")
 

@@ -227,11 +227,17 @@ def read_meta(path: str | Path) -> dict:
     expected = steps_schema(len(meta["state_names"]), len(meta["action_names"]))
     for name in COLUMNS:
         got, want = schema.field(name).type, expected.field(name).type
-        if got != want:
+        if pa.types.is_fixed_size_list(want) and pa.types.is_fixed_size_list(got) and got.value_type == want.value_type:
+            if got.list_size != want.list_size:
+                raise _missing(path, f"column {name!r} holds vectors of length {got.list_size}, but its metadata "
+                                     f"names {want.list_size} {name} dimensions")
+        elif got != want:
             raise _missing(path, f"column {name!r} has type {got}, expected {want}")
     order = pq.read_table(path, columns=["episode", "step"])
     ep = order["episode"].to_numpy()
     st = order["step"].to_numpy()
+    if len(ep) == 0:
+        raise _missing(path, "holds no steps (an empty dataset)")
     if len(ep) != meta["steps"]:
         raise _missing(path, f"holds {len(ep)} rows but its metadata says {meta['steps']}")
     starts = np.r_[True, ep[1:] != ep[:-1]]

@@ -66,9 +66,16 @@ class Embedder:
         }
 
 
-def decode_batch(images: list[bytes]) -> torch.Tensor:
+def decode_batch(images: list[bytes], first_row: int = 0, source: str = "") -> torch.Tensor:
     """Encoded frames to a uint8 NCHW batch."""
-    return torch.from_numpy(np.stack([decode_image(b) for b in images])).permute(0, 3, 1, 2)
+    arrays = []
+    for i, data in enumerate(images):
+        try:
+            arrays.append(decode_image(data))
+        except Exception as exc:
+            raise ContractError(f"{source}: the image of row {first_row + i} cannot be decoded ({type(exc).__name__}); "
+                                "re-create the file with `dvc repro --force fetch`") from None
+    return torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2)
 
 
 def featurize(steps_path, out_path, embedder: Embedder, batch_size: int) -> dict:
@@ -80,10 +87,10 @@ def featurize(steps_path, out_path, embedder: Embedder, batch_size: int) -> dict
     peak_rss = proc.memory_info().rss
     start = time.perf_counter()
     done = 0
-    with atomic_path(out_path) as tmp, pq.ParquetWriter(tmp, schema) as writer:
-        bar = progress(total=n, desc=f"featurize {meta['dataset']}/{embedder.name}", unit="frame")
+    bar = progress(total=n, desc=f"featurize {meta['dataset']}/{embedder.name}", unit="frame")
+    with atomic_path(out_path) as tmp, pq.ParquetWriter(tmp, schema) as writer, bar:
         for images in iter_images(steps_path, batch_size):
-            emb = embedder.embed(decode_batch(images))
+            emb = embedder.embed(decode_batch(images, done, str(steps_path)))
             if not np.isfinite(emb).all():
                 raise ContractError(f"{embedder.name}: non-finite embedding at frames {done}..{done + len(images) - 1}")
             flat = pa.array(emb.reshape(-1).astype(np.float32))
@@ -91,7 +98,6 @@ def featurize(steps_path, out_path, embedder: Embedder, batch_size: int) -> dict
             done += len(images)
             bar.update(len(images))
             peak_rss = max(peak_rss, proc.memory_info().rss)
-        bar.close()
         seconds = time.perf_counter() - start
         info = {
             **embedder.describe(),

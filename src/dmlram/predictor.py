@@ -90,7 +90,7 @@ class HeadlinePredictor:
 
         if image.ndim != 3 or image.shape[2] != 3:
             raise ContractError(f"image must be HxWx3 uint8, got shape {image.shape}")
-        frame = torch.from_numpy(np.ascontiguousarray(image, np.uint8)).permute(2, 0, 1)[None]
+        frame = torch.from_numpy(np.array(image, np.uint8)).permute(2, 0, 1)[None]
         self._push(self.embeddings, torch.from_numpy(self.embedder.embed(frame))[0])
         self._push(self.states, (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
         frames = torch.stack(list(self.embeddings))[None]

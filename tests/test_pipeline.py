@@ -1,0 +1,198 @@
+"""The DVC pipeline end to end, in a temporary git repository, on a tiny simulated dataset and
+the real Bridge slice from ../shared (small images, random weights)."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import ROOT, SHARED_BRIDGE, tiny_params
+
+pytestmark = pytest.mark.slow
+BIN = Path(sys.executable).parent
+
+
+def run(cmd, cwd, check=True):
+    env = {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}", "DVC_NO_ANALYTICS": "1"}
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, shell=isinstance(cmd, str))
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{cmd} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def pipeline_params() -> dict:
+    p = tiny_params()
+    p["datasets"] = ["tiny", "bridge_debug"]
+    p["data"]["bridge_debug"] = {"source": "rlds", "path": str(SHARED_BRIDGE), "layout": "bridge_dataset",
+                                 "splits": ["train"], "max_episodes": 25, "camera": "image_0",
+                                 "image_size": None, "resize": "pad"}
+    p["image"]["compare"] = ["resnet", "vit"]
+    return p
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    repo = tmp_path_factory.mktemp("project")
+    for name in ("stages", "src", "reference"):
+        shutil.copytree(ROOT / name, repo / name, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    shutil.copy(ROOT / "dvc.yaml", repo)
+    shutil.copy(ROOT / ".gitignore", repo)
+    (repo / "params.yaml").write_text(yaml.safe_dump(pipeline_params(), sort_keys=False))
+    run("git init -q && git config user.email t@t && git config user.name t", repo)
+    run("dvc init -q && dvc config core.analytics false && git add -A && git commit -qm init", repo)
+    first = run(["dvc", "repro"], repo)
+    return repo, first
+
+
+def test_repro_writes_every_output(project):
+    repo, first = project
+    metrics = json.loads((repo / "metrics/metrics.json").read_text())
+    for d in ("tiny", "bridge_debug"):
+        m = metrics[d]
+        assert set(m["image"]) == {"resnet", "vit"} and set(m["state"]) == {"rf"}
+        assert set(m["fusion"]) == {"resnet+rf", "vit+rf"} and set(m["baseline"]) == {"mean", "previous_action"}
+        fused = m["fusion"]["resnet+rf"]
+        assert fused["ci95"]["mse"][0] <= fused["mse"] <= fused["ci95"]["mse"][1]
+        assert len(fused["per_dimension"]) == 7 and "raw" in fused
+        assert m["weights"] == {"resnet": "random", "vit": "random"}
+        for fig in ("fig2_image_models", "fig3_state_models", "fig4_fusion_models", "headline_pred_vs_actual"):
+            assert (repo / "plots" / d / f"{fig}.png").stat().st_size > 1000
+        assert (repo / "models" / d / "headline" / "headline.json").is_file()
+    import pyarrow.parquet as pq
+
+    for model in ("image-resnet", "state-rf", "fusion-vit+rf"):
+        preds = pq.read_table(repo / "data/preds/tiny" / f"{model}.parquet").to_pandas()
+        windows = pq.read_table(repo / "data/windows/tiny/windows.parquet", columns=["split", "fold"]).to_pandas()
+        train = windows["split"] == "train"
+        # every train prediction, the fusion's inputs included, is out of fold
+        assert (preds.loc[train, "produced_by_fold"] == windows.loc[train, "fold"]).all()
+        assert (preds.loc[~train, "produced_by_fold"] == -1).all()
+    summary = json.loads((repo / "metrics/summary.json").read_text())
+    assert summary["headline"] == "resnet+rf" and "vs_best_baseline" in summary["tiny"]
+    tables = (repo / "metrics/tables.md").read_text()
+    assert "does not state its" in tables and "Table II" in tables and "Table V" not in tables
+    assert (repo / "dvc.lock").is_file()
+
+
+def test_second_repro_does_nothing(project):
+    repo, _ = project
+    again = run(["dvc", "repro"], repo)
+    assert "Running stage" not in again.stdout
+
+
+def set_params(repo, **params) -> str:
+    original = (repo / "params.yaml").read_text()
+    p = yaml.safe_load(original)
+    for key, value in params.items():
+        node = p
+        *path, last = key.split(".")
+        for part in path:
+            node = node[part]
+        node[last] = value
+    (repo / "params.yaml").write_text(yaml.safe_dump(p, sort_keys=False))
+    return original
+
+
+def stages_run(output: str) -> set[str]:
+    return {line.split("'")[1] for line in output.splitlines() if line.startswith("Running stage")}
+
+
+def repro_with(repo, restore: bool, **params) -> tuple[set[str], str]:
+    original = set_params(repo, **params)
+    try:
+        ran = stages_run(run(["dvc", "repro"], repo).stdout)
+        diff = run(["dvc", "metrics", "diff"], repo).stdout
+    finally:
+        if restore:
+            (repo / "params.yaml").write_text(original)
+    if restore:
+        run(["dvc", "repro"], repo)
+    return ran, diff
+
+
+def test_dvc_metrics_and_plots_commands_work(project):
+    repo, _ = project
+    shown = run(["dvc", "metrics", "show", "--json"], repo).stdout
+    assert "summary.json" in shown and "vs_best_baseline" in shown
+    run(["dvc", "plots", "show", "--json"], repo)
+
+
+def test_exported_headline_predicts_what_the_pipeline_predicted(project):
+    repo, _ = project
+    import pyarrow.parquet as pq
+
+    from dmlram.contract import decode_image
+    from dmlram.crossfit import read_preds
+    from dmlram.predictor import HeadlinePredictor
+    from dmlram.windows import read_windows
+
+    cwd = os.getcwd()
+    os.chdir(repo)
+    try:
+        windows = read_windows("data/windows/tiny")
+        preds, _ = read_preds("data/preds/tiny/fusion-resnet+rf.parquet", windows)
+        steps = pq.read_table("data/raw/tiny/steps.parquet")
+        policy = HeadlinePredictor.load("models/tiny/headline")
+        start = int(np.flatnonzero((windows.split == "test") & (windows.step == 0))[0])
+        images, states = steps["image"].to_pylist(), steps["state"].to_pylist()
+        for row in range(start, start + 4):
+            action = policy.step(decode_image(images[row]), np.array(states[row]))
+            assert np.allclose(action, windows.to_raw(preds[row]), rtol=1e-3, atol=1e-4), row
+    finally:
+        os.chdir(cwd)
+
+
+def test_killed_mid_write_then_resumed_gives_identical_metrics(project):
+    """SIGKILL while featurize writes leaves nothing that looks complete; `dvc repro` then
+    finishes and gives the same metrics, byte for byte, as the uninterrupted run."""
+    repo, _ = project
+    before = (repo / "metrics/metrics.json").read_text()
+    env = {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}", "DVC_NO_ANALYTICS": "1"}
+    proc = subprocess.Popen(["dvc", "repro", "--force"], cwd=repo, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    folder = repo / "data/features/bridge_debug"
+    deadline = time.time() + 240
+    while not list(folder.glob("vit.parquet.tmp-*")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert list(folder.glob("vit.parquet.tmp-*")), "the kill came too late to test anything"
+    assert not (folder / "vit.parquet").exists()
+    resumed = run(["dvc", "repro"], repo)
+    assert "featurize@bridge_debug-vit" in stages_run(resumed.stdout)
+    assert not list(folder.glob("vit.parquet.tmp-*"))
+    assert (repo / "metrics/metrics.json").read_text() == before
+
+
+def test_changing_the_headline_backbone_reruns_only_evaluate_and_plot(project):
+    repo, _ = project
+    ran, diff = repro_with(repo, False, **{"image.backbone": "vit"})  # left set: the next test does not care
+    assert ran == {"evaluate", "plot@tiny", "plot@bridge_debug"}
+    assert "summary.json" in diff and "tiny.pair" in diff
+
+
+def test_tuning_the_image_head_does_not_refeaturize(project):
+    repo, _ = project
+    original = set_params(repo, **{"image.head.hidden": 8})
+    try:
+        status = set(json.loads(run(["dvc", "status", "--json"], repo).stdout or "{}"))
+    finally:
+        (repo / "params.yaml").write_text(original)
+    assert status == {"train_image@tiny-resnet", "train_image@tiny-vit",
+                      "train_image@bridge_debug-resnet", "train_image@bridge_debug-vit"}
+
+
+def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(project):
+    repo, _ = project  # runs last in this module: it leaves the project changed
+    ran, _ = repro_with(repo, False, **{"state.rf.n_estimators": 6})
+    assert ran == {"train_state@tiny-rf", "train_state@bridge_debug-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf",
+                   "fuse@bridge_debug-resnet-rf", "fuse@bridge_debug-vit-rf", "evaluate", "plot@tiny",
+                   "plot@bridge_debug"}
