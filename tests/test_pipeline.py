@@ -28,34 +28,52 @@ def run(cmd, cwd, check=True):
     return proc
 
 
-def pipeline_params() -> dict:
+def sim_params() -> dict:
     p = tiny_params()
-    p["datasets"] = ["tiny", "bridge_debug"]
-    p["data"]["bridge_debug"] = {"source": "rlds", "path": str(SHARED_BRIDGE), "layout": "bridge_dataset",
-                                 "splits": ["train"], "max_episodes": 25, "camera": "image_0",
-                                 "image_size": None, "resize": "pad"}
     p["image"]["compare"] = ["resnet", "vit"]
     return p
 
 
-@pytest.fixture(scope="module")
-def project(tmp_path_factory):
-    repo = tmp_path_factory.mktemp("project")
+def bridge_params() -> dict:
+    p = tiny_params()
+    p["datasets"] = ["bridge_debug"]
+    p["data"]["bridge_debug"] = {"source": "rlds", "path": str(SHARED_BRIDGE), "layout": "bridge_dataset",
+                                 "splits": ["train"], "max_episodes": 25, "camera": "image_0",
+                                 "image_size": None, "resize": "pad"}
+    return p
+
+
+def make_project(repo: Path, params: dict):
     for name in ("stages", "src", "reference"):
         shutil.copytree(ROOT / name, repo / name, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
     shutil.copy(ROOT / "dvc.yaml", repo)
     shutil.copy(ROOT / ".gitignore", repo)
-    (repo / "params.yaml").write_text(yaml.safe_dump(pipeline_params(), sort_keys=False))
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     run("git init -q && git config user.email t@t && git config user.name t", repo)
     run("dvc init -q && dvc config core.analytics false && git add -A && git commit -qm init", repo)
     first = run(["dvc", "repro"], repo)
     return repo, first
 
 
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    return make_project(tmp_path_factory.mktemp("project"), sim_params())
+
+
+def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
+    repo, _ = make_project(tmp_path, bridge_params())
+    m = json.loads((repo / "metrics/metrics.json").read_text())["bridge_debug"]
+    assert m["test"] == {"episodes": 5, "rows": 50}
+    assert set(m["fusion"]) == {"resnet+rf"} and m["weights"] == {"resnet": "random"}
+    tables = (repo / "metrics/tables.md").read_text()
+    assert "bridge_debug (mirrors the paper's bridge data)" in tables and "| resnet | " in tables and "| 0.0137 |" in tables  # the paper's ResNet MSE
+    assert (repo / "plots/bridge_debug/fig4_fusion_models.png").is_file()
+
+
 def test_repro_writes_every_output(project):
     repo, first = project
     metrics = json.loads((repo / "metrics/metrics.json").read_text())
-    for d in ("tiny", "bridge_debug"):
+    for d in ("tiny",):
         m = metrics[d]
         assert set(m["image"]) == {"resnet", "vit"} and set(m["state"]) == {"rf"}
         assert set(m["fusion"]) == {"resnet+rf", "vit+rf"} and set(m["baseline"]) == {"mean", "previous_action"}
@@ -79,6 +97,7 @@ def test_repro_writes_every_output(project):
     assert summary["headline"] == "resnet+rf" and "vs_best_baseline" in summary["tiny"]
     tables = (repo / "metrics/tables.md").read_text()
     assert "does not state its" in tables and "Table II" in tables and "Table V" not in tables
+    assert "tiny" in json.loads((repo / "metrics/metrics.json").read_text())
     assert (repo / "dvc.lock").is_file()
 
 
@@ -158,7 +177,7 @@ def test_killed_mid_write_then_resumed_gives_identical_metrics(project):
     env = {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}", "DVC_NO_ANALYTICS": "1"}
     proc = subprocess.Popen(["dvc", "repro", "--force"], cwd=repo, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
-    folder = repo / "data/features/bridge_debug"
+    folder = repo / "data/features/tiny"
     deadline = time.time() + 240
     while not list(folder.glob("vit.parquet.tmp-*")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
@@ -167,15 +186,17 @@ def test_killed_mid_write_then_resumed_gives_identical_metrics(project):
     assert list(folder.glob("vit.parquet.tmp-*")), "the kill came too late to test anything"
     assert not (folder / "vit.parquet").exists()
     resumed = run(["dvc", "repro"], repo)
-    assert "featurize@bridge_debug-vit" in stages_run(resumed.stdout)
-    assert not list(folder.glob("vit.parquet.tmp-*"))
+    redone = stages_run(resumed.stdout) | {line.split("'")[1] for line in resumed.stdout.splitlines()
+                                           if "is cached - skipping run" in line}  # DVC's run-cache
+    assert "featurize@tiny-vit" in redone
+    assert not list(folder.glob("vit.parquet.tmp-*"))  # swept by the next stage that ran
     assert (repo / "metrics/metrics.json").read_text() == before
 
 
 def test_changing_the_headline_backbone_reruns_only_evaluate_and_plot(project):
     repo, _ = project
     ran, diff = repro_with(repo, False, **{"image.backbone": "vit"})  # left set: the next test does not care
-    assert ran == {"evaluate", "plot@tiny", "plot@bridge_debug"}
+    assert ran == {"evaluate", "plot@tiny"}
     assert "summary.json" in diff and "tiny.pair" in diff
 
 
@@ -186,13 +207,10 @@ def test_tuning_the_image_head_does_not_refeaturize(project):
         status = set(json.loads(run(["dvc", "status", "--json"], repo).stdout or "{}"))
     finally:
         (repo / "params.yaml").write_text(original)
-    assert status == {"train_image@tiny-resnet", "train_image@tiny-vit",
-                      "train_image@bridge_debug-resnet", "train_image@bridge_debug-vit"}
+    assert status == {"train_image@tiny-resnet", "train_image@tiny-vit"}
 
 
 def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(project):
     repo, _ = project  # runs last in this module: it leaves the project changed
     ran, _ = repro_with(repo, False, **{"state.rf.n_estimators": 6})
-    assert ran == {"train_state@tiny-rf", "train_state@bridge_debug-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf",
-                   "fuse@bridge_debug-resnet-rf", "fuse@bridge_debug-vit-rf", "evaluate", "plot@tiny",
-                   "plot@bridge_debug"}
+    assert ran == {"train_state@tiny-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf", "evaluate", "plot@tiny"}

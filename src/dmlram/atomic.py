@@ -52,3 +52,25 @@ def write_json(path: str | os.PathLike, obj) -> None:
 def write_text(path: str | os.PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+def sweep_stale(roots=("data", "models", "metrics", "plots")) -> int:
+    """Remove temporaries left by killed processes (their pid no longer runs); returns how many."""
+    removed = 0
+    for root in roots:
+        for tmp in Path(root).rglob("*.tmp-*") if Path(root).is_dir() else ():
+            pid = tmp.name.rsplit(".tmp-", 1)[-1]
+            if pid.isdigit() and not _alive(int(pid)):
+                _remove(tmp)
+                removed += 1
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

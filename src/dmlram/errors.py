@@ -42,6 +42,9 @@ def stage_main(fn):
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
         debug = os.environ.get(DEBUG_ENV, "") not in ("", "0")
         try:
+            from .atomic import sweep_stale
+
+            sweep_stale()  # what a killed run left behind
             return fn(*args, **kwargs)
         except DmlramError as exc:
             if debug:
