@@ -10,7 +10,6 @@ export DVC_NO_ANALYTICS := 1
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
 	$(BIN)/python -c "import dmlram, torch, torchvision, dvc, pybullet, tensorflow_datasets"
 	touch $(STAMP)
