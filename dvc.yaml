@@ -6,6 +6,7 @@ stages:
     deps:
       - stages/fetch.py
       - src/dmlram/params.py
+      - src/dmlram/cli.py
       - src/dmlram/contract.py
       - src/dmlram/sources
       - src/dmlram/plots.py
@@ -24,6 +25,7 @@ stages:
     deps:
       - stages/window.py
       - src/dmlram/params.py
+      - src/dmlram/cli.py
       - src/dmlram/contract.py
       - src/dmlram/windows.py
       - data/raw/${item.dataset}
@@ -41,6 +43,7 @@ stages:
     deps:
       - stages/featurize.py
       - src/dmlram/params.py
+      - src/dmlram/cli.py
       - src/dmlram/contract.py
       - src/dmlram/backbones.py
       - src/dmlram/features.py
@@ -63,6 +66,7 @@ stages:
     deps:
       - stages/train_image.py
       - src/dmlram/params.py
+      - src/dmlram/cli.py
       - src/dmlram/windows.py
       - src/dmlram/features.py
       - src/dmlram/crossfit.py
@@ -87,6 +91,7 @@ stages:
     deps:
       - stages/train_state.py
       - src/dmlram/params.py
+      - src/dmlram/cli.py
       - src/dmlram/windows.py
       - src/dmlram/crossfit.py
       - src/dmlram/state_models.py
@@ -107,6 +112,7 @@ stages:
     deps:
       - stages/fuse.py
       - src/dmlram/params.py
+      - src/dmlram/cli.py
       - src/dmlram/windows.py
       - src/dmlram/crossfit.py
       - src/dmlram/training.py
@@ -128,6 +134,7 @@ stages:
     deps:
       - stages/evaluate.py
       - src/dmlram/params.py
+      - src/dmlram/cli.py
       - src/dmlram/metrics.py
       - src/dmlram/report.py
       - src/dmlram/predictor.py
@@ -159,6 +166,7 @@ stages:
     deps:
       - stages/plot.py
       - src/dmlram/params.py
+      - src/dmlram/cli.py
       - src/dmlram/plots.py
       - metrics/metrics.json
       - data/windows/${item.dataset}

@@ -9,7 +9,7 @@ data:
   sim_kuka:                     # PyBullet KUKA iiwa picking a block out of a tray (like OXE kuka)
     source: sim
     scene: kuka
-    episodes: 40
+    episodes: 36
     max_steps: 40
     image_size: 224
     action_noise: 0.1
@@ -17,7 +17,7 @@ data:
   sim_bridge:                   # PyBullet Franka Panda tabletop pick-and-place (like BridgeData)
     source: sim
     scene: bridge
-    episodes: 40
+    episodes: 36
     max_steps: 40
     image_size: 224
     action_noise: 0.1
@@ -54,7 +54,7 @@ window:
   state_history: 3              # states t-2..t fed to the state models
   val_fraction: 0.15
   test_fraction: 0.2
-  folds: 5                      # K-fold by episode on train, for out-of-fold predictions
+  folds: 4                      # K-fold by episode on train, for out-of-fold predictions
 
 image:
   compare: [vgg16, resnet, vit] # backbones featurized and trained (Tables II and V)
@@ -94,7 +94,7 @@ fusion:
   lr: 0.003
   weight_decay: 0.0001
   epochs: 200
-  patience: 15
+  patience: 10
   batch_size: 512
 
 evaluate:

@@ -6,8 +6,7 @@ from pathlib import Path
 from dmlram.atomic import write_json, write_text
 from dmlram.contract import read_meta
 from dmlram.crossfit import read_preds
-from dmlram.errors import stage_main
-from dmlram.params import load_params
+from dmlram.cli import stage_main, stage_setup
 from dmlram.predictor import export_headline
 from dmlram.report import evaluate_dataset, load_paper_tables, paper_counterpart, tables_markdown
 from dmlram.windows import read_windows
@@ -15,7 +14,7 @@ from dmlram.windows import read_windows
 
 @stage_main
 def main() -> None:
-    params = load_params()
+    _, params = stage_setup(__doc__)
     paper = load_paper_tables()
     headline = (params.image.backbone, params.state.regressor)
     metrics, summary, twins = {}, {"headline": "+".join(headline)}, {}

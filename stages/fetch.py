@@ -1,6 +1,5 @@
 """fetch@D: write data/raw/<D>/steps.parquet and meta.json from the dataset's source."""
 
-import argparse
 import logging
 import os
 from pathlib import Path
@@ -8,8 +7,7 @@ from pathlib import Path
 from dmlram.progress import progress
 
 from dmlram.contract import write_episodes
-from dmlram.errors import stage_main
-from dmlram.params import load_params
+from dmlram.cli import stage_main, stage_setup
 from dmlram.plots import contact_sheet
 from dmlram.sources import open_source
 
@@ -18,10 +16,7 @@ log = logging.getLogger("fetch")
 
 @stage_main
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("dataset")
-    args = parser.parse_args()
-    params = load_params()
+    args, params = stage_setup(__doc__, "dataset")
     cfg = params.dataset(args.dataset)
     source = open_source(args.dataset, cfg, workers=os.cpu_count() or 1)  # checks input before work
     out = Path("data/raw") / args.dataset

@@ -1,27 +1,20 @@
 """fuse@D-B-R: the late-fusion CNN over image-B and state-R predictions."""
 
-import argparse
 from pathlib import Path
 
 import torch
 
 from dmlram.atomic import atomic_path
 from dmlram.crossfit import crossfit, read_preds, write_preds
-from dmlram.errors import stage_main
+from dmlram.cli import stage_main, stage_setup
 from dmlram.fusion import FusionModel
-from dmlram.params import load_params
 from dmlram.training import log_curves
 from dmlram.windows import read_windows
 
 
 @stage_main
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("dataset")
-    parser.add_argument("backbone")
-    parser.add_argument("regressor")
-    args = parser.parse_args()
-    params = load_params()
+    args, params = stage_setup(__doc__, "dataset", "backbone", "regressor")
     d, b, r = args.dataset, args.backbone, args.regressor
     windows = read_windows(Path("data/windows") / d)
     image_pred, image_info = read_preds(Path("data/preds") / d / f"image-{b}.parquet", windows)

@@ -1,6 +1,5 @@
 """plot@D: Figures 2-4 per dataset, and the headline pair's predicted-vs-actual plot and data."""
 
-import argparse
 import json
 from pathlib import Path
 
@@ -9,18 +8,15 @@ import pandas as pd
 
 from dmlram.atomic import atomic_path
 from dmlram.crossfit import read_preds
-from dmlram.errors import ContractError, stage_main
-from dmlram.params import load_params
+from dmlram.cli import stage_main, stage_setup
+from dmlram.errors import ContractError
 from dmlram.plots import FIGURES, metric_bars, pred_vs_actual
 from dmlram.windows import read_windows
 
 
 @stage_main
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("dataset")
-    args = parser.parse_args()
-    params = load_params()
+    args, params = stage_setup(__doc__, "dataset")
     path = Path("metrics/metrics.json")
     if not path.is_file():
         raise ContractError(f"{path}: not found; run `dvc repro` (evaluate writes it)")

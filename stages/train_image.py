@@ -1,6 +1,5 @@
 """train_image@D-B: the image head on backbone B's features, out-of-fold on train, refit for val/test."""
 
-import argparse
 import logging
 from pathlib import Path
 
@@ -8,10 +7,10 @@ import torch
 
 from dmlram.atomic import atomic_path
 from dmlram.crossfit import crossfit, write_preds
-from dmlram.errors import ContractError, stage_main
+from dmlram.cli import stage_main, stage_setup
+from dmlram.errors import ContractError
 from dmlram.features import read_features
 from dmlram.image_model import ImageModel
-from dmlram.params import load_params
 from dmlram.training import log_curves
 from dmlram.windows import read_windows
 
@@ -20,11 +19,7 @@ log = logging.getLogger("train_image")
 
 @stage_main
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("dataset")
-    parser.add_argument("backbone")
-    args = parser.parse_args()
-    params = load_params()
+    args, params = stage_setup(__doc__, "dataset", "backbone")
     d, b = args.dataset, args.backbone
     windows = read_windows(Path("data/windows") / d)
     emb, feat_info = read_features(Path("data/features") / d / f"{b}.parquet")

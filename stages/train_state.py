@@ -1,24 +1,18 @@
 """train_state@D-R: regressor R on the state window, out-of-fold on train, refit for val/test."""
 
-import argparse
 import pickle
 from pathlib import Path
 
 from dmlram.atomic import atomic_path
 from dmlram.crossfit import crossfit, write_preds
-from dmlram.errors import stage_main
-from dmlram.params import load_params
+from dmlram.cli import stage_main, stage_setup
 from dmlram.state_models import StateModel
 from dmlram.windows import read_windows
 
 
 @stage_main
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("dataset")
-    parser.add_argument("regressor")
-    args = parser.parse_args()
-    params = load_params()
+    args, params = stage_setup(__doc__, "dataset", "regressor")
     d, r = args.dataset, args.regressor
     windows = read_windows(Path("data/windows") / d)
     model = StateModel(r, windows, params.state)

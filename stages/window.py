@@ -1,12 +1,10 @@
 """window@D: episode splits, folds and per-step windows -> data/windows/<D>/."""
 
-import argparse
 import logging
 from pathlib import Path
 
 from dmlram.contract import read_steps
-from dmlram.errors import stage_main
-from dmlram.params import load_params
+from dmlram.cli import stage_main, stage_setup
 from dmlram.windows import build_windows, write_windows
 
 log = logging.getLogger("window")
@@ -14,10 +12,7 @@ log = logging.getLogger("window")
 
 @stage_main
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("dataset")
-    args = parser.parse_args()
-    params = load_params()
+    args, params = stage_setup(__doc__, "dataset")
     steps, meta = read_steps(Path("data/raw") / args.dataset / "steps.parquet")
     windows = build_windows(steps, meta, params.window, params.seed)
     write_windows(Path("data/windows") / args.dataset, windows)
