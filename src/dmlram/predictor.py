@@ -63,6 +63,8 @@ class HeadlinePredictor:
         self.head.load_state_dict(head["state_dict"])
         self.head.eval()
         self.state_model = pickle.loads((folder / "state_model.pkl").read_bytes())
+        if hasattr(self.state_model, "n_jobs"):
+            self.state_model.n_jobs = 1  # one row per step: worker threads cost more than they save
         fusion = torch.load(folder / "fusion.pt", weights_only=False)
         self.fusion = FusionCNN(a, fusion["fusion"]["channels"], fusion["fusion"]["kernel_size"])
         self.fusion.load_state_dict(fusion["state_dict"])
