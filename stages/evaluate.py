@@ -21,10 +21,10 @@ def main() -> None:
     for d in params.datasets:
         windows = read_windows(Path("data/windows") / d)
         preds_dir = Path("data/preds") / d
-        preds, weights = {"image": {}, "state": {}, "fusion": {}}, {}
+        preds, weights, image_info = {"image": {}, "state": {}, "fusion": {}}, {}, {}
         for b in params.image.compare:
-            preds["image"][b], info = read_preds(preds_dir / f"image-{b}.parquet", windows)
-            f = info["features"]
+            preds["image"][b], image_info[b] = read_preds(preds_dir / f"image-{b}.parquet", windows)
+            f = image_info[b]["features"]
             weights[b] = f["weights_used"] if f["weights_used"] != "file" else f"file {f['weights_detail']}"
         for r in params.state.compare:
             preds["state"][r], _ = read_preds(preds_dir / f"state-{r}.parquet", windows)
@@ -34,9 +34,9 @@ def main() -> None:
         metrics[d], summary[d] = evaluate_dataset(windows, preds, weights, headline, params.evaluate.bootstrap,
                                                   params.evaluate.ci, params.seed)
         twins[d] = paper_counterpart(read_meta(Path("data/raw") / d / "steps.parquet"))
-        _, image_info = read_preds(preds_dir / f"image-{headline[0]}.parquet")
-        export_headline(Path("models") / d / "headline", d, *headline, windows.norm, image_info["features"],
-                        image_info["head"], params.seed, Path("data/models") / d)
+        info = image_info[headline[0]]
+        export_headline(Path("models") / d / "headline", d, *headline, windows.norm, info["features"],
+                        info["head"], params.seed, Path("data/models") / d)
     write_json("metrics/metrics.json", metrics)
     write_json("metrics/summary.json", summary)
     write_text("metrics/tables.md", tables_markdown(metrics, twins, paper))

@@ -16,6 +16,9 @@ from dmlram.windows import read_windows
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset", "backbone", "regressor")
     d, b, r = args.dataset, args.backbone, args.regressor
+    # The model is tiny: one thread is as fast, and two made runs differ in the last bits, which
+    # early stopping then amplified (up to 0.01 in test MSE between identical runs).
+    torch.set_num_threads(1)
     windows = read_windows(Path("data/windows") / d)
     image_pred, image_info = read_preds(Path("data/preds") / d / f"image-{b}.parquet", windows)
     state_pred, _ = read_preds(Path("data/preds") / d / f"state-{r}.parquet", windows)

@@ -21,6 +21,12 @@ def state_at(episode, step, dim):
     return np.arange(dim, dtype=np.float32) * 0.1 + episode + 0.01 * step
 
 
+def rlds_step_flags() -> dict:
+    """The per-step fields every RLDS dataset carries besides observation and action."""
+    return {"reward": tfds.features.Scalar(dtype=np.float32), "is_first": tfds.features.Scalar(dtype=np.bool_),
+            "is_last": tfds.features.Scalar(dtype=np.bool_), "is_terminal": tfds.features.Scalar(dtype=np.bool_)}
+
+
 class OxeBridge(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     VERSION = tfds.core.Version("0.1.0")
     STEPS = 4
@@ -39,10 +45,7 @@ class OxeBridge(tfds.core.GeneratorBasedBuilder, skip_registration=True):
                 "open_gripper": tfds.features.Tensor(shape=(), dtype=np.bool_),
                 "terminate_episode": tfds.features.Tensor(shape=(), dtype=np.float32),
             }),
-            "reward": tfds.features.Scalar(dtype=np.float32),
-            "is_first": tfds.features.Scalar(dtype=np.bool_),
-            "is_last": tfds.features.Scalar(dtype=np.bool_),
-            "is_terminal": tfds.features.Scalar(dtype=np.bool_),
+            **rlds_step_flags(),
         })}))
 
     def _split_generators(self, dl_manager):
@@ -80,10 +83,7 @@ class OxeKuka(tfds.core.GeneratorBasedBuilder, skip_registration=True):
                 "base_displacement_vertical_rotation": tfds.features.Tensor(shape=(1,), dtype=np.float32),
                 "terminate_episode": tfds.features.Tensor(shape=(3,), dtype=np.int32),
             }),
-            "reward": tfds.features.Scalar(dtype=np.float32),
-            "is_first": tfds.features.Scalar(dtype=np.bool_),
-            "is_last": tfds.features.Scalar(dtype=np.bool_),
-            "is_terminal": tfds.features.Scalar(dtype=np.bool_),
+            **rlds_step_flags(),
         })}))
 
     def _split_generators(self, dl_manager):

@@ -184,9 +184,9 @@ class StepsWriter:
         return False
 
 
-def file_metadata(path, key: bytes) -> dict | None:
+def file_metadata(path_or_file, key: bytes) -> dict | None:
     """A JSON entry of a Parquet file's key-value metadata (where ParquetWriter puts it)."""
-    pf = pq.ParquetFile(path)
+    pf = path_or_file if isinstance(path_or_file, pq.ParquetFile) else pq.ParquetFile(path_or_file)
     raw = (pf.metadata.metadata or {}).get(key) or (pf.schema_arrow.metadata or {}).get(key)
     return json.loads(raw) if raw is not None else None
 
@@ -220,10 +220,9 @@ def read_meta(path: str | Path) -> dict:
     absent = [c for c in COLUMNS if c not in schema.names]
     if absent:
         raise _missing(path, f"missing column(s) {absent}")
-    raw_meta = (schema.metadata or {}).get(META_KEY) or (pf.metadata.metadata or {}).get(META_KEY)
-    if raw_meta is None:
+    meta = file_metadata(pf, META_KEY)
+    if meta is None:
         raise _missing(path, "has no dmlram metadata (not written by the fetch stage)")
-    meta = json.loads(raw_meta)
     expected = steps_schema(len(meta["state_names"]), len(meta["action_names"]))
     for name in COLUMNS:
         got, want = schema.field(name).type, expected.field(name).type

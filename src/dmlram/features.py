@@ -38,7 +38,7 @@ class Embedder:
         self.weights = resolve_weights(name, weights)
         self.preprocess = preprocess_for(name, input_size)
         model = build_embedder(name, self.weights, self.preprocess.crop, seed)
-        self.channels_last = name != "vit"  # CNN kernels are fastest in NHWC; ViT has no convs but its stem
+        self.channels_last = name != "vit"  # oneDNN's conv kernels are fastest in NHWC; ViT is mostly matmuls
         if self.channels_last:
             model = model.to(memory_format=torch.channels_last)
         self.model = model.to(self.device, self.dtype)

@@ -55,7 +55,8 @@ class HeadlinePredictor:
         self.norm = json.loads((folder / "norm.json").read_text())
         f = m["features"]
         weights = {"file": f["weights_detail"]}.get(f["weights_used"], f["weights_used"])
-        self.embedder = Embedder(m["backbone"], weights, f["input_size"], f["precision"].replace("float32", "fp32").replace("bfloat16", "bf16"),
+        precision = {"float32": "fp32", "bfloat16": "bf16"}[f["precision"]]
+        self.embedder = Embedder(m["backbone"], weights, f["input_size"], precision,
                                  "cpu" if f["device"] == "cpu" else "auto", m["seed"])
         head = torch.load(folder / "image_head.pt", weights_only=False)
         a = len(m["action_names"])

@@ -47,7 +47,8 @@ def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], weights: 
     head_pred = preds["fusion"][pair][test]
     best_base = min(BASELINES, key=lambda k: result["baseline"][k]["mse"])
     singles = {f"image-{b}": preds["image"][b], f"state-{r}": preds["state"][r]}
-    best_single = min(singles, key=lambda k: ((singles[k][test] - target) ** 2).mean())
+    single_mse = {f"image-{b}": result["image"][b]["mse"], f"state-{r}": result["state"][r]["mse"]}
+    best_single = min(single_mse, key=single_mse.get)
     summary = {
         "pair": pair,
         **{k: result["fusion"][pair][k] for k in ("mse", "mae", "rmse", "ci95")},
