@@ -49,3 +49,42 @@ def test_scripted_policy_really_grasps_and_lifts():
         assert rate >= floor, f"{scene}: grasp success {rate:.2f} below {floor}"
         lifted = [ep.info["lift_m"] for ep in eps if ep.info["success"]]
         assert min(lifted) > 0.05
+
+
+def gripper_axis(state) -> np.ndarray:
+    """World direction of the gripper's z axis (down when top-down) from the state's ee roll/pitch/yaw."""
+    r, p, y = state[:, 24], state[:, 25], state[:, 26]
+    return np.stack([np.cos(y) * np.sin(p) * np.cos(r) + np.sin(y) * np.sin(r),
+                     np.sin(y) * np.sin(p) * np.cos(r) - np.cos(y) * np.sin(r),
+                     np.cos(p) * np.cos(r)], axis=1)
+
+
+def test_scripted_policy_tilts_the_wrist_and_grasps_level():
+    for scene in ("kuka", "bridge"):
+        eps = list(iter_sim_episodes(cfg(scene, 3), workers=2))
+        action = np.concatenate([ep.action for ep in eps])
+        std = action.std(axis=0)
+        assert (std > 1e-4).all(), f"{scene}: an action dimension is constant: {std}"
+        assert std[3:5].min() > 0.01, f"{scene}: droll/dpitch std {std[3:5]}"
+        # the state sees it (the kuka arm is still settling from home over the first steps);
+        # ee_roll sits near +-pi when top-down, so look at its sine
+        state = np.concatenate([ep.state[2:] for ep in eps])
+        assert np.sin(state[:, 24]).std() > 0.01 and state[:, 25].std() > 0.01, scene
+        tilt = np.arccos(np.clip(-gripper_axis(state)[:, 2], -1, 1))
+        assert tilt.max() > 0.08, f"{scene}: the wrist never leans ({tilt.max():.3f} rad)"
+        for ep in eps:  # level (top-down) when the fingers close
+            close = int(np.argmax(ep.action[:, 6] == 0))
+            at_close = np.arccos(np.clip(-gripper_axis(ep.state[close:close + 1])[0, 2], -1, 1))
+            assert at_close < 0.04, f"{scene}: gripper {at_close:.3f} rad off top-down at the grasp"
+
+        # without noise the tilt is still there, and leans toward where the arm is going
+        eps = list(iter_sim_episodes(cfg(scene, 2, action_noise=0.0), workers=2))
+        action = np.concatenate([ep.action for ep in eps])
+        assert action[:, 3:5].std(axis=0).min() > 0.01, f"{scene}: no deterministic tilt"
+        cos = []
+        for ep in eps:
+            lean, move = gripper_axis(ep.state)[2:, :2], ep.action[2:, :2]
+            sel = (np.linalg.norm(lean, axis=1) > 0.05) & (np.linalg.norm(move, axis=1) > 0.01)
+            cos += list((lean[sel] * move[sel]).sum(1) / np.linalg.norm(lean[sel], axis=1)
+                        / np.linalg.norm(move[sel], axis=1))
+        assert len(cos) >= 3 and np.mean(cos) > 0.8, f"{scene}: lean vs motion cosines {np.round(cos, 2)}"

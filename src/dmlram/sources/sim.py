@@ -8,8 +8,24 @@
 
 Real physics does the grasp (friction between fingers and object; no constraint is attached).
 Control runs at `CONTROL_HZ`; each step records the observation *before* the action, then the
-action: end-effector delta xyz (m), delta roll/pitch/yaw (rad), gripper command (1 = open,
-0 = close, the Bridge convention). Everything is seeded per (seed, episode): same params, same bytes.
+action: the change of the end-effector targets that IK then drives to, xyz of the ee link (m),
+roll/pitch (rad, about the gripper's own x/y axes, away from top-down) and yaw (rad, about the
+vertical), and the gripper command (1 = open, 0 = close, the Bridge convention). The state's
+ee_roll/ee_pitch/ee_yaw are the ee link's measured world Euler angles (top-down is roll near +-pi,
+pitch near 0, so ee_roll wraps there).
+
+The scripted policy goes above the object, down, closes, lifts, carries the object above the
+target and puts it down. Like a teleoperator it tilts the wrist as well as turning it: while it
+travels sideways to the point above the object and to the point above the target, it leans the
+fingertips toward where it is going, in proportion to the distance still to go (`MAX_STEP_TILT`
+per `max_step_xyz`: 2 rad/m on the iiwa, 1.5 on the Panda) up to `TILT_MAX` times a per-episode
+factor (0.8-1.2), so the lean fades to level as it arrives; descending, grasping, lifting and
+releasing it holds the gripper level (top-down). The tilt turns about the fingertips (the xyz
+target compensates), so it does not swing them off their path. Roll and pitch move at most
+`MAX_STEP_TILT` per step and carry small noisy corrections while the arm travels (none within
+1 cm of a waypoint, so the fingers close and open level).
+
+Everything is seeded per (seed, episode): same params, same bytes.
 """
 
 from __future__ import annotations
@@ -30,6 +46,8 @@ CONTROL_HZ = 10
 PHYSICS_HZ = 240
 SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
 MAX_STEP_YAW = 0.15  # rad per control step
+MAX_STEP_TILT = 0.06  # rad per control step, for each of roll and pitch
+TILT_MAX = 0.25  # rad: the typical most the wrist leans from top-down while moving (14 degrees)
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 
 
@@ -164,15 +182,50 @@ class Scene:
         pos, orn = c.getLinkState(self.arm, self.robot.ee_link, computeForwardKinematics=True)[4:6]
         self.ee_target = np.array(pos, dtype=np.float64)
         self.yaw_target = float(c.getEulerFromQuaternion(orn)[2])
+        self.tilt_target = np.zeros(2)  # roll, pitch about the gripper's own x, y axes; 0 = top-down
         self.gripper_cmd = 1.0
         self._drive()
         for _ in range(PHYSICS_HZ // 4):  # let objects settle
             c.stepSimulation()
 
+    def _level_orn(self, yaw: float) -> tuple[float, ...]:
+        """The top-down gripper orientation at `yaw` (gripper z axis pointing down)."""
+        euler = [0, -math.pi, yaw] if self.robot is KUKA else [math.pi, 0, yaw]
+        return self.client.getQuaternionFromEuler(euler)
+
+    def _target_orn(self) -> tuple[float, ...]:
+        """The level orientation at the yaw target, turned by the tilt target about the gripper's
+        own axes: pitch about its y axis, then roll about its (new) x axis."""
+        roll, pitch = self.tilt_target
+        c = self.client
+        return c.multiplyTransforms([0, 0, 0], self._level_orn(self.yaw_target),
+                                    [0, 0, 0], c.getQuaternionFromEuler([roll, pitch, 0]))[1]
+
+    def _tip_offset(self) -> np.ndarray:
+        """World vector from the ee link to the fingertips' centre at the target orientation."""
+        rot = np.reshape(self.client.getMatrixFromQuaternion(self._target_orn()), (3, 3))
+        return rot[:, 2] * self.robot.tcp_drop
+
+    def _lean(self, goal: np.ndarray, phase: int, most: float) -> np.ndarray:
+        """The roll/pitch that leans the fingertips toward the waypoint while the arm travels to
+        it sideways (approach, transport), fading to level as it gets there; level otherwise.
+        The lean is proportional to the distance still to go, up to `most`, and so fades about as
+        fast as the wrist may turn (`MAX_STEP_TILT`) while the arm closes in at its top speed."""
+        if phase not in (0, 4):
+            return np.zeros(2)
+        to_go = (goal - (self.ee_target + self._tip_offset()))[:2]
+        lean = min(most, MAX_STEP_TILT / self.robot.max_step_xyz * float(np.linalg.norm(to_go)))
+        if lean < 1e-6:
+            return np.zeros(2)
+        dx, dy = to_go / np.linalg.norm(to_go)
+        # a turn about the world axis (dy, -dx, 0) swings the down-pointing gripper axis toward
+        # (dx, dy); for small angles it is that axis, in the level gripper frame, times the angle
+        rot = np.reshape(self.client.getMatrixFromQuaternion(self._level_orn(self.yaw_target)), (3, 3))
+        return (rot.T @ np.array([dy, -dx, 0.0]))[:2] * lean
+
     def _drive(self) -> None:
         c, r = self.client, self.robot
-        orn = c.getQuaternionFromEuler([0, -math.pi, self.yaw_target]) if r is KUKA else \
-            c.getQuaternionFromEuler([math.pi, 0, self.yaw_target])
+        orn = self._target_orn()
         q = c.calculateInverseKinematics(self.arm, r.ee_link, self.ee_target.tolist(), orn,
                                          maxNumIterations=50, residualThreshold=1e-4)
         movable = [i for i in range(c.getNumJoints(self.arm)) if c.getJointInfo(self.arm, i)[2] != pb.JOINT_FIXED]
@@ -227,10 +280,13 @@ class Scene:
         ]
 
     def run_episode(self, rng: np.random.Generator) -> Episode:
+        # the wrist's noise and per-episode lean come from a child stream (spawning does not
+        # advance `rng`), so the scene and the xyz noise do not depend on how the wrist tilts
+        tilt_rng = rng.spawn(1)[0]
         self._build(rng)
         c = self.client
         plan = self._plan(rng)
-        tcp = np.array([0, 0, self.robot.tcp_drop])
+        most_lean = TILT_MAX * float(tilt_rng.uniform(0.8, 1.2))  # this operator's habit
         images, states, actions = [], [], []
         lifted_max = 0.0
         start_z = self._obj_pos()[2]
@@ -240,20 +296,30 @@ class Scene:
             images.append(self._image())
             states.append(self._state())
             step = self.robot.max_step_xyz
-            delta = np.clip(goal + tcp - self.ee_target, -step, step)
-            delta = delta + rng.normal(0, self.noise * step, 3) * (np.abs(delta) > 1e-3).any()
+            # the wrist's noise stops within 1 cm of a waypoint, so the fingers close and open level
+            moving = bool(np.linalg.norm(goal - self.ee_target - self._tip_offset()) > 0.01)
             dyaw = float(np.clip(yaw - self.yaw_target, -MAX_STEP_YAW, MAX_STEP_YAW))
-            action = np.array([*delta, 0.0, 0.0, dyaw, grip], dtype=np.float32)
+            lean = self._lean(goal, phase, most_lean)
+            dtilt = np.clip(lean - self.tilt_target, -MAX_STEP_TILT, MAX_STEP_TILT)
+            dtilt = dtilt + tilt_rng.normal(0, self.noise * MAX_STEP_TILT, 2) * moving
+            self.yaw_target += dyaw
+            self.tilt_target = self.tilt_target + dtilt
+            # xyz chases the fingertips' goal at the new orientation, so leaning the wrist
+            # does not swing the fingertips off their path
+            delta = np.clip(goal - self._tip_offset() - self.ee_target, -step, step)
+            delta = delta + rng.normal(0, self.noise * step, 3) * (np.abs(delta) > 1e-3).any()
+            action = np.array([*delta, *dtilt, dyaw, grip], dtype=np.float32)
             actions.append(action)
             self.ee_target = self.ee_target + delta
-            self.yaw_target += dyaw
             self.gripper_cmd = grip
             self._drive()
             for _ in range(SUBSTEPS):
                 c.stepSimulation()
             if phase >= 3 and grip == 0.0:
                 lifted_max = max(lifted_max, self._obj_pos()[2] - start_z)
-            reached = np.linalg.norm(goal + tcp - self.ee_target) < 0.01 and abs(yaw - self.yaw_target) < 0.02
+            reached = (np.linalg.norm(goal - self._tip_offset() - self.ee_target) < 0.01
+                       and abs(yaw - self.yaw_target) < 0.02
+                       and np.abs(self._lean(goal, phase, most_lean) - self.tilt_target).max() < MAX_STEP_TILT)
             held = held + 1 if reached else 0
             if reached and held > hold:
                 phase, held = phase + 1, 0
