@@ -6,12 +6,12 @@ STAMP := $(VENV)/.installed
 export PATH := $(abspath $(BIN)):$(PATH)
 export DVC_NO_ANALYTICS := 1
 
-.PHONY: install repro test bench clean
+.PHONY: install repro test lint bench bench-repro check-plots clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet -e '.[test]'
-	$(BIN)/python -c "import dmlram, torch, torchvision, dvc, pybullet, tensorflow_datasets"
+	$(BIN)/python -c "import dmlram, torch, torchvision, timm, dvc, pybullet, tensorflow_datasets"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -19,11 +19,23 @@ install: $(STAMP)
 repro: $(STAMP)
 	$(BIN)/dvc repro
 
-test: $(STAMP)
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+test: lint
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	$(BIN)/python bench/featurize.py
+
+# cold `dvc repro` of the default pipeline in a scratch clone, with each stage's fixed cost
+bench-repro: $(STAMP)
+	$(BIN)/python bench/repro.py
+
+# render `dvc plots show` in headless Chromium (apt-get install chromium) and check every figure
+# and training curve is drawn; needs the pipeline's outputs (`make repro`) and npm for vega
+check-plots: $(STAMP)
+	$(BIN)/python tools/check_plots_page.py
 
 clean:
 	rm -rf data models dvclive

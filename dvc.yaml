@@ -1,3 +1,8 @@
+# The pipeline: one DVC matrix stage per step, each running one script in stages/.
+# Deps list every module the script imports, transitively (tests/test_dvc_deps.py checks it),
+# so editing any of them re-runs exactly the stages that use it. Every stage also writes
+# metrics/timing/<stage>.json (wall times, throughput): uncached, so that timings never change
+# the hash of the data that later stages read.
 stages:
   fetch:
     matrix:
@@ -5,17 +10,26 @@ stages:
     cmd: python stages/fetch.py ${item.dataset}
     deps:
       - stages/fetch.py
-      - src/dmlram/params.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
       - src/dmlram/cli.py
       - src/dmlram/contract.py
-      - src/dmlram/sources
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
       - src/dmlram/plots.py
+      - src/dmlram/progress.py
+      - src/dmlram/sources
     params:
       - data.${item.dataset}
       - data.on_bad_episode
     outs:
       - data/raw/${item.dataset}
       - plots/${item.dataset}/episodes.png:
+          cache: false
+      - metrics/timing/fetch@${item.dataset}.json:
           cache: false
 
   window:
@@ -24,9 +38,15 @@ stages:
     cmd: python stages/window.py ${item.dataset}
     deps:
       - stages/window.py
-      - src/dmlram/params.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
       - src/dmlram/cli.py
       - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
       - src/dmlram/windows.py
       - data/raw/${item.dataset}
     params:
@@ -34,6 +54,8 @@ stages:
       - window
     outs:
       - data/windows/${item.dataset}
+      - metrics/timing/window@${item.dataset}.json:
+          cache: false
 
   featurize:
     matrix:
@@ -42,11 +64,19 @@ stages:
     cmd: python stages/featurize.py ${item.dataset} ${item.backbone}
     deps:
       - stages/featurize.py
-      - src/dmlram/params.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
       - src/dmlram/cli.py
       - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
       - src/dmlram/backbones.py
+      - src/dmlram/embedder.py
       - src/dmlram/features.py
+      - src/dmlram/progress.py
       - data/raw/${item.dataset}
     params:
       - seed
@@ -57,6 +87,8 @@ stages:
       - image.batch_size
     outs:
       - data/features/${item.dataset}/${item.backbone}.parquet
+      - metrics/timing/featurize@${item.dataset}-${item.backbone}.json:
+          cache: false
 
   train_image:
     matrix:
@@ -65,13 +97,20 @@ stages:
     cmd: python stages/train_image.py ${item.dataset} ${item.backbone}
     deps:
       - stages/train_image.py
-      - src/dmlram/params.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
       - src/dmlram/cli.py
-      - src/dmlram/windows.py
-      - src/dmlram/features.py
+      - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
       - src/dmlram/crossfit.py
-      - src/dmlram/training.py
+      - src/dmlram/features.py
       - src/dmlram/image_model.py
+      - src/dmlram/training.py
+      - src/dmlram/windows.py
       - data/windows/${item.dataset}
       - data/features/${item.dataset}/${item.backbone}.parquet
     params:
@@ -82,6 +121,8 @@ stages:
       - data/models/${item.dataset}/image-${item.backbone}.pt
       - dvclive/${item.dataset}/image-${item.backbone}:
           cache: false
+      - metrics/timing/train_image@${item.dataset}-${item.backbone}.json:
+          cache: false
 
   train_state:
     matrix:
@@ -90,11 +131,18 @@ stages:
     cmd: python stages/train_state.py ${item.dataset} ${item.regressor}
     deps:
       - stages/train_state.py
-      - src/dmlram/params.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
       - src/dmlram/cli.py
-      - src/dmlram/windows.py
+      - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
       - src/dmlram/crossfit.py
       - src/dmlram/state_models.py
+      - src/dmlram/windows.py
       - data/windows/${item.dataset}
     params:
       - seed
@@ -102,6 +150,8 @@ stages:
     outs:
       - data/preds/${item.dataset}/state-${item.regressor}.parquet
       - data/models/${item.dataset}/state-${item.regressor}.pkl
+      - metrics/timing/train_state@${item.dataset}-${item.regressor}.json:
+          cache: false
 
   fuse:
     matrix:
@@ -111,12 +161,19 @@ stages:
     cmd: python stages/fuse.py ${item.dataset} ${item.backbone} ${item.regressor}
     deps:
       - stages/fuse.py
-      - src/dmlram/params.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
       - src/dmlram/cli.py
-      - src/dmlram/windows.py
+      - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
       - src/dmlram/crossfit.py
-      - src/dmlram/training.py
       - src/dmlram/fusion.py
+      - src/dmlram/training.py
+      - src/dmlram/windows.py
       - data/windows/${item.dataset}
       - data/preds/${item.dataset}/image-${item.backbone}.parquet
       - data/preds/${item.dataset}/state-${item.regressor}.parquet
@@ -128,20 +185,30 @@ stages:
       - data/models/${item.dataset}/fusion-${item.backbone}+${item.regressor}.pt
       - dvclive/${item.dataset}/fusion-${item.backbone}+${item.regressor}:
           cache: false
+      - metrics/timing/fuse@${item.dataset}-${item.backbone}-${item.regressor}.json:
+          cache: false
 
   evaluate:
     cmd: python stages/evaluate.py
     deps:
       - stages/evaluate.py
-      - src/dmlram/params.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
       - src/dmlram/cli.py
+      - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
+      - src/dmlram/crossfit.py
       - src/dmlram/metrics.py
       - src/dmlram/report.py
-      - src/dmlram/predictor.py
+      - src/dmlram/windows.py
       - reference/paper_tables.json
+      - data/raw
       - data/windows
       - data/preds
-      - data/models
     params:
       - seed
       - datasets
@@ -150,13 +217,49 @@ stages:
       - state.compare
       - state.regressor
       - evaluate
-    outs:
-      - models
-      - metrics/metrics.json:
-          cache: false
+    metrics:
+      # the compact headline numbers: what `dvc exp show` and `dvc metrics diff` compare
       - metrics/summary.json:
           cache: false
+    outs:
+      # every model, every dimension: full detail, an ordinary output
+      - metrics/metrics.json:
+          cache: false
       - metrics/tables.md:
+          cache: false
+      - metrics/timing/evaluate.json:
+          cache: false
+
+  export:
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/export.py ${item.dataset}
+    deps:
+      - stages/export.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
+      - src/dmlram/cli.py
+      - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
+      - src/dmlram/crossfit.py
+      - src/dmlram/export.py
+      - src/dmlram/windows.py
+      - data/windows/${item.dataset}
+      # the headline pair's files only (params.yaml values are dvc.yaml variables)
+      - data/preds/${item.dataset}/image-${image.backbone}.parquet
+      - data/models/${item.dataset}/image-${image.backbone}.pt
+      - data/models/${item.dataset}/state-${state.regressor}.pkl
+      - data/models/${item.dataset}/fusion-${image.backbone}+${state.regressor}.pt
+    params:
+      - image.backbone
+      - state.regressor
+    outs:
+      - models/${item.dataset}/headline
+      - metrics/timing/export@${item.dataset}.json:
           cache: false
 
   plot:
@@ -165,12 +268,21 @@ stages:
     cmd: python stages/plot.py ${item.dataset}
     deps:
       - stages/plot.py
-      - src/dmlram/params.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
       - src/dmlram/cli.py
+      - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
+      - src/dmlram/crossfit.py
       - src/dmlram/plots.py
+      - src/dmlram/windows.py
       - metrics/metrics.json
       - data/windows/${item.dataset}
-      - data/preds/${item.dataset}
+      - data/preds/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet
     params:
       - image.backbone
       - state.regressor
@@ -188,11 +300,13 @@ stages:
           template: scatter
           x: actual
           y: predicted
-
-metrics:
-  - metrics/summary.json
-  - metrics/metrics.json
+    outs:
+      - metrics/timing/plot@${item.dataset}.json:
+          cache: false
 
 plots:
+  # one chart per trained model: train and val loss per epoch (dvclive custom plots)
   - dvclive:
-      x: step
+      x: epoch
+      y: [train_loss, val_loss]
+      template: linear

@@ -57,13 +57,19 @@ window:
   folds: 4                      # K-fold by episode on train, for out-of-fold predictions
 
 image:
-  compare: [vgg16, resnet, vit] # backbones featurized and trained (Tables II and V)
+  # backbones featurized and trained (Tables II and V). efficientnet (EfficientNet-Lite0) has
+  # ImageNet weights bundled in its wheel, so it is pre-trained offline; <arch>_random is the
+  # pretraining ablation: the same architecture with random weights ("Does pre-training help?")
+  compare: [vgg16, resnet, vit, efficientnet, efficientnet_random]
   backbone: vgg16               # the headline pair's backbone (must be in compare)
   weights: auto                 # auto | imagenet | random | path/to/state_dict.pth
   precision: auto               # auto | fp32 | bf16 (auto: bf16 where the hardware has it)
   device: auto                  # auto | cpu | cuda
-  input_size: 64                # backbone input (crop) size; null = the weights' native 224.
-                                # 64 keeps the default run in minutes on a 2-core CPU without AMX
+  input_size:                   # backbone input (crop) size per architecture; null = the weights' native 224
+    vgg16: 64                   # 64 keeps the default run in minutes on a 2-core CPU without AMX
+    resnet: 64
+    vit: 64
+    efficientnet: 96            # the smallest size at which ImageNet photos are still classified right
   batch_size: 32
   head:
     hidden: 128

@@ -20,7 +20,7 @@ from PIL import Image
 from torch.utils.flop_counter import FlopCounterMode
 
 from dmlram.backbones import SPECS, build_embedder, resolve_weights
-from dmlram.features import Embedder
+from dmlram.embedder import Embedder
 
 
 def matmul_peak(dtype: torch.dtype, n: int, seconds: float = 3.0) -> float:

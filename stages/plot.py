@@ -1,14 +1,14 @@
 """plot@D: Figures 2-4 per dataset, and the headline pair's predicted-vs-actual plot and data."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from dmlram import layout
 from dmlram.atomic import atomic_path
-from dmlram.crossfit import read_preds
 from dmlram.cli import stage_main, stage_setup
+from dmlram.crossfit import read_preds
 from dmlram.errors import ContractError
 from dmlram.plots import FIGURES, metric_bars, pred_vs_actual
 from dmlram.windows import read_windows
@@ -17,29 +17,28 @@ from dmlram.windows import read_windows
 @stage_main
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
-    path = Path("metrics/metrics.json")
+    path = layout.METRICS_FULL
     if not path.is_file():
         raise ContractError(f"{path}: not found; run `dvc repro` (evaluate writes it)")
     metrics = json.loads(path.read_text())
-    b, r = params.image.backbone, params.state.regressor
-    headlines = {"image": b, "state": r, "fusion": f"{b}+{r}"}
-    for d in [args.dataset]:
-        if d not in metrics:
-            raise ContractError(f"{path}: has no results for {d}; run `dvc repro`")
-        out = Path("plots") / d
-        for group, (name, _) in FIGURES.items():
-            metric_bars(metrics[d], group, d, out / name, headlines[group])
-        windows = read_windows(Path("data/windows") / d)
-        preds, _ = read_preds(Path("data/preds") / d / f"fusion-{b}+{r}.parquet", windows)
-        test = windows.mask("test")
-        actual, predicted = windows.action[test], windows.to_raw(preds[test])
-        names = windows.norm["action_names"]
-        pred_vs_actual(actual, predicted, names, f"{d}: headline {b}+{r}, test episodes", out / "headline_pred_vs_actual.png")
-        rows = pd.DataFrame({
-            "dimension": np.repeat(np.array(names)[None], test.sum(), 0).ravel(),
-            "actual": actual.ravel(), "predicted": predicted.ravel()})
-        with atomic_path(out / "headline_pred_vs_actual.csv") as tmp:
-            rows.to_csv(tmp, index=False, float_format="%.6g")
+    d, b, r = args.dataset, params.image.backbone, params.state.regressor
+    if d not in metrics:
+        raise ContractError(f"{path}: has no results for {d}; run `dvc repro`")
+    out = layout.plots_dir(d)
+    headlines = {"image": b, "state": r, "fusion": layout.pair(b, r)}
+    for group, (name, _) in FIGURES.items():
+        metric_bars(metrics[d], group, d, out / name, headlines[group])
+    windows = read_windows(layout.windows_dir(d))
+    preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows)
+    test = windows.mask("test")
+    actual, predicted = windows.action[test], windows.to_raw(preds[test])
+    names = windows.norm["action_names"]
+    pred_vs_actual(actual, predicted, names, f"{d}: headline {b}+{r}, test episodes", out / "headline_pred_vs_actual.png")
+    rows = pd.DataFrame({
+        "dimension": np.repeat(np.array(names)[None], test.sum(), 0).ravel(),
+        "actual": actual.ravel(), "predicted": predicted.ravel()})
+    with atomic_path(out / "headline_pred_vs_actual.csv") as tmp:
+        rows.to_csv(tmp, index=False, float_format="%.6g")
 
 
 if __name__ == "__main__":

@@ -1,10 +1,10 @@
 """window@D: episode splits, folds and per-step windows -> data/windows/<D>/."""
 
 import logging
-from pathlib import Path
 
-from dmlram.contract import read_steps
+from dmlram import layout
 from dmlram.cli import stage_main, stage_setup
+from dmlram.contract import read_steps
 from dmlram.windows import build_windows, write_windows
 
 log = logging.getLogger("window")
@@ -13,9 +13,9 @@ log = logging.getLogger("window")
 @stage_main
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
-    steps, meta = read_steps(Path("data/raw") / args.dataset / "steps.parquet")
+    steps, meta = read_steps(layout.steps_path(args.dataset))
     windows = build_windows(steps, meta, params.window, params.seed)
-    write_windows(Path("data/windows") / args.dataset, windows)
+    write_windows(layout.windows_dir(args.dataset), windows)
     log.info("%s: %s episodes, %s rows per split", args.dataset,
              windows.norm["episodes_per_split"], windows.norm["rows_per_split"])
 

@@ -16,6 +16,16 @@ def base_params() -> dict:
     return yaml.safe_load((ROOT / "params.yaml").read_text())
 
 
+def section(key: str, **changes):
+    """A validated section of the project's params.yaml (e.g. "image.head"), with some fields changed."""
+    from dmlram.params import validate_params
+
+    node = validate_params(base_params())
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node.model_copy(update=changes)
+
+
 def tiny_params(**overrides) -> dict:
     """The project's params.yaml shrunk to seconds: one tiny sim dataset, small images, random weights."""
     p = base_params()

@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from dmlram import backbones
-from dmlram.backbones import SPECS, build_embedder, checkpoint_path, resolve_weights
+from dmlram.backbones import SPECS, build_embedder, checkpoint_path, preprocess_for, resolve_weights, spec
+from dmlram.embedder import Embedder, featurize
 from dmlram.errors import WeightsError
-from dmlram.features import Embedder, featurize, read_features
+from dmlram.features import read_features
+from dmlram.params import ARCHITECTURES, BACKBONES
 
 
 @pytest.fixture
@@ -42,6 +43,9 @@ def test_state_dict_in_cache_is_really_loaded(torch_cache):
     assert weights.used == "imagenet"
     model = build_embedder("resnet", weights, 32, seed=0)
     assert torch.equal(model.conv1.weight, reference.conv1.weight)
+    # built on the meta device and the state assigned: no random init, no copy
+    assert model.conv1.weight.data_ptr() == weights.state["conv1.weight"].data_ptr()
+    assert not any(t.is_meta for t in [*model.parameters(), *model.buffers()])
 
 
 def test_auto_falls_back_to_random_and_says_so(torch_cache, caplog):
@@ -68,11 +72,11 @@ def test_random_weights_are_seeded():
     assert torch.equal(a, b) and not torch.equal(a, c)
 
 
-@pytest.mark.parametrize("name", ["resnet", "vit"])
+@pytest.mark.parametrize("name", ["resnet", "vit", "efficientnet", "efficientnet_random"])
 def test_embedding_dims(name):
     e = Embedder(name, "random", 32, "fp32", "cpu", seed=0)
     out = e.embed(torch.randint(0, 255, (2, 3, 40, 40), dtype=torch.uint8))
-    assert out.shape == (2, SPECS[name].dim) and np.isfinite(out).all()
+    assert out.shape == (2, spec(name).dim) and np.isfinite(out).all()
 
 
 def test_bf16_agrees_with_fp32():
@@ -93,3 +97,48 @@ def test_each_frame_embedded_once(tiny_steps, tmp_path, monkeypatch):
     emb, back = read_features(tmp_path / "f.parquet")
     assert sum(seen) == meta["steps"] == len(emb) == info["frames"]
     assert back["weights_used"] == "random" and back["precision"] == "float32" and back["input_size"] == 32
+
+
+def test_every_backbone_name_has_a_spec_and_preprocessing():
+    for name in BACKBONES:
+        arch = name.removesuffix("_random")
+        assert spec(name) is SPECS[arch]
+        assert preprocess_for(name, 64) == preprocess_for(arch, 64)
+    with pytest.raises(WeightsError, match="unknown"):
+        spec("alexnet")
+
+
+@pytest.mark.parametrize("arch", ["vgg16", "resnet", "vit"])
+def test_torchvision_preprocessing_is_the_weights_enums(arch):
+    t = SPECS[arch].weights.transforms()
+    p = preprocess_for(arch, None)
+    assert (p.resize, p.crop, p.mean, p.std) == (t.resize_size[0], t.crop_size[0], tuple(t.mean), tuple(t.std))
+    assert p.interpolation == t.interpolation.value == "bilinear"
+
+
+def test_efficientnet_preprocessing_is_timms():
+    assert preprocess_for("efficientnet", None) == preprocess_for("efficientnet", 224)
+    p = preprocess_for("efficientnet", 224)
+    assert (p.resize, p.crop, p.mean, p.std, p.interpolation) == (256, 224, (0.5,) * 3, (0.5,) * 3, "bicubic")
+    assert preprocess_for("efficientnet", 96).resize == 110  # crop / 0.875, rounded up
+    out = p(torch.randint(0, 255, (2, 3, 300, 260), dtype=torch.uint8))
+    assert out.shape == (2, 3, 224, 224) and out.min() >= -1 and out.max() <= 1
+
+
+@pytest.mark.parametrize("arch", ARCHITECTURES)
+def test_random_variant_reads_no_file_whatever_is_requested(arch, tmp_path, monkeypatch):
+    def no_load(*a, **k):
+        raise AssertionError("a _random backbone must not read weights")
+
+    monkeypatch.setattr(torch, "load", no_load)
+    for requested in ("auto", "imagenet", "random", str(tmp_path / "missing.pth")):
+        w = resolve_weights(arch + "_random", requested)
+        assert (w.requested, w.used, w.state) == (requested, "random", None)
+        assert "pretraining ablation" in w.detail
+
+
+def test_random_variant_is_the_architecture_with_seeded_weights():
+    a = build_embedder("efficientnet_random", resolve_weights("efficientnet_random", "auto"), 32, seed=3)
+    b = build_embedder("efficientnet", resolve_weights("efficientnet", "random"), 32, seed=3)
+    sa, sb = a.state_dict(), b.state_dict()
+    assert list(sa) == list(sb) and all(torch.equal(sa[k], sb[k]) for k in sa)

@@ -81,7 +81,8 @@ def truncated_shard(project):
 def rlds(project, **cfg):
     p = tiny_params()
     p["datasets"] = ["real"]
-    p["data"]["real"] = {"source": "rlds", "path": str(SHARED_BRIDGE), "max_episodes": 25, **cfg}
+    p["data"]["real"] = {"source": "rlds", "path": str(SHARED_BRIDGE), "layout": "auto", "splits": ["train"],
+                         "max_episodes": 25, "camera": None, "image_size": None, "resize": "pad", **cfg}
     (project / "params.yaml").write_text(yaml.safe_dump(p))
 
 

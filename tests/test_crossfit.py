@@ -2,14 +2,15 @@ import numpy as np
 
 from dmlram.contract import read_steps
 from dmlram.crossfit import crossfit
-from dmlram.params import StateParams, WindowParams
 from dmlram.state_models import StateModel
 from dmlram.windows import build_windows
+
+from conftest import section
 
 
 def windows(tiny_steps):
     steps, meta = read_steps(tiny_steps[0])
-    return build_windows(steps, meta, WindowParams(folds=3), seed=0)
+    return build_windows(steps, meta, section("window", folds=3), seed=0)
 
 
 def test_out_of_fold_predictions_never_come_from_a_model_that_saw_the_episode(tiny_steps):
@@ -24,7 +25,8 @@ def test_out_of_fold_predictions_never_come_from_a_model_that_saw_the_episode(ti
     def predict(model, rows):
         return np.full((len(rows), w.target.shape[1]), model, np.float32)
 
-    preds, produced_by, _ = crossfit(w, fit, predict, seed=0)
+    result = crossfit(w, fit, predict, seed=0)
+    preds, produced_by = result.preds, result.produced_by
     train = w.split == "train"
     for row in np.flatnonzero(train):
         model = int(preds[row, 0])
@@ -36,11 +38,11 @@ def test_out_of_fold_predictions_never_come_from_a_model_that_saw_the_episode(ti
 
 def test_refitting_one_fold_independently_reproduces_its_predictions(tiny_steps):
     w = windows(tiny_steps)
-    model = StateModel("rf", w, StateParams())
-    preds, _, _ = crossfit(w, model.fit, model.predict, seed=0)
+    model = StateModel("rf", w, section("state"))
+    preds = crossfit(w, model.fit, model.predict, seed=0).preds
     k = 1
     train = w.split == "train"
     held = np.flatnonzero(train & (w.fold == k))
-    alone = StateModel("rf", w, StateParams())
+    alone = StateModel("rf", w, section("state"))
     m = alone.fit(np.flatnonzero(train & (w.fold != k)), np.flatnonzero(w.split == "val"), seed=0 + 1 + k)
     assert np.allclose(alone.predict(m, held), preds[held])

@@ -6,21 +6,23 @@ import pytest
 
 from dmlram.contract import read_steps
 from dmlram.crossfit import crossfit
-from dmlram.features import Embedder, featurize, read_features
+from dmlram.embedder import Embedder, featurize
+from dmlram.features import read_features
 from dmlram.fusion import FusionModel
 from dmlram.image_model import ImageModel
 from dmlram.metrics import bootstrap_draws, paired_difference
-from dmlram.params import FusionParams, HeadParams, StateParams, WindowParams
 from dmlram.state_models import StateModel
 from dmlram.windows import build_windows
 
-HEAD = HeadParams(hidden=16, epochs=30, patience=5)
+from conftest import section
+
+HEAD = section("image.head", hidden=16, epochs=30, patience=5)
 
 
 @pytest.fixture(scope="module")
 def data(tiny_steps, tmp_path_factory):
     steps, meta = read_steps(tiny_steps[0])
-    windows = build_windows(steps, meta, WindowParams(folds=3), seed=0)
+    windows = build_windows(steps, meta, section("window", folds=3), seed=0)
     out = tmp_path_factory.mktemp("f") / "resnet.parquet"
     featurize(tiny_steps[0], out, Embedder("resnet", "random", 32, "fp32", "cpu", seed=0), batch_size=32)
     return windows, read_features(out)[0]
@@ -28,7 +30,7 @@ def data(tiny_steps, tmp_path_factory):
 
 def test_training_is_deterministic_and_seeded(data):
     windows, emb = data
-    runs = [crossfit(windows, m.fit, m.predict, seed)[0] for seed in (0, 0, 1)
+    runs = [crossfit(windows, m.fit, m.predict, seed=seed).preds for seed in (0, 0, 1)
             for m in [ImageModel(emb, windows, HEAD)]]
     assert np.array_equal(runs[0], runs[1])
     assert not np.allclose(runs[0], runs[2])
@@ -41,11 +43,11 @@ def test_with_targets_shuffled_across_episodes_nothing_beats_the_mean(data):
     test = windows.split == "test"
     draws = bootstrap_draws(len(np.unique(windows.episode[test])), 500, seed=0)
     image = ImageModel(emb, windows, HEAD)
-    state = StateModel("rf", windows, StateParams())
-    image_pred = crossfit(windows, image.fit, image.predict, 0)[0]
-    state_pred = crossfit(windows, state.fit, state.predict, 0)[0]
-    fusion = FusionModel(image_pred, state_pred, windows, FusionParams(epochs=30, patience=5))
-    fused = crossfit(windows, fusion.fit, fusion.predict, 0)[0]
+    state = StateModel("rf", windows, section("state"))
+    image_pred = crossfit(windows, image.fit, image.predict, seed=0).preds
+    state_pred = crossfit(windows, state.fit, state.predict, seed=0).preds
+    fusion = FusionModel(image_pred, state_pred, windows, section("fusion", epochs=30, patience=5))
+    fused = crossfit(windows, fusion.fit, fusion.predict, seed=0).preds
     mean = np.zeros_like(windows.target)  # the train-mean baseline on the standardised scale
     for name, pred in (("image", image_pred), ("state", state_pred), ("fusion", fused)):
         diff = paired_difference(pred[test], mean[test], windows.target[test], windows.episode[test], draws, 0.95)

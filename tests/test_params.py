@@ -1,8 +1,9 @@
 import pytest
 
-from conftest import tiny_params
 from dmlram.errors import ParamsError
 from dmlram.params import validate_params
+
+from conftest import tiny_params
 
 
 def message(**overrides) -> str:
@@ -36,7 +37,8 @@ def test_wrong_type():
 
 def test_unknown_backbone_lists_allowed():
     text = message(**{"image.compare": ["resnet", "alexnet"]})
-    assert "image.compare.1" in text and "'vgg16', 'resnet' or 'vit'" in text and "alexnet" in text
+    assert "image.compare.1" in text and "'vgg16', 'resnet', 'vit', 'efficientnet'" in text
+    assert "'efficientnet_random'" in text and "alexnet" in text
 
 
 def test_unknown_regressor():
@@ -72,3 +74,25 @@ def test_load_params_reports_missing_file(tmp_path):
 
     with pytest.raises(ParamsError, match="not found"):
         load_params(tmp_path / "params.yaml")
+
+
+def test_images_too_small_for_a_backbone_stop_at_validation():
+    text = message(**{"data.tiny.image_size": 4})
+    assert text.endswith("data.tiny.image_size: expected at least 32 px, got 4: smaller frames carry too little "
+                         "for a pre-trained backbone to mean anything")
+    assert "image.input_size: expected at least 32 px, got 16" in message(**{"image.input_size": 16})
+
+
+def test_params_yaml_is_the_only_source_of_values():
+    p = tiny_params()
+    del p["fusion"]["patience"]
+    with pytest.raises(ParamsError, match="fusion.patience: required key is missing"):
+        validate_params(p)
+
+
+def test_input_size_per_architecture_covers_the_ablation_variant():
+    p = validate_params(tiny_params(**{"image.compare": ["resnet", "resnet_random"],
+                                       "image.input_size": {"resnet": 48}}))
+    assert p.image.input_size_for("resnet") == p.image.input_size_for("resnet_random") == 48
+    text = message(**{"image.compare": ["resnet", "vit"], "image.input_size": {"resnet": 48}})
+    assert "image.input_size: has no entry for vit" in text

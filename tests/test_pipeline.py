@@ -3,6 +3,7 @@ the real Bridge slice from ../shared (small images, random weights)."""
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -11,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import yaml
 
@@ -35,8 +37,11 @@ def sim_params() -> dict:
 
 
 def bridge_params() -> dict:
+    """The real slice with the bundled ImageNet EfficientNet-Lite0 and its random twin (the ablation)."""
     p = tiny_params()
     p["datasets"] = ["bridge_debug"]
+    p["image"].update({"compare": ["efficientnet", "efficientnet_random"], "backbone": "efficientnet",
+                       "weights": "auto", "input_size": {"efficientnet": 64}})
     p["data"]["bridge_debug"] = {"source": "rlds", "path": str(SHARED_BRIDGE), "layout": "bridge_dataset",
                                  "splits": ["train"], "max_episodes": 25, "camera": "image_0",
                                  "image_size": None, "resize": "pad"}
@@ -64,9 +69,12 @@ def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
     repo, _ = make_project(tmp_path, bridge_params())
     m = json.loads((repo / "metrics/metrics.json").read_text())["bridge_debug"]
     assert m["test"] == {"episodes": 5, "rows": 50}
-    assert set(m["fusion"]) == {"resnet+rf"} and m["weights"] == {"resnet": "random"}
+    assert set(m["fusion"]) == {"efficientnet+rf", "efficientnet_random+rf"}
+    assert m["weights"] == {"efficientnet": "imagenet", "efficientnet_random": "random"}
+    assert set(m["pretraining"]["efficientnet"]) == {"image", "fusion with rf"}
     tables = (repo / "metrics/tables.md").read_text()
-    assert "bridge_debug (mirrors the paper's bridge data)" in tables and "| resnet | " in tables and "| 0.0137 |" in tables  # the paper's ResNet MSE
+    assert "bridge_debug (mirrors the paper's bridge data)" in tables and "| efficientnet | " in tables
+    assert "### Does pre-training help?" in tables
     assert (repo / "plots/bridge_debug/fig4_fusion_models.png").is_file()
 
 
@@ -84,6 +92,9 @@ def test_repro_writes_every_output(project):
         for fig in ("fig2_image_models", "fig3_state_models", "fig4_fusion_models", "headline_pred_vs_actual"):
             assert (repo / "plots" / d / f"{fig}.png").stat().st_size > 1000
         assert (repo / "models" / d / "headline" / "headline.json").is_file()
+        # curves: one dvclive custom plot per trained model, nothing else in its folder
+        curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
+        assert curves == [f"{m}/plots/custom/loss.json" for m in ("fusion-resnet+rf", "fusion-vit+rf", "image-resnet", "image-vit")]
     import pyarrow.parquet as pq
 
     for model in ("image-resnet", "state-rf", "fusion-vit+rf"):
@@ -94,7 +105,15 @@ def test_repro_writes_every_output(project):
         assert (preds.loc[train, "produced_by_fold"] == windows.loc[train, "fold"]).all()
         assert (preds.loc[~train, "produced_by_fold"] == -1).all()
     summary = json.loads((repo / "metrics/summary.json").read_text())
-    assert summary["headline"] == "resnet+rf" and "vs_best_baseline" in summary["tiny"]
+    assert summary["headline"] == "resnet+rf" and summary["tiny"]["headline"]["mse"] == metrics["tiny"]["fusion"]["resnet+rf"]["mse"]
+    assert summary["tiny"]["best_pair"]["name"] in ("resnet+rf", "vit+rf")
+    numbers = [v for v in pd.json_normalize(summary).iloc[0] if isinstance(v, float)]
+    assert 10 <= len(numbers) <= 40  # compact: the full detail is metrics.json
+    assert "vs_best_baseline" in metrics["tiny"]["headline"]
+    for stage in ("fetch@tiny", "featurize@tiny-vit", "train_image@tiny-resnet", "fuse@tiny-vit-rf", "evaluate", "export@tiny"):
+        timing = json.loads((repo / "metrics/timing" / f"{stage}.json").read_text())
+        assert 0 < timing["startup_s"] <= timing["total_s"], stage
+    assert json.loads((repo / "metrics/timing/featurize@tiny-vit.json").read_text())["frames_per_s"] > 0
     tables = (repo / "metrics/tables.md").read_text()
     assert "does not state its" in tables and "Table II" in tables and "Table V" not in tables
     assert "tiny" in json.loads((repo / "metrics/metrics.json").read_text())
@@ -139,9 +158,23 @@ def repro_with(repo, restore: bool, **params) -> tuple[set[str], str]:
 
 def test_dvc_metrics_and_plots_commands_work(project):
     repo, _ = project
-    shown = run(["dvc", "metrics", "show", "--json"], repo).stdout
-    assert "summary.json" in shown and "vs_best_baseline" in shown
-    run(["dvc", "plots", "show", "--json"], repo)
+    shown = json.loads(run(["dvc", "metrics", "show", "--json"], repo).stdout)
+    files = next(iter(shown.values()))["data"]  # keyed by revision ("" = the workspace)
+    assert set(files) == {"metrics/summary.json"}  # metrics.json is an ordinary output, not a metric
+    table = run("COLUMNS=120 dvc exp show", repo).stdout
+    mse = files["metrics/summary.json"]["data"]["tiny"]["headline"]["mse"]
+    row = next(line for line in table.splitlines() if line.strip().startswith("workspace"))
+    shown_numbers = [float(x) for x in re.findall(r"-?\d+\.\d+", row)]
+    assert "tiny.headline.mse" in table and "…" not in table
+    assert any(abs(x - mse) < 1e-3 * abs(mse) for x in shown_numbers), row
+    plots = run(["dvc", "plots", "show"], repo)
+    assert "WARNING" not in plots.stdout + plots.stderr and "error" not in (plots.stdout + plots.stderr).lower()
+    charts = json.loads(run(["dvc", "plots", "show", "--json"], repo).stdout)["data"]
+    curves = {k: v for k, v in charts.items() if k.startswith("dvclive/")}
+    assert len(curves) == 4  # one chart per model, train and val loss together
+    for chart in curves.values():
+        fields = {row["field"] for row in chart[0]["content"]["data"]["values"]}
+        assert fields == {"train_loss", "val_loss"}
 
 
 def test_exported_headline_predicts_what_the_pipeline_predicted(project):
@@ -193,11 +226,32 @@ def test_killed_mid_write_then_resumed_gives_identical_metrics(project):
     assert (repo / "metrics/metrics.json").read_text() == before
 
 
-def test_changing_the_headline_backbone_reruns_only_evaluate_and_plot(project):
+def test_forced_refeaturize_with_identical_numbers_keeps_every_hash(project):
+    """Timings live in metrics/timing, not in the features file: re-running featurize gives the
+    same file hash, so nothing downstream is stale."""
+    repo, _ = project
+
+    def lock():
+        return yaml.safe_load((repo / "dvc.lock").read_text())["stages"]
+
+    def features_md5(stages):
+        return next(o["md5"] for o in stages["featurize@tiny-resnet"]["outs"] if o["path"].endswith(".parquet"))
+
+    before = lock()
+    ran = stages_run(run(["dvc", "repro", "--force", "--single-item", "featurize@tiny-resnet"], repo).stdout)
+    assert ran == {"featurize@tiny-resnet"}
+    after = lock()
+    assert features_md5(after) == features_md5(before)
+    assert json.loads(run(["dvc", "status", "--json"], repo).stdout) == {}
+    assert stages_run(run(["dvc", "repro"], repo).stdout) == set()
+
+
+def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(project):
     repo, _ = project
     ran, diff = repro_with(repo, False, **{"image.backbone": "vit"})  # left set: the next test does not care
-    assert ran == {"evaluate", "plot@tiny"}
-    assert "summary.json" in diff and "tiny.pair" in diff
+    assert ran == {"evaluate", "export@tiny", "plot@tiny"}
+    assert "summary.json" in diff and "tiny.headline.pair" in diff
+    assert len(diff.strip().splitlines()) <= 40, diff
 
 
 def test_tuning_the_image_head_does_not_refeaturize(project):
@@ -210,7 +264,83 @@ def test_tuning_the_image_head_does_not_refeaturize(project):
     assert status == {"train_image@tiny-resnet", "train_image@tiny-vit"}
 
 
+def commit_all(repo, message: str) -> None:
+    run(f"git add -A && git commit -qm '{message}' --allow-empty", repo)
+
+
+@pytest.fixture(scope="module")
+def shared(project, tmp_path_factory):
+    """The project's results committed, a DVC remote (a local folder) set as default and pushed,
+    and a bare git repository as `origin`: how a team shares one."""
+    repo, _ = project
+    run(["dvc", "repro"], repo)  # whatever earlier tests left changed
+    storage = tmp_path_factory.mktemp("dvc-remote")
+    run(["dvc", "remote", "add", "--default", "--force", "storage", str(storage)], repo)
+    commit_all(repo, "results and a remote")
+    run(["dvc", "push"], repo)
+    origin = tmp_path_factory.mktemp("origin") / "project.git"
+    run(["git", "init", "-q", "--bare", str(origin)], repo)
+    run(["git", "remote", "add", "origin", str(origin)], repo)
+    run("git push -q origin HEAD:main", repo)
+    return repo, origin
+
+
+def test_a_fresh_clone_pulls_every_output_and_has_nothing_to_run(shared, tmp_path):
+    repo, origin = shared
+    clone = tmp_path / "clone"
+    run(["git", "clone", "-q", "-b", "main", str(origin), str(clone)], tmp_path)
+    assert not (clone / "data").exists()
+    run(["dvc", "pull"], clone)
+    assert json.loads(run(["dvc", "status", "--json"], clone).stdout) == {}
+    assert stages_run(run(["dvc", "repro"], clone).stdout) == set()
+    for path in ("data/features/tiny/vit.parquet", "data/preds/tiny/fusion-resnet+rf.parquet",
+                 "models/tiny/headline/fusion.pt"):
+        assert (clone / path).read_bytes() == (repo / path).read_bytes(), path
+
+
+def experiments(repo) -> dict[str, tuple[dict, dict]]:
+    """{experiment name: (its params.yaml, its summary.json)} from `dvc exp show --json`."""
+    out = {}
+    for commit in json.loads(run(["dvc", "exp", "show", "--json"], repo).stdout):
+        for exp in commit.get("experiments") or []:
+            data = exp["revs"][0]["data"]
+            out[exp["revs"][0]["name"]] = (data["params"]["params.yaml"]["data"],
+                                           data["metrics"]["metrics/summary.json"]["data"])
+    return out
+
+
+def test_experiments_travel_through_a_git_remote_with_their_data(shared, tmp_path):
+    repo, origin = shared
+    run(["dvc", "exp", "run", "--name", "headline-vit", "-S", "image.backbone=vit"], repo)
+    run(["dvc", "exp", "push", "origin", "headline-vit"], repo)  # git refs to origin, data to the DVC remote
+    clone = tmp_path / "clone"
+    run(["git", "clone", "-q", "-b", "main", str(origin), str(clone)], tmp_path)
+    run(["dvc", "exp", "pull", "origin", "headline-vit"], clone)
+    assert experiments(clone)["headline-vit"][1]["headline"] == "vit+rf"
+    run(["dvc", "exp", "apply", "headline-vit"], clone)
+    run(["dvc", "pull"], clone)
+    assert json.loads((clone / "metrics/summary.json").read_text())["headline"] == "vit+rf"
+    assert json.loads(run(["dvc", "status", "--json"], clone).stdout) == {}
+
+
+def test_a_queued_sweep_runs_every_experiment(shared):
+    repo, _ = shared
+    run("dvc exp run --queue -S 'image.backbone=resnet,vit' -S evaluate.bootstrap=60", repo)
+    run(["dvc", "queue", "start", "--jobs", "1"], repo)
+    deadline = time.time() + 600
+    while True:
+        status = run(["dvc", "queue", "status"], repo).stdout
+        if not any(word in status for word in ("Queued", "Running")) or time.time() > deadline:
+            break
+        time.sleep(2)
+    assert "Failed" not in status and "Success" in status, status
+    swept = {summary["headline"] for params, summary in experiments(repo).values()
+             if params["evaluate"]["bootstrap"] == 60}
+    assert swept == {"resnet+rf", "vit+rf"}
+
+
 def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(project):
     repo, _ = project  # runs last in this module: it leaves the project changed
     ran, _ = repro_with(repo, False, **{"state.rf.n_estimators": 6})
-    assert ran == {"train_state@tiny-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf", "evaluate", "plot@tiny"}
+    # the headline's regressor changed, so its export too
+    assert ran == {"train_state@tiny-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf", "evaluate", "export@tiny", "plot@tiny"}

@@ -1,21 +1,28 @@
 import shutil
-import zlib
 
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-import rlds_fixtures as fx
-from conftest import SHARED_BRIDGE
 from dmlram.contract import COLUMNS, decode_image, read_steps, vectors, write_episodes
 from dmlram.errors import SourceError
-from dmlram.params import RldsData, WindowParams
+from dmlram.params import RldsData
 from dmlram.sources import open_source
 from dmlram.windows import build_windows
 
+import rlds_fixtures as fx
+from conftest import SHARED_BRIDGE, section
+
+# what a minimal `data.<D>` entry of params.yaml says for the keys a test does not care about
+RLDS_KEYS = {"layout": "auto", "splits": ["train"], "max_episodes": 100, "camera": None, "image_size": None, "resize": "pad"}
+
+
+def rlds(**cfg) -> RldsData:
+    return RldsData(source="rlds", **{**RLDS_KEYS, **cfg})
+
 
 def fetch(tmp_path, **cfg):
-    cfg = RldsData(source="rlds", **cfg)
+    cfg = rlds(**cfg)
     source = open_source("d", cfg)
     out = tmp_path / "raw"
     meta = write_episodes(out, source.meta, source.episodes())
@@ -43,7 +50,7 @@ def test_real_bridge_slice_matches_tfds(tmp_path):
     assert table["instruction"][0].as_py() == steps[0]["language_instruction"].decode()
     diff = np.abs(decode_image(table["image"][3].as_py()).astype(int) - steps[3]["observation"]["image_0"].astype(int))
     assert diff.mean() < 3  # the same picture, re-encoded as JPEG
-    windows = build_windows(*read_steps(tmp_path / "raw" / "steps.parquet"), WindowParams(folds=3), seed=0)
+    windows = build_windows(*read_steps(tmp_path / "raw" / "steps.parquet"), section("window", folds=3), seed=0)
     assert windows.norm["episodes_per_split"] == {"train": 16, "val": 4, "test": 5}
 
 
@@ -56,7 +63,7 @@ def test_oxe_bridge_fixture_goes_through_fetch_and_window(tmp_path, oxe):
     assert table["source_split"].to_pylist()[-1] == "test"
     img = decode_image(table["image"][0].as_py())
     assert img[:2].max() < 20 and img[14:18].mean() > 20  # letterboxed: black bars above, picture in the middle
-    w = build_windows(*read_steps(tmp_path / "raw" / "steps.parquet"), WindowParams(folds=2, val_fraction=0.2), seed=0)
+    w = build_windows(*read_steps(tmp_path / "raw" / "steps.parquet"), section("window", folds=2, val_fraction=0.2), seed=0)
     assert set(w.episode[w.split == "test"]) == {6, 7}  # the source's own test split stays test
 
 
@@ -71,7 +78,7 @@ def test_oxe_kuka_fixture_decodes_zlib_state(tmp_path, oxe):
     assert np.allclose(state[:, :7], expected, atol=1e-5)
     assert np.array_equal(state[:, 7], (step >= 2).astype(np.float32))
     assert not np.isin(9.0, action)  # base displacement is not part of the arm's action
-    w = build_windows(*read_steps(tmp_path / "raw" / "steps.parquet"), WindowParams(folds=2, val_fraction=0.2), seed=0)
+    w = build_windows(*read_steps(tmp_path / "raw" / "steps.parquet"), section("window", folds=2, val_fraction=0.2), seed=0)
     assert len(w) == 32
 
 
@@ -86,11 +93,11 @@ def test_bad_rlds_inputs_give_one_clear_line(tmp_path, oxe):
     ]
     for cfg, pattern in cases:
         with pytest.raises(SourceError, match=pattern):
-            open_source("d", RldsData(source="rlds", **cfg))
+            open_source("d", rlds(**cfg))
 
 
 def test_max_episodes_beyond_the_split_is_a_warning(tmp_path, oxe, caplog):
-    source = open_source("d", RldsData(source="rlds", path=oxe["kuka"], max_episodes=50))
+    source = open_source("d", rlds(path=oxe["kuka"], max_episodes=50))
     assert source.total == 8 and "max_episodes=50 is more than split train holds (8)" in caplog.text
 
 
@@ -99,7 +106,7 @@ def test_truncated_shard_stops_with_no_output(tmp_path):
     shutil.copytree(SHARED_BRIDGE, copy)
     shard = copy / "bridge_dataset-train.tfrecord-00000-of-00001"
     shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
-    source = open_source("d", RldsData(source="rlds", path=str(copy), max_episodes=25))
+    source = open_source("d", rlds(path=str(copy), max_episodes=25))
     with pytest.raises(SourceError, match="truncated or corrupt"):
         write_episodes(tmp_path / "raw", source.meta, source.episodes())
     assert not (tmp_path / "raw" / "steps.parquet").exists()

@@ -4,8 +4,9 @@ import pytest
 
 from dmlram.contract import read_steps, vectors
 from dmlram.errors import ContractError
-from dmlram.params import WindowParams
 from dmlram.windows import assign_splits, build_windows, history_index, read_windows, write_windows
+
+from conftest import section
 
 
 def test_history_padding_repeats_the_first_frame():
@@ -16,18 +17,18 @@ def test_history_padding_repeats_the_first_frame():
 
 def test_splits_are_by_episode_with_folds_on_train_only():
     eps = pd.DataFrame({"episode": np.arange(30), "source_split": "train"})
-    out = assign_splits(eps, WindowParams(folds=4), seed=1, dataset="d")
+    out = assign_splits(eps, section("window", folds=4), seed=1, dataset="d")
     assert out["split"].value_counts().to_dict() == {"train": 20, "test": 6, "val": 4}
     assert set(out.loc[out["split"] != "train", "fold"]) == {-1}
     train = out[out["split"] == "train"]
     assert sorted(train["fold"].value_counts().tolist()) == [5, 5, 5, 5]
-    other = assign_splits(eps, WindowParams(folds=4), seed=2, dataset="d")
+    other = assign_splits(eps, section("window", folds=4), seed=2, dataset="d")
     assert not (other["split"] == out["split"]).all()  # the seed matters
 
 
 def test_a_source_test_split_stays_test():
     eps = pd.DataFrame({"episode": np.arange(12), "source_split": ["train"] * 9 + ["test"] * 3})
-    out = assign_splits(eps, WindowParams(folds=3), seed=0, dataset="d")
+    out = assign_splits(eps, section("window", folds=3), seed=0, dataset="d")
     assert out.loc[out["source_split"] == "test", "split"].eq("test").all()
     assert (out.loc[out["source_split"] == "train", "split"] != "test").all()
 
@@ -35,13 +36,13 @@ def test_a_source_test_split_stays_test():
 def test_too_few_episodes_says_how_many_it_has_and_needs():
     eps = pd.DataFrame({"episode": np.arange(5), "source_split": "train"})
     with pytest.raises(ContractError, match=r"5 episode\(s\).*needs at least 7.*window.folds=5"):
-        assign_splits(eps, WindowParams(folds=5), seed=0, dataset="d")
+        assign_splits(eps, section("window", folds=5), seed=0, dataset="d")
 
 
 def test_windows_no_leak_and_train_only_statistics(tiny_steps, tmp_path):
     path, _ = tiny_steps
     steps, meta = read_steps(path)
-    w = build_windows(steps, meta, WindowParams(folds=3), seed=0)
+    w = build_windows(steps, meta, section("window", folds=3), seed=0)
     by_episode = pd.DataFrame({"e": w.episode, "s": w.split, "f": w.fold}).groupby("e").nunique()
     assert (by_episode["s"] == 1).all() and (by_episode["f"] == 1).all()  # one split and fold per episode
     action = vectors(steps, "action")
@@ -51,7 +52,7 @@ def test_windows_no_leak_and_train_only_statistics(tiny_steps, tmp_path):
     # statistics ignore val/test: corrupting their actions changes nothing in norm.json
     poisoned = steps.set_column(steps.schema.get_field_index("action"), "action",
                                 _replace(steps["action"], np.where(train[:, None], action, 1e3)))
-    w2 = build_windows(poisoned, meta, WindowParams(folds=3), seed=0)
+    w2 = build_windows(poisoned, meta, section("window", folds=3), seed=0)
     assert w2.norm["action_mean"] == w.norm["action_mean"] and w2.norm["action_std"] == w.norm["action_std"]
     # frames referenced, with the previous action zero at each episode start
     assert w.frame_rows.shape == (len(steps), 3) and (w.frame_rows[:, 2] == np.arange(len(steps))).all()
@@ -65,7 +66,7 @@ def test_windows_no_leak_and_train_only_statistics(tiny_steps, tmp_path):
 def test_state_history_longer_than_every_episode(tiny_steps):
     steps, meta = read_steps(tiny_steps[0])
     with pytest.raises(ContractError, match="window.state_history=99 is longer than every episode"):
-        build_windows(steps, meta, WindowParams(folds=3, state_history=99), seed=0)
+        build_windows(steps, meta, section("window", folds=3, state_history=99), seed=0)
 
 
 def _replace(column, values):

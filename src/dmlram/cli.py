@@ -9,6 +9,7 @@ import os
 import sys
 import traceback
 
+from . import timing
 from .errors import DmlramError, ParamsError
 from .params import BACKBONES, REGRESSORS, Params, load_params
 
@@ -29,7 +30,9 @@ def stage_main(fn):
             from .atomic import sweep_stale  # noqa: PLC0415
 
             sweep_stale()  # what a killed run left behind
-            return fn(*args, **kwargs)
+            result = fn(*args, **kwargs)
+            timing.write()
+            return result
         except DmlramError as exc:
             if debug:
                 traceback.print_exc()
@@ -64,4 +67,5 @@ def stage_setup(doc: str, *names: str) -> tuple[argparse.Namespace, Params]:
     for name, allowed in (("backbone", BACKBONES), ("regressor", REGRESSORS)):
         if name in names and getattr(args, name) not in allowed:
             raise ParamsError(f"{name} {getattr(args, name)!r}: expected one of {', '.join(allowed)}")
+    timing.mark_startup_done()
     return args, params

@@ -9,16 +9,16 @@ from __future__ import annotations
 
 import io
 import json
-import math
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
+from .arrow import from_fixed_list, to_fixed_list
 from .atomic import atomic_path, write_json
 from .errors import ContractError
 
@@ -132,8 +132,8 @@ class StepsWriter:
                 "episode": pa.array(np.full(n, index, np.int32)),
                 "step": pa.array(np.arange(n, dtype=np.int32)),
                 "image": pa.array(ep.images, pa.binary()),
-                "state": _fixed_list(ep.state, self.state_dim),
-                "action": _fixed_list(ep.action, self.action_dim),
+                "state": to_fixed_list(ep.state, np.float32),
+                "action": to_fixed_list(ep.action, np.float32),
                 "instruction": pa.array([ep.instruction] * n, pa.string()),
                 "source_split": pa.array([ep.source_split] * n, pa.string()),
             },
@@ -189,11 +189,6 @@ def file_metadata(path_or_file, key: bytes) -> dict | None:
     pf = path_or_file if isinstance(path_or_file, pq.ParquetFile) else pq.ParquetFile(path_or_file)
     raw = (pf.metadata.metadata or {}).get(key) or (pf.schema_arrow.metadata or {}).get(key)
     return json.loads(raw) if raw is not None else None
-
-
-def _fixed_list(values: np.ndarray, dim: int) -> pa.FixedSizeListArray:
-    flat = pa.array(np.asarray(values, np.float32).reshape(-1))
-    return pa.FixedSizeListArray.from_arrays(flat, dim)
 
 
 def write_episodes(out_dir, meta: dict, episodes: Iterable[Episode], on_bad: str = "drop") -> dict:
@@ -261,8 +256,7 @@ def read_steps(path: str | Path, columns: list[str] | None = None) -> tuple[pa.T
 
 def vectors(table: pa.Table, column: str) -> np.ndarray:
     """A fixed-size-list column as an (N, dim) float32 array."""
-    col = table[column].combine_chunks()
-    return col.values.to_numpy(zero_copy_only=False).reshape(len(col), col.type.list_size).astype(np.float32)
+    return from_fixed_list(table[column]).astype(np.float32)
 
 
 def iter_images(path: str | Path, batch_size: int) -> Iterator[list[bytes]]:

@@ -9,38 +9,51 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .arrow import from_fixed_list, to_fixed_list
 from .atomic import atomic_path
+from .contract import file_metadata
 from .errors import ContractError
 from .windows import Windows
 
 log = logging.getLogger(__name__)
 META_KEY = b"dmlram.preds"
 
-# fit(train_rows, val_rows, seed) -> model; predict(model, rows) -> (len(rows), A) standardised
+# fit(train_rows, val_rows, seed) -> fitted; predict(fitted, rows) -> (len(rows), A) standardised.
+# `fitted` is whatever the model kind returns (an estimator, or training.Fitted with its curves).
 FitFn = Callable[[np.ndarray, np.ndarray, int], Any]
 PredictFn = Callable[[Any, np.ndarray], np.ndarray]
 
 
-def crossfit(windows: Windows, fit: FitFn, predict: PredictFn, seed: int, label: str = "") -> tuple[np.ndarray, np.ndarray, Any]:
-    """Returns (predictions for every window row, the fold that produced each (-1 = refit), refit model)."""
+@dataclass
+class CrossFitResult:
+    preds: np.ndarray  # (N, A) for every window row: out-of-fold on train, the refit's elsewhere
+    produced_by: np.ndarray  # (N,) the fold whose model predicted each row; -1 = the refit
+    final: Any  # what `fit` returned for the refit on all train episodes
+    per_fold: dict[int, Any]  # what `fit` returned for each fold
+
+
+def crossfit(windows: Windows, fit: FitFn, predict: PredictFn, *, seed: int, label: str = "") -> CrossFitResult:
+    """Fit once per fold (predicting its held-out train rows) and once on all of train."""
     n, dim = windows.target.shape
     preds = np.full((n, dim), np.nan, np.float32)
     source = np.full(n, -1, np.int32)
     train = windows.mask("train")
     val_rows = np.flatnonzero(windows.mask("val"))
-    folds = sorted(set(windows.fold[train].tolist()))
-    for k in folds:
+    per_fold = {}
+    for k in sorted(set(windows.fold[train].tolist())):
         fit_rows = np.flatnonzero(train & (windows.fold != k))
         held = np.flatnonzero(train & (windows.fold == k))
-        model = fit(fit_rows, val_rows, seed + 1 + k)
-        preds[held] = predict(model, held)
+        per_fold[k] = fit(fit_rows, val_rows, seed + 1 + k)
+        preds[held] = predict(per_fold[k], held)
         source[held] = k
         log.info("%s fold %d: fitted on %d rows, predicted %d held-out rows", label, k, len(fit_rows), len(held))
     final = fit(np.flatnonzero(train), val_rows, seed)
@@ -48,16 +61,18 @@ def crossfit(windows: Windows, fit: FitFn, predict: PredictFn, seed: int, label:
     preds[rest] = predict(final, rest)
     if not np.isfinite(preds).all():
         raise ContractError(f"{label}: a prediction is missing or not finite")
-    return preds, source, final
+    return CrossFitResult(preds, source, final, per_fold)
 
 
-def write_preds(path, windows: Windows, preds: np.ndarray, produced_by: np.ndarray, info: dict) -> None:
+def write_preds(path, windows: Windows, result: CrossFitResult, info: dict) -> None:
+    """`info` describes the model (deterministic facts only: no timings, which would change the
+    file's hash on every run)."""
     table = pa.table({
         "row": pa.array(np.arange(len(windows), dtype=np.int64)),
         "episode": pa.array(windows.episode),
         "split": pa.array(windows.split),
-        "produced_by_fold": pa.array(produced_by),
-        "pred": pa.FixedSizeListArray.from_arrays(pa.array(preds.reshape(-1).astype(np.float32)), preds.shape[1]),
+        "produced_by_fold": pa.array(result.produced_by),
+        "pred": to_fixed_list(result.preds, np.float32),
     })
     table = table.replace_schema_metadata({META_KEY: json.dumps(info)})
     with atomic_path(path) as tmp:
@@ -68,10 +83,10 @@ def read_preds(path, windows: Windows | None = None) -> tuple[np.ndarray, dict]:
     path = Path(path)
     if not path.is_file():
         raise ContractError(f"{path}: not found; run `dvc repro` (a train stage writes it)")
-    table = pq.read_table(path)
-    info = json.loads(table.schema.metadata[META_KEY])
-    col = table["pred"].combine_chunks()
-    preds = col.values.to_numpy().reshape(len(col), col.type.list_size)
+    info = file_metadata(path, META_KEY)
+    if info is None:
+        raise ContractError(f"{path}: has no prediction metadata (not written by a train stage); re-run `dvc repro`")
+    preds = from_fixed_list(pq.read_table(path, columns=["pred"])["pred"])
     if windows is not None and len(preds) != len(windows):
         raise ContractError(f"{path}: {len(preds)} predictions for {len(windows)} windows; re-run its stage (`dvc repro`)")
     return preds, info

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+
 class DmlramError(Exception):
     """A problem with the user's input (params, data, weights) that they can fix."""
 

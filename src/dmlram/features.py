@@ -1,117 +1,24 @@
-"""Embed every frame of steps.parquet once with a frozen backbone, streamed in batches.
+"""The features file: `data/features/<D>/<B>.parquet`.
 
-Output `data/features/<D>/<B>.parquet`: column `embedding` (fixed-size float32 list), row i
-being frame i of steps.parquet; its metadata says which weights, input size, precision and
-device were really used and how fast it ran.
+Column `embedding` (fixed-size float32 list), row i being frame i of steps.parquet; its
+metadata (key `dmlram.features`) says which weights, input size, precision and device were
+really used: deterministic facts only (how fast it ran goes to the stage's timing file), so an
+identical re-run gives an identical file. Written by dmlram.embedder.featurize; read without
+torch, so the stages that only read features do not pay for importing it.
 """
 
 from __future__ import annotations
 
-import json
-import logging
-import time
 from pathlib import Path
 
 import numpy as np
-import psutil
-import pyarrow as pa
 import pyarrow.parquet as pq
-import torch
-from .progress import progress
 
-from .atomic import atomic_path
-from .backbones import SPECS, build_embedder, preprocess_for, resolve_device, resolve_precision, resolve_weights
-from .contract import decode_image, file_metadata, iter_images, read_meta
+from .arrow import from_fixed_list
+from .contract import file_metadata
 from .errors import ContractError
 
-log = logging.getLogger(__name__)
 META_KEY = b"dmlram.features"
-
-
-class Embedder:
-    """A backbone ready for batched inference with the chosen device and precision."""
-
-    def __init__(self, name: str, weights: str, input_size: int | None, precision: str, device: str, seed: int):
-        self.name = name
-        self.device = resolve_device(device)
-        self.dtype = resolve_precision(precision, self.device)
-        self.weights = resolve_weights(name, weights)
-        self.preprocess = preprocess_for(name, input_size)
-        model = build_embedder(name, self.weights, self.preprocess.crop, seed)
-        self.channels_last = name != "vit"  # oneDNN's conv kernels are fastest in NHWC; ViT is mostly matmuls
-        if self.channels_last:
-            model = model.to(memory_format=torch.channels_last)
-        self.model = model.to(self.device, self.dtype)
-
-    @torch.inference_mode()
-    def embed(self, batch_uint8: torch.Tensor) -> np.ndarray:
-        x = self.preprocess(batch_uint8.to(self.device))
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
-        return self.model(x.to(self.dtype)).float().cpu().numpy()
-
-    def describe(self) -> dict:
-        return {
-            "backbone": self.name,
-            "layer": SPECS[self.name].layer,
-            "dim": SPECS[self.name].dim,
-            "weights_requested": self.weights.requested,
-            "weights_used": self.weights.used,
-            "weights_detail": self.weights.detail,
-            "input_size": self.preprocess.crop,
-            "resize": self.preprocess.resize,
-            "precision": str(self.dtype).replace("torch.", ""),
-            "device": str(self.device),
-            "torch": torch.__version__,
-        }
-
-
-def decode_batch(images: list[bytes], first_row: int = 0, source: str = "") -> torch.Tensor:
-    """Encoded frames to a uint8 NCHW batch."""
-    arrays = []
-    for i, data in enumerate(images):
-        try:
-            arrays.append(decode_image(data))
-        except Exception as exc:
-            raise ContractError(f"{source}: the image of row {first_row + i} cannot be decoded ({type(exc).__name__}); "
-                                "re-create the file with `dvc repro --force fetch`") from None
-    return torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2)
-
-
-def featurize(steps_path, out_path, embedder: Embedder, batch_size: int) -> dict:
-    meta = read_meta(steps_path)
-    n = meta["steps"]
-    dim = SPECS[embedder.name].dim
-    schema = pa.schema([("embedding", pa.list_(pa.float32(), dim))])
-    proc = psutil.Process()
-    peak_rss = proc.memory_info().rss
-    start = time.perf_counter()
-    done = 0
-    bar = progress(total=n, desc=f"featurize {meta['dataset']}/{embedder.name}", unit="frame")
-    with atomic_path(out_path) as tmp, pq.ParquetWriter(tmp, schema) as writer, bar:
-        for images in iter_images(steps_path, batch_size):
-            emb = embedder.embed(decode_batch(images, done, str(steps_path)))
-            if not np.isfinite(emb).all():
-                raise ContractError(f"{embedder.name}: non-finite embedding at frames {done}..{done + len(images) - 1}")
-            flat = pa.array(emb.reshape(-1).astype(np.float32))
-            writer.write_table(pa.table({"embedding": pa.FixedSizeListArray.from_arrays(flat, dim)}, schema=schema))
-            done += len(images)
-            bar.update(len(images))
-            peak_rss = max(peak_rss, proc.memory_info().rss)
-        seconds = time.perf_counter() - start
-        info = {
-            **embedder.describe(),
-            "dataset": meta["dataset"],
-            "frames": done,
-            "batch_size": batch_size,
-            "seconds": round(seconds, 2),
-            "frames_per_s": round(done / seconds, 2) if seconds else None,
-            "peak_rss_mib": round(peak_rss / 2**20, 1),
-        }
-        writer.add_key_value_metadata({META_KEY: json.dumps(info)})
-    log.info("%s/%s: %d frames at %.1f frames/s (%s, %s weights)", meta["dataset"], embedder.name, done,
-             info["frames_per_s"] or 0, info["precision"], info["weights_used"])
-    return info
 
 
 def read_features(path) -> tuple[np.ndarray, dict]:
@@ -121,6 +28,4 @@ def read_features(path) -> tuple[np.ndarray, dict]:
     info = file_metadata(path, META_KEY)
     if info is None:
         raise ContractError(f"{path}: has no featurize metadata; re-run `dvc repro`")
-    table = pq.read_table(path)
-    col = table["embedding"].combine_chunks()
-    return col.values.to_numpy().reshape(len(col), col.type.list_size), info
+    return from_fixed_list(pq.read_table(path, columns=["embedding"])["embedding"]), info

@@ -11,13 +11,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import fit, predict
+from .atomic import atomic_path
+from .training import Fitted, fit, predict
 from .windows import Windows
 
 
 class FusionCNN(nn.Module):
-    def __init__(self, action_dim: int, channels: int, kernel_size: int):
+    def __init__(self, *, action_dim: int, channels: int, kernel_size: int):
         super().__init__()
+        self.config = {"action_dim": action_dim, "channels": channels, "kernel_size": kernel_size}
         pad = kernel_size // 2
         self.conv = nn.Sequential(
             nn.Conv1d(2, channels, kernel_size, padding=pad), nn.ReLU(),
@@ -29,6 +31,17 @@ class FusionCNN(nn.Module):
         """x: (B, 2, A): channel 0 the image model's prediction, channel 1 the state model's."""
         return self.out(self.conv(x).flatten(1))
 
+    def save(self, path, info: dict | None = None) -> None:
+        with atomic_path(path) as tmp:
+            torch.save({"config": self.config, "state_dict": self.state_dict(), "info": info or {}}, tmp)
+
+    @classmethod
+    def load(cls, path) -> tuple[FusionCNN, dict]:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        model = cls(**saved["config"])
+        model.load_state_dict(saved["state_dict"])
+        return model.eval(), saved["info"]
+
 
 def stack_inputs(image_pred: np.ndarray, state_pred: np.ndarray) -> np.ndarray:
     return np.stack([image_pred, state_pred], axis=1).astype(np.float32)
@@ -39,17 +52,14 @@ class FusionModel:
         self.x = torch.from_numpy(stack_inputs(image_pred, state_pred))
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp
-        self.histories: dict[int, list] = {}
 
     def _forward(self, model, idx):
         return model(self.x[torch.from_numpy(np.asarray(idx))])
 
-    def fit(self, train_rows, val_rows, seed):
+    def fit(self, train_rows, val_rows, seed) -> Fitted:
         torch.manual_seed(seed)
-        model = FusionCNN(self.target.shape[1], self.hp.channels, self.hp.kernel_size)
-        fitted = fit(model, self._forward, self.target, train_rows, val_rows, self.hp, seed)
-        self.histories[seed] = fitted.history
-        return fitted.model
+        model = FusionCNN(action_dim=self.target.shape[1], channels=self.hp.channels, kernel_size=self.hp.kernel_size)
+        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed)
 
-    def predict(self, model, rows):
-        return predict(model, self._forward, rows)
+    def predict(self, fitted: Fitted, rows):
+        return predict(fitted.model, self._forward, rows)

@@ -11,13 +11,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import fit, predict
+from .atomic import atomic_path
+from .training import Fitted, fit, predict
 from .windows import FRAMES, Windows
 
 
 class ImageHead(nn.Module):
-    def __init__(self, dim: int, action_dim: int, hidden: int, dropout: float):
+    def __init__(self, *, dim: int, action_dim: int, hidden: int, dropout: float):
         super().__init__()
+        self.config = {"dim": dim, "action_dim": action_dim, "hidden": hidden, "dropout": dropout}
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("std", torch.ones(dim))
         self.project = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Dropout(dropout))
@@ -29,6 +31,18 @@ class ImageHead(nn.Module):
         z = self.project((frames - self.mean) / self.std)
         return self.mlp(z.flatten(1))
 
+    def save(self, path, info: dict | None = None) -> None:
+        """Config, weights and a description (`info`: features used, training summary) in one file."""
+        with atomic_path(path) as tmp:
+            torch.save({"config": self.config, "state_dict": self.state_dict(), "info": info or {}}, tmp)
+
+    @classmethod
+    def load(cls, path) -> tuple[ImageHead, dict]:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        model = cls(**saved["config"])
+        model.load_state_dict(saved["state_dict"])
+        return model.eval(), saved["info"]
+
 
 class ImageModel:
     """Fit/predict over window rows, given all frame embeddings of the dataset."""
@@ -38,7 +52,6 @@ class ImageModel:
         self.rows = windows.frame_rows
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp
-        self.histories: dict[int, list] = {}
 
     def _forward(self, model: ImageHead, idx: np.ndarray) -> torch.Tensor:
         rows = torch.from_numpy(self.rows[idx])
@@ -46,17 +59,16 @@ class ImageModel:
         z = model.project((self.emb[uniq] - model.mean) / model.std)
         return model.mlp(z[inverse].flatten(1))
 
-    def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> ImageHead:
+    def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
         torch.manual_seed(seed)
-        model = ImageHead(self.emb.shape[1], self.target.shape[1], self.hp.hidden, self.hp.dropout)
+        model = ImageHead(dim=self.emb.shape[1], action_dim=self.target.shape[1], hidden=self.hp.hidden,
+                          dropout=self.hp.dropout)
         frames = np.unique(self.rows[train_rows])
         model.mean.copy_(self.emb[frames].mean(0))
         std = self.emb[frames].std(0)
         # dims (nearly) constant on these frames, e.g. dead ReLUs, would blow up on others
         model.std.copy_(std.clamp_min(0.1 * float(std.median().clamp_min(1e-8))))
-        fitted = fit(model, self._forward, self.target, train_rows, val_rows, self.hp, seed)
-        self.histories[seed] = fitted.history
-        return fitted.model
+        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed)
 
-    def predict(self, model: ImageHead, rows: np.ndarray) -> np.ndarray:
-        return predict(model, self._forward, rows)
+    def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:
+        return predict(fitted.model, self._forward, rows)

@@ -2,6 +2,8 @@
 
 Every stage calls `load_params()` first; a wrong key, type or value stops it with one line that
 names the key, the value and what is allowed, before any expensive work.
+The models here hold the rules, not values: every key is required, so params.yaml is the one
+place where defaults live.
 """
 
 from __future__ import annotations
@@ -15,12 +17,27 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from .errors import ParamsError
 
-BACKBONES = ("vgg16", "resnet", "vit")
+# Backbone architectures (dmlram.backbones documents each). `<arch>_random` is the pretraining
+# ablation: the same architecture with seeded random weights, whatever image.weights says.
+ARCHITECTURES = ("vgg16", "resnet", "vit", "efficientnet")
+RANDOM_SUFFIX = "_random"
+BACKBONES = ARCHITECTURES + tuple(a + RANDOM_SUFFIX for a in ARCHITECTURES)
 REGRESSORS = ("rf", "sgd")
-Backbone = Literal["vgg16", "resnet", "vit"]
-Regressor = Literal["rf", "sgd"]
+Backbone = Literal[BACKBONES]
+Architecture = Literal[ARCHITECTURES]
+Regressor = Literal[REGRESSORS]
+
+
+def backbone_architecture(name: str) -> tuple[str, bool]:
+    """(architecture, forced random weights) of a backbone name, e.g. 'resnet_random' -> ('resnet', True)."""
+    if name.endswith(RANDOM_SUFFIX):
+        return name[: -len(RANDOM_SUFFIX)], True
+    return name, False
 WEIGHT_KEYWORDS = ("auto", "imagenet", "random")
 PosInt = Annotated[int, Field(gt=0)]
+# Below this a frame carries too little for a pre-trained backbone to mean anything.
+MIN_IMAGE_PX = 32
+ImagePx = Annotated[int, Field(ge=MIN_IMAGE_PX)]
 Fraction = Annotated[float, Field(gt=0, lt=1)]
 DATASET_NAME = re.compile(r"^[A-Za-z0-9_]+$")
 
@@ -45,11 +62,11 @@ class SimData(_Strict):
 
     source: Literal["sim"]
     scene: Literal["kuka", "bridge"]
-    episodes: PosInt = 40
-    max_steps: PosInt = 40
-    image_size: PosInt = 224
-    action_noise: Annotated[float, Field(ge=0)] = 0.1
-    seed: int = 0
+    episodes: PosInt
+    max_steps: PosInt
+    image_size: ImagePx
+    action_noise: Annotated[float, Field(ge=0)]
+    seed: int
 
 
 class RldsData(_Strict):
@@ -57,12 +74,12 @@ class RldsData(_Strict):
 
     source: Literal["rlds"]
     path: str
-    layout: Literal["auto", "bridge_dataset", "oxe_bridge", "oxe_kuka"] = "auto"
-    splits: Annotated[list[str], Field(min_length=1)] = ["train"]
-    max_episodes: PosInt = 100
-    camera: Optional[str] = None
-    image_size: Optional[PosInt] = None
-    resize: Literal["pad", "crop"] = "pad"
+    layout: Literal["auto", "bridge_dataset", "oxe_bridge", "oxe_kuka"]
+    splits: Annotated[list[str], Field(min_length=1)]
+    max_episodes: PosInt
+    camera: Optional[str]
+    image_size: Optional[ImagePx]
+    resize: Literal["pad", "crop"]
 
 
 DatasetConfig = Annotated[Union[SimData, RldsData], Field(discriminator="source")]
@@ -72,7 +89,7 @@ class DataParams(BaseModel):
     # every key but on_bad_episode is a dataset entry, validated as DatasetConfig
     model_config = ConfigDict(extra="allow", strict=True, frozen=True)
     __pydantic_extra__: dict[str, DatasetConfig] = Field(init=False)
-    on_bad_episode: Literal["drop", "fail"] = "drop"
+    on_bad_episode: Literal["drop", "fail"]
 
     @property
     def entries(self) -> dict[str, Any]:
@@ -80,35 +97,48 @@ class DataParams(BaseModel):
 
 
 class WindowParams(_Strict):
-    state_history: PosInt = 3
-    val_fraction: Fraction = 0.15
-    test_fraction: Fraction = 0.2
-    folds: Annotated[int, Field(ge=2)] = 5
+    state_history: PosInt
+    val_fraction: Fraction
+    test_fraction: Fraction
+    folds: Annotated[int, Field(ge=2)]
 
 
 class HeadParams(_Strict):
-    hidden: PosInt = 256
-    dropout: Annotated[float, Field(ge=0, lt=1)] = 0.1
-    lr: Annotated[float, Field(gt=0)] = 0.001
-    weight_decay: Annotated[float, Field(ge=0)] = 0.0001
-    epochs: PosInt = 200
-    patience: PosInt = 15
-    batch_size: PosInt = 256
+    hidden: PosInt
+    dropout: Annotated[float, Field(ge=0, lt=1)]
+    lr: Annotated[float, Field(gt=0)]
+    weight_decay: Annotated[float, Field(ge=0)]
+    epochs: PosInt
+    patience: PosInt
+    batch_size: PosInt
 
 
 class ImageParams(_Strict):
-    compare: Annotated[list[Backbone], Field(min_length=1)] = list(BACKBONES)
-    backbone: Backbone = "vgg16"
-    weights: str = "auto"
-    precision: Literal["auto", "fp32", "bf16"] = "auto"
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    input_size: Optional[PosInt] = 64
-    batch_size: PosInt = 32
-    head: HeadParams = HeadParams()
+    compare: Annotated[list[Backbone], Field(min_length=1)]
+    backbone: Backbone
+    weights: str
+    precision: Literal["auto", "fp32", "bf16"]
+    device: Literal["auto", "cpu", "cuda"]
+    # one size for every backbone, or per architecture (a `<arch>_random` ablation uses its arch's)
+    input_size: Union[Optional[ImagePx], dict[Architecture, Optional[ImagePx]]]
+    batch_size: PosInt
+    head: HeadParams
+
+    def input_size_for(self, backbone: str) -> int | None:
+        """The crop size backbone B is fed (None: its weights' native size)."""
+        if not isinstance(self.input_size, dict):
+            return self.input_size
+        return self.input_size[backbone_architecture(backbone)[0]]
 
     @model_validator(mode="after")
     def _check(self):
         _unique("image.compare", self.compare)
+        if isinstance(self.input_size, dict):
+            for b in self.compare:
+                if backbone_architecture(b)[0] not in self.input_size:
+                    arch = backbone_architecture(b)[0]
+                    raise ValueError(f"image.input_size: has no entry for {arch} (used by image.compare's {b}); "
+                                     f"add `{arch}: <pixels>` or give one size for all")
         _member("image.backbone", self.backbone, self.compare, "image.compare")
         if self.weights not in WEIGHT_KEYWORDS and not Path(self.weights).is_file():
             raise ValueError(
@@ -119,24 +149,24 @@ class ImageParams(_Strict):
 
 
 class RfParams(_Strict):
-    n_estimators: PosInt = 100
-    max_depth: Optional[PosInt] = 12
-    min_samples_leaf: PosInt = 2
-    max_features: Annotated[float, Field(gt=0, le=1)] = 0.5
+    n_estimators: PosInt
+    max_depth: Optional[PosInt]
+    min_samples_leaf: PosInt
+    max_features: Annotated[float, Field(gt=0, le=1)]
 
 
 class SgdParams(_Strict):
-    alpha: Annotated[float, Field(ge=0)] = 0.0001
-    max_iter: PosInt = 1000
-    tol: Annotated[float, Field(gt=0)] = 0.0001
-    eta0: Annotated[float, Field(gt=0)] = 0.01
+    alpha: Annotated[float, Field(ge=0)]
+    max_iter: PosInt
+    tol: Annotated[float, Field(gt=0)]
+    eta0: Annotated[float, Field(gt=0)]
 
 
 class StateParams(_Strict):
-    compare: Annotated[list[Regressor], Field(min_length=1)] = list(REGRESSORS)
-    regressor: Regressor = "rf"
-    rf: RfParams = RfParams()
-    sgd: SgdParams = SgdParams()
+    compare: Annotated[list[Regressor], Field(min_length=1)]
+    regressor: Regressor
+    rf: RfParams
+    sgd: SgdParams
 
     @model_validator(mode="after")
     def _check(self):
@@ -146,29 +176,29 @@ class StateParams(_Strict):
 
 
 class FusionParams(_Strict):
-    channels: PosInt = 16
-    kernel_size: PosInt = 3
-    lr: Annotated[float, Field(gt=0)] = 0.003
-    weight_decay: Annotated[float, Field(ge=0)] = 0.0001
-    epochs: PosInt = 300
-    patience: PosInt = 20
-    batch_size: PosInt = 256
+    channels: PosInt
+    kernel_size: PosInt
+    lr: Annotated[float, Field(gt=0)]
+    weight_decay: Annotated[float, Field(ge=0)]
+    epochs: PosInt
+    patience: PosInt
+    batch_size: PosInt
 
 
 class EvaluateParams(_Strict):
-    bootstrap: PosInt = 1000
-    ci: Fraction = 0.95
+    bootstrap: PosInt
+    ci: Fraction
 
 
 class Params(_Strict):
-    seed: int = 0
+    seed: int
     datasets: Annotated[list[str], Field(min_length=1)]
     data: DataParams
-    window: WindowParams = WindowParams()
-    image: ImageParams = ImageParams()
-    state: StateParams = StateParams()
-    fusion: FusionParams = FusionParams()
-    evaluate: EvaluateParams = EvaluateParams()
+    window: WindowParams
+    image: ImageParams
+    state: StateParams
+    fusion: FusionParams
+    evaluate: EvaluateParams
 
     @model_validator(mode="after")
     def _check(self):
@@ -207,7 +237,8 @@ def _allowed_keys(loc: tuple) -> list[str]:
 
 
 def _describe(err: dict) -> str:
-    loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p in ("sim", "rlds")))
+    # drop the union-member tags pydantic puts in locations ("sim", "constrained-int", "dict[...]")
+    loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and (p in ("sim", "rlds") or "-" in p or "[" in p)))
     key = ".".join(str(p) for p in loc) or "params"
     kind, ctx, value = err["type"], err.get("ctx", {}), err.get("input")
     if kind == "extra_forbidden":
@@ -219,10 +250,14 @@ def _describe(err: dict) -> str:
         return str(ctx.get("error", err["msg"]))
     if kind == "greater_than" and ctx.get("gt") == 0 and isinstance(value, int):
         return f"{key}: expected a positive integer, got {value!r}"
+    if kind == "greater_than_equal" and ctx.get("ge") == MIN_IMAGE_PX and isinstance(value, int):
+        return (f"{key}: expected at least {MIN_IMAGE_PX} px, got {value!r}: smaller frames carry too little "
+                f"for a pre-trained backbone to mean anything")
     if kind == "literal_error":
         return f"{key}: expected one of {ctx.get('expected')}, got {value!r}"
     if kind == "union_tag_invalid":
-        return f"{key}.{ctx.get('discriminator', 'source').strip(chr(39))}: expected one of {ctx.get('expected_tags')}, got {ctx.get('tag')!r}"
+        field = ctx.get("discriminator", "source").strip(chr(39))
+        return f"{key}.{field}: expected one of {ctx.get('expected_tags')}, got {ctx.get('tag')!r}"
     if kind == "union_tag_not_found":
         return f"{key}.source: required key is missing (one of 'sim', 'rlds')"
     return f"{key}: {err['msg'][0].lower()}{err['msg'][1:]}, got {value!r}"

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import matplotlib
 
 matplotlib.use("Agg")  # no screen here or in CI
@@ -66,6 +64,9 @@ def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str |
         yerr = np.abs(np.vstack([values - ci[:, 0], ci[:, 1] - values]))
         bars = ax.bar(range(len(models)), values, yerr=yerr, capsize=3,
                       color=[colours(i % 10) for i in range(len(models))])
+        for bar, model in zip(bars, models):
+            if "_random" in model:  # the pretraining ablation: same architecture, random weights
+                bar.set_hatch("//")
         if headline in models:
             bars[models.index(headline)].set_edgecolor("black")
             bars[models.index(headline)].set_linewidth(2)
@@ -81,7 +82,7 @@ def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str |
     weights = ", ".join(f"{b}: {w}" for b, w in result.get("weights", {}).items())
     title = f"{FIGURES[group][1]} on {dataset} (test episodes, 95% bootstrap CI)"
     if weights and group in ("image", "fusion"):
-        title += f"\nbackbone weights: {weights}"
+        title += f"\nbackbone weights: {weights}; hatched = the same architecture with random weights"
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     _save(fig, out_png)

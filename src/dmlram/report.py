@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .metrics import bootstrap_draws, paired_difference, score
+from .params import RANDOM_SUFFIX, backbone_architecture
 
 PAPER_TABLES = Path("reference/paper_tables.json")
 BASELINES = ("mean", "previous_action")
@@ -28,9 +29,12 @@ def baseline_predictions(windows) -> dict[str, np.ndarray]:
     }
 
 
-def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], weights: dict, headline: tuple[str, str],
-                     n_boot: int, ci: float, seed: int) -> tuple[dict, dict]:
-    """preds: {group: {model: (N, A) standardised predictions for every window row}}."""
+def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], *, weights: dict, headline: tuple[str, str],
+                     n_boot: int, ci: float, seed: int) -> dict:
+    """preds: {group: {model: (N, A) standardised predictions for every window row}}.
+
+    Returns the full result for metrics.json: every model's scores, and under `headline` the
+    headline pair's paired comparisons (the compact summary is `compact_summary` of it)."""
     test = windows.mask("test")
     target, episodes = windows.target[test], windows.episode[test]
     std = np.asarray(windows.norm["action_std"])
@@ -41,25 +45,82 @@ def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], weights: 
               for g in GROUPS if g in preds}
     result["weights"] = weights
     result["test"] = {"episodes": int(len(np.unique(episodes))), "rows": int(test.sum())}
+    constant = windows.norm.get("constant_action_dims", [])
+    result["action_dims"] = {
+        "averaged_over": names,
+        "constant_on_train": constant,
+        "note": (f"{', '.join(constant)} never vary on the train split yet are in every average"
+                 if constant else "every action dimension varies on the train split"),
+    }
 
     b, r = headline
     pair = f"{b}+{r}"
     head_pred = preds["fusion"][pair][test]
     best_base = min(BASELINES, key=lambda k: result["baseline"][k]["mse"])
-    singles = {f"image-{b}": preds["image"][b], f"state-{r}": preds["state"][r]}
-    single_mse = {f"image-{b}": result["image"][b]["mse"], f"state-{r}": result["state"][r]["mse"]}
-    best_single = min(single_mse, key=single_mse.get)
-    summary = {
+    inputs = {f"image-{b}": preds["image"][b], f"state-{r}": preds["state"][r]}
+    input_mse = {f"image-{b}": result["image"][b]["mse"], f"state-{r}": result["state"][r]["mse"]}
+    best_input = min(input_mse, key=input_mse.get)
+    result["headline"] = {
         "pair": pair,
-        **{k: result["fusion"][pair][k] for k in ("mse", "mae", "rmse", "ci95")},
-        "raw": result["fusion"][pair]["raw"],
         "weights": weights.get(b),
         "vs_best_baseline": {"baseline": best_base, **paired_difference(
             head_pred, preds["baseline"][best_base][test], target, episodes, draws, ci)},
-        "vs_best_single_model": {"model": best_single, **paired_difference(
-            head_pred, singles[best_single][test], target, episodes, draws, ci)},
+        "vs_best_input": {"model": best_input, **paired_difference(
+            head_pred, inputs[best_input][test], target, episodes, draws, ci)},
     }
-    return result, summary
+    result["pretraining"] = pretraining_ablation(preds, test, target, episodes, draws, ci, regressor=r)
+    return result
+
+
+def pretraining_ablation(preds, test, target, episodes, draws, ci, *, regressor: str) -> dict:
+    """For each architecture compared both pre-trained (`arch`) and with random weights
+    (`arch_random`): the paired test-MSE difference pre-trained minus random (negative = the
+    pre-training helps), for the image model alone and fused with the headline regressor."""
+    out = {}
+    for name in preds["image"]:
+        arch, forced_random = backbone_architecture(name)
+        random_name = arch + RANDOM_SUFFIX
+        if forced_random or random_name not in preds["image"]:
+            continue
+        rows = {"image": (preds["image"][name], preds["image"][random_name])}
+        if f"{name}+{regressor}" in preds["fusion"] and f"{random_name}+{regressor}" in preds["fusion"]:
+            rows[f"fusion with {regressor}"] = (preds["fusion"][f"{name}+{regressor}"],
+                                                preds["fusion"][f"{random_name}+{regressor}"])
+        out[arch] = {}
+        for label, (pre, rnd) in rows.items():
+            diff = paired_difference(pre[test], rnd[test], target, episodes, draws, ci)
+            out[arch][label] = {"mse_pretrained": float(((pre[test] - target) ** 2).mean()),
+                                "mse_random": float(((rnd[test] - target) ** 2).mean()),
+                                "pretrained_minus_random": diff["mse_difference"], "ci95": diff["ci95"],
+                                "pretraining_helps": diff["a_better"], "pretraining_hurts": diff["b_better"]}
+    return out
+
+
+def _best(models: dict, prefix: str = "") -> dict:
+    name = min(models, key=lambda m: models[m]["mse"])
+    return {"name": f"{prefix}{name}", "mse": models[name]["mse"]}
+
+
+def compact_summary(result: dict) -> dict:
+    """The handful of numbers per dataset that `dvc metrics diff` / `dvc exp show` compare:
+    the headline pair's scores, the best baseline, single model and pair, and the headline's
+    paired differences (negative = the headline is better) with their intervals."""
+    h = result["headline"]
+    fused = result["fusion"][h["pair"]]
+    singles = {f"image-{m}": v for m, v in result["image"].items()} | {f"state-{m}": v for m, v in result["state"].items()}
+
+    def diff(d: dict, label: str) -> dict:
+        return {"vs": d[label], "mse_diff": d["mse_difference"], "lo": d["ci95"][0], "hi": d["ci95"][1]}
+
+    return {
+        "headline": {"pair": h["pair"], "mse": fused["mse"], "mse_lo": fused["ci95"]["mse"][0],
+                     "mse_hi": fused["ci95"]["mse"][1], "mae": fused["mae"], "rmse": fused["rmse"]},
+        "best_baseline": _best(result["baseline"]),
+        "best_single": _best(singles),
+        "best_pair": _best(result["fusion"]),
+        "headline_vs_baseline": diff(h["vs_best_baseline"], "baseline"),
+        "headline_vs_input": diff(h["vs_best_input"], "model"),
+    }
 
 
 def _fmt(x: float) -> str:
@@ -101,7 +162,28 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) ->
                 lines.append(f"| {model} | {_fmt(m['mse'])} | [{_fmt(ci[0])}, {_fmt(ci[1])}] | {_fmt(m['mae'])} | "
                              f"{_fmt(m['rmse'])} | " + " | ".join(ref_cells) + " |")
             lines.append("")
+        lines += pretraining_markdown(result.get("pretraining", {}))
+        dims = result.get("action_dims")
+        if dims:
+            lines += [f"Averages are over all {len(dims['averaged_over'])} action dimensions; {dims['note']}.", ""]
     return "\n".join(lines) + "\n"
+
+
+def pretraining_markdown(ablation: dict) -> list[str]:
+    if not ablation:
+        return []
+    lines = ["### Does pre-training help?", "",
+             "The same architecture with ImageNet weights and with seeded random weights; test MSE, and the paired",
+             "difference pre-trained minus random with its 95% episode-bootstrap interval (negative: pre-training helps).",
+             "", "| architecture | model | MSE pre-trained | MSE random | difference | 95% CI | verdict |",
+             "|---|---|---|---|---|---|---|"]
+    for arch, rows in ablation.items():
+        for label, r in rows.items():
+            verdict = ("helps" if r["pretraining_helps"] else "hurts" if r["pretraining_hurts"]
+                       else "no clear difference")
+            lines.append(f"| {arch} | {label} | {_fmt(r['mse_pretrained'])} | {_fmt(r['mse_random'])} | "
+                         f"{_fmt(r['pretrained_minus_random'])} | [{_fmt(r['ci95'][0])}, {_fmt(r['ci95'][1])}] | {verdict} |")
+    return lines + [""]
 
 
 def load_paper_tables() -> dict:

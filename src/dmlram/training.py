@@ -4,8 +4,8 @@ image head and the fusion CNN, with the curves logged by dvclive."""
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import torch
@@ -19,6 +19,9 @@ class Fitted:
     best_val: float
     history: list[dict] = field(default_factory=list)  # per epoch: train_loss, val_loss
 
+    def summary(self) -> dict:
+        return {"best_epoch": self.best_epoch, "best_val_loss": self.best_val, "epochs_run": len(self.history)}
+
 
 def fit(
     model: nn.Module,
@@ -26,6 +29,7 @@ def fit(
     target: torch.Tensor,
     train_idx: np.ndarray,
     val_idx: np.ndarray,
+    *,
     hp,
     seed: int,
 ) -> Fitted:
@@ -73,14 +77,16 @@ def predict(model, forward, idx: np.ndarray, batch: int = 4096) -> np.ndarray:
         if len(idx) else np.zeros((0, 0), np.float32)
 
 
-def log_curves(folder, history: list[dict], extra: dict | None = None) -> None:
-    """Write the training curves with dvclive (without it touching dvc.yaml or making an experiment)."""
+def log_curves(folder, fitted: Fitted, title: str) -> None:
+    """Train and val loss per epoch in one dvclive custom plot (`<folder>/plots/custom/loss.json`),
+    which dvc.yaml's top-level `plots` shows as one chart per model.
+
+    The Live run is not ended: ending it writes a summary metrics.json into the folder, which
+    `dvc plots` would then try to draw (and warn about). The summary (best epoch, best val loss)
+    is saved beside the model instead.
+    """
     from dvclive import Live
 
-    with Live(str(folder), dvcyaml=None, save_dvc_exp=False, report=None) as live:
-        for row in history:
-            live.log_metric("train_loss", row["train_loss"])
-            live.log_metric("val_loss", row["val_loss"])
-            live.next_step()
-        for key, value in (extra or {}).items():
-            live.summary[key] = value
+    live = Live(str(folder), dvcyaml=None, save_dvc_exp=False, report=None)
+    live.log_plot("loss", fitted.history, x="epoch", y=["train_loss", "val_loss"], template="linear",
+                  title=f"{title}: loss per epoch (refit on all train episodes)", y_label="MSE (standardised)")

@@ -19,6 +19,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .arrow import from_fixed_list, to_fixed_list
 from .atomic import atomic_path
 from .contract import vectors
 from .errors import ContractError
@@ -81,7 +82,7 @@ def history_index(episode: np.ndarray, length: int) -> np.ndarray:
     return np.maximum(rows[:, None] + offsets[None, :], first[:, None])
 
 
-def build_windows(steps: pa.Table, meta: dict, window, seed: int) -> "Windows":
+def build_windows(steps: pa.Table, meta: dict, window, seed: int) -> Windows:
     dataset = meta["dataset"]
     episode = steps["episode"].to_numpy()
     step = steps["step"].to_numpy()
@@ -100,6 +101,7 @@ def build_windows(steps: pa.Table, meta: dict, window, seed: int) -> "Windows":
 
     train = split == "train"
     a_mean, a_std = _stats(action[train])
+    constant = [name for name, s in zip(meta["action_names"], action[train].std(axis=0)) if s < MIN_STD]
     s_mean, s_std = _stats(state[train])
     state_z = (state - s_mean) / s_std
     target = (action - a_mean) / a_std
@@ -127,6 +129,8 @@ def build_windows(steps: pa.Table, meta: dict, window, seed: int) -> "Windows":
         "action_names": meta["action_names"],
         "action_mean": a_mean.tolist(),
         "action_std": a_std.tolist(),
+        # dimensions with no variance on train: left unscaled; every model predicts them trivially
+        "constant_action_dims": constant,
         "state_names": meta["state_names"],
         "state_mean": s_mean.tolist(),
         "state_std": s_std.tolist(),
@@ -173,11 +177,17 @@ def write_windows(folder, windows: Windows) -> None:
     folder = Path(folder)
     cols = {c: pa.array(getattr(windows, c)) for c in SCALAR_COLUMNS}
     for c in VECTOR_COLUMNS:
-        mat = getattr(windows, c)
-        cols[c] = pa.FixedSizeListArray.from_arrays(pa.array(mat.reshape(-1)), mat.shape[1])
+        cols[c] = to_fixed_list(getattr(windows, c))
     with atomic_path(folder, is_dir=True) as tmp:
         pq.write_table(pa.table(cols), tmp / "windows.parquet")
         (tmp / "norm.json").write_text(json.dumps(windows.norm, indent=2) + "\n")
+
+
+def read_norm(folder) -> dict:
+    path = Path(folder) / "norm.json"
+    if not path.is_file():
+        raise ContractError(f"{path}: not found; run `dvc repro` (the window stage writes it)")
+    return json.loads(path.read_text())
 
 
 def read_windows(folder) -> Windows:
@@ -188,6 +198,5 @@ def read_windows(folder) -> Windows:
     table = pq.read_table(file)
     values = {c: table[c].to_numpy(zero_copy_only=False) for c in SCALAR_COLUMNS}
     for c in VECTOR_COLUMNS:
-        col = table[c].combine_chunks()
-        values[c] = col.values.to_numpy().reshape(len(col), col.type.list_size)
+        values[c] = from_fixed_list(table[c])
     return Windows(**values, norm=json.loads((folder / "norm.json").read_text()))

@@ -13,13 +13,12 @@ bars, nothing lost), `crop` takes the central square (fills the frame, loses the
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 from PIL import Image

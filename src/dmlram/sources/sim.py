@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
 import pybullet as pb

@@ -1,0 +1,79 @@
+"""Where every stage reads and writes: the one place that spells the file names.
+
+dvc.yaml repeats these paths (DVC needs them literally); tests/test_dvc_deps.py checks that the
+stages' declared outputs and these functions agree.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+DATA = Path("data")
+METRICS = Path("metrics")
+PLOTS = Path("plots")
+MODELS = Path("models")
+DVCLIVE = Path("dvclive")
+
+METRICS_FULL = METRICS / "metrics.json"  # every model, every dimension: an ordinary output
+SUMMARY = METRICS / "summary.json"  # the compact top-level DVC metrics
+TABLES = METRICS / "tables.md"
+
+
+def raw_dir(dataset: str) -> Path:
+    return DATA / "raw" / dataset
+
+
+def steps_path(dataset: str) -> Path:
+    return raw_dir(dataset) / "steps.parquet"
+
+
+def windows_dir(dataset: str) -> Path:
+    return DATA / "windows" / dataset
+
+
+def features_path(dataset: str, backbone: str) -> Path:
+    return DATA / "features" / dataset / f"{backbone}.parquet"
+
+
+def image_model(backbone: str) -> str:
+    return f"image-{backbone}"
+
+
+def state_model(regressor: str) -> str:
+    return f"state-{regressor}"
+
+
+def fusion_model(backbone: str, regressor: str) -> str:
+    return f"fusion-{backbone}+{regressor}"
+
+
+def pair(backbone: str, regressor: str) -> str:
+    return f"{backbone}+{regressor}"
+
+
+def preds_path(dataset: str, model: str) -> Path:
+    return DATA / "preds" / dataset / f"{model}.parquet"
+
+
+def model_path(dataset: str, model: str) -> Path:
+    """A fitted model: torch modules as .pt, scikit-learn estimators as .pkl."""
+    ext = ".pkl" if model.startswith("state-") else ".pt"
+    return DATA / "models" / dataset / f"{model}{ext}"
+
+
+def headline_dir(dataset: str) -> Path:
+    return MODELS / dataset / "headline"
+
+
+def curves_dir(dataset: str, model: str) -> Path:
+    return DVCLIVE / dataset / model
+
+
+def plots_dir(dataset: str) -> Path:
+    return PLOTS / dataset
+
+
+def timing_path(stage: str) -> Path:
+    """Wall times and throughput of one stage run: kept out of cached outputs so that a re-run
+    with identical results gives identical hashes."""
+    return METRICS / "timing" / f"{stage}.json"

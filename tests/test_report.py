@@ -1,0 +1,64 @@
+"""evaluate's numbers on synthetic predictions: the pretraining ablation, the compact summary,
+constant action dimensions."""
+
+import numpy as np
+
+from dmlram.report import compact_summary, evaluate_dataset, tables_markdown
+from dmlram.windows import Windows
+
+NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+
+
+def synthetic_windows(episodes=20, steps=10, seed=0) -> Windows:
+    rng = np.random.default_rng(seed)
+    n = episodes * steps
+    episode = np.repeat(np.arange(episodes), steps).astype(np.int32)
+    split = np.where(episode < 12, "train", np.where(episode < 14, "val", "test"))
+    target = rng.normal(size=(n, len(NAMES))).astype(np.float32)
+    target[:, 3] = 0.0  # droll never moves
+    return Windows(episode=episode, step=np.tile(np.arange(steps), episodes).astype(np.int32), split=split,
+                   fold=np.where(split == "train", episode % 3, -1).astype(np.int32),
+                   frame_rows=np.zeros((n, 3), np.int64), state=np.zeros((n, 3), np.float32), target=target,
+                   prev_action=np.zeros_like(target), action=target.copy(),
+                   norm={"action_std": [1.0] * 7, "action_mean": [0.0] * 7, "action_names": NAMES,
+                         "constant_action_dims": ["droll"]})
+
+
+def noisy(target, scale, seed):
+    return target + np.random.default_rng(seed).normal(scale=scale, size=target.shape).astype(np.float32)
+
+
+def test_pretraining_ablation_pairs_each_architecture_with_its_random_twin():
+    w = synthetic_windows()
+    t = w.target
+    preds = {"image": {"efficientnet": noisy(t, 0.3, 1), "efficientnet_random": noisy(t, 1.0, 2), "resnet": noisy(t, 0.5, 3)},
+             "state": {"rf": noisy(t, 0.6, 4)},
+             "fusion": {"efficientnet+rf": noisy(t, 0.2, 5), "efficientnet_random+rf": noisy(t, 0.2, 5),
+                        "resnet+rf": noisy(t, 0.4, 7)}}
+    weights = {"efficientnet": "imagenet", "efficientnet_random": "random", "resnet": "random"}
+    result = evaluate_dataset(w, preds, weights=weights, headline=("resnet", "rf"), n_boot=200, ci=0.95, seed=0)
+    ablation = result["pretraining"]
+    assert set(ablation) == {"efficientnet"}  # resnet has no random twin here
+    image, fused = ablation["efficientnet"]["image"], ablation["efficientnet"]["fusion with rf"]
+    assert image["pretraining_helps"] and image["pretrained_minus_random"] < 0
+    assert image["ci95"][0] <= image["pretrained_minus_random"] <= image["ci95"][1]
+    assert not fused["pretraining_helps"] and not fused["pretraining_hurts"]  # identical predictions: no difference
+    tables = tables_markdown({"d": result}, {"d": "bridge"}, {"tables": {}})
+    assert "### Does pre-training help?" in tables and "| efficientnet | image |" in tables and "| helps |" in tables
+    assert "droll never vary on the train split yet are in every average" in tables
+    assert result["action_dims"]["constant_on_train"] == ["droll"]
+
+
+def test_compact_summary_names_best_models_and_stays_small():
+    w = synthetic_windows()
+    t = w.target
+    preds = {"image": {"vgg16": noisy(t, 0.5, 1), "vit": noisy(t, 0.3, 2)}, "state": {"rf": noisy(t, 0.4, 3)},
+             "fusion": {"vgg16+rf": noisy(t, 0.35, 4), "vit+rf": noisy(t, 0.1, 5)}}
+    result = evaluate_dataset(w, preds, weights={"vgg16": "random", "vit": "random"}, headline=("vgg16", "rf"),
+                              n_boot=200, ci=0.95, seed=0)
+    summary = compact_summary(result)
+    assert summary["headline"]["pair"] == "vgg16+rf" and summary["best_pair"]["name"] == "vit+rf"
+    assert summary["best_single"]["name"] == "image-vit" and summary["best_baseline"]["name"] == "mean"
+    assert summary["headline_vs_input"]["vs"] == "state-rf"  # the better of the headline's own two inputs
+    leaves = [v for group in summary.values() for v in group.values()]
+    assert len(leaves) <= 25 and all(isinstance(v, (str, float)) for v in leaves)
