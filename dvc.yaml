@@ -188,6 +188,42 @@ stages:
       - metrics/timing/fuse@${item.dataset}-${item.backbone}-${item.regressor}.json:
           cache: false
 
+  fuse_strategies:
+    matrix:
+      dataset: ${datasets}
+      backbone: ${image.compare}
+    cmd: python stages/fuse_strategies.py ${item.dataset} ${item.backbone}
+    deps:
+      - stages/fuse_strategies.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
+      - src/dmlram/cli.py
+      - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
+      - src/dmlram/crossfit.py
+      - src/dmlram/features.py
+      - src/dmlram/fusion.py
+      - src/dmlram/training.py
+      - src/dmlram/windows.py
+      - data/windows/${item.dataset}
+      - data/features/${item.dataset}/${item.backbone}.parquet
+      - data/preds/${item.dataset}/image-${item.backbone}.parquet
+      - data/preds/${item.dataset}/state-${state.regressor}.parquet
+    params:
+      - seed
+      - fusion
+      - state.regressor
+    outs:
+      - data/strategies/${item.dataset}/${item.backbone}
+      - dvclive/${item.dataset}/strategies-${item.backbone}:
+          cache: false
+      - metrics/timing/fuse_strategies@${item.dataset}-${item.backbone}.json:
+          cache: false
+
   evaluate:
     cmd: python stages/evaluate.py
     deps:
@@ -209,9 +245,11 @@ stages:
       - data/raw
       - data/windows
       - data/preds
+      - data/strategies
     params:
       - seed
       - datasets
+      - fusion.compare
       - image.compare
       - image.backbone
       - state.compare
@@ -292,6 +330,8 @@ stages:
       - plots/${item.dataset}/fig3_state_models.png:
           cache: false
       - plots/${item.dataset}/fig4_fusion_models.png:
+          cache: false
+      - plots/${item.dataset}/fig5_fusion_strategies.png:
           cache: false
       - plots/${item.dataset}/headline_pred_vs_actual.png:
           cache: false

@@ -95,6 +95,10 @@ state:
     eta0: 0.01
 
 fusion:
+  compare: [late, early, hybrid] # late = the paper's; early and hybrid: see src/dmlram/fusion.py
+  hidden: 128                   # early fusion's layer width
+  dropout: 0.1
+  projection: 8                 # hybrid: width of the embedding and state projections
   channels: 16
   kernel_size: 3
   lr: 0.003

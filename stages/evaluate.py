@@ -31,6 +31,10 @@ def main() -> None:
         for b in params.image.compare:
             for r in params.state.compare:
                 preds["fusion"][layout.pair(b, r)], _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows)
+        preds["strategies"] = {
+            b: {s: read_preds(layout.strategies_dir(d, b) / f"{s}.parquet", windows)[0]
+                for s in params.fusion.compare if s != "late"}
+            for b in params.image.compare}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed)
         summary[d] = compact_summary(metrics[d])

@@ -25,9 +25,10 @@ def main() -> None:
     if d not in metrics:
         raise ContractError(f"{path}: has no results for {d}; run `dvc repro`")
     out = layout.plots_dir(d)
-    headlines = {"image": b, "state": r, "fusion": layout.pair(b, r)}
+    headlines = {"image": b, "state": r, "fusion": layout.pair(b, r), "strategies": "late"}
     for group, (name, _) in FIGURES.items():
-        metric_bars(metrics[d], group, d, out / name, headlines[group])
+        if group in metrics[d]:
+            metric_bars(metrics[d], group, d, out / name, headlines[group])
     windows = read_windows(layout.windows_dir(d))
     preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows)
     test = windows.mask("test")

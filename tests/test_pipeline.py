@@ -94,7 +94,13 @@ def test_repro_writes_every_output(project):
         assert (repo / "models" / d / "headline" / "headline.json").is_file()
         # curves: one dvclive custom plot per trained model, nothing else in its folder
         curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
-        assert curves == [f"{m}/plots/custom/loss.json" for m in ("fusion-resnet+rf", "fusion-vit+rf", "image-resnet", "image-vit")]
+        models = ["fusion-resnet+rf", "fusion-vit+rf", "image-resnet", "image-vit"] + [
+            f"strategies-{b}/{s}" for b in ("resnet", "vit") for s in ("early", "hybrid")]
+        assert curves == sorted(f"{m}/plots/custom/loss.json" for m in models)
+        # the fusion strategies of the headline pair, each against late and the best single model
+        assert set(m["strategies"]) == {"late", "early", "hybrid"}
+        assert m["strategy_comparison"]["late"]["vs_late"]["mse_difference"] == 0
+        assert (repo / "plots" / d / "fig5_fusion_strategies.png").stat().st_size > 1000
     import pyarrow.parquet as pq
 
     for model in ("image-resnet", "state-rf", "fusion-vit+rf"):
@@ -171,7 +177,7 @@ def test_dvc_metrics_and_plots_commands_work(project):
     assert "WARNING" not in plots.stdout + plots.stderr and "error" not in (plots.stdout + plots.stderr).lower()
     charts = json.loads(run(["dvc", "plots", "show", "--json"], repo).stdout)["data"]
     curves = {k: v for k, v in charts.items() if k.startswith("dvclive/")}
-    assert len(curves) == 4  # one chart per model, train and val loss together
+    assert len(curves) == 8  # one chart per model (4 late-pipeline, 4 strategies), train and val loss together
     for chart in curves.values():
         fields = {row["field"] for row in chart[0]["content"]["data"]["values"]}
         assert fields == {"train_loss", "val_loss"}
@@ -342,5 +348,6 @@ def test_a_queued_sweep_runs_every_experiment(shared):
 def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(project):
     repo, _ = project  # runs last in this module: it leaves the project changed
     ran, _ = repro_with(repo, False, **{"state.rf.n_estimators": 6})
-    # the headline's regressor changed, so its export too
-    assert ran == {"train_state@tiny-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf", "evaluate", "export@tiny", "plot@tiny"}
+    # rf is the headline's regressor: its export and the hybrid fusions (which read it) re-run too
+    assert ran == {"train_state@tiny-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf", "fuse_strategies@tiny-resnet",
+                   "fuse_strategies@tiny-vit", "evaluate", "export@tiny", "plot@tiny"}

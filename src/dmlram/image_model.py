@@ -11,12 +11,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from .atomic import atomic_path
-from .training import Fitted, fit, predict
+from .training import Fitted, SavedModule, fit, predict, robust_standardiser
 from .windows import FRAMES, Windows
 
 
-class ImageHead(nn.Module):
+class ImageHead(SavedModule):
     def __init__(self, *, dim: int, action_dim: int, hidden: int, dropout: float):
         super().__init__()
         self.config = {"dim": dim, "action_dim": action_dim, "hidden": hidden, "dropout": dropout}
@@ -30,18 +29,6 @@ class ImageHead(nn.Module):
         """frames: (B, FRAMES, dim) raw embeddings."""
         z = self.project((frames - self.mean) / self.std)
         return self.mlp(z.flatten(1))
-
-    def save(self, path, info: dict | None = None) -> None:
-        """Config, weights and a description (`info`: features used, training summary) in one file."""
-        with atomic_path(path) as tmp:
-            torch.save({"config": self.config, "state_dict": self.state_dict(), "info": info or {}}, tmp)
-
-    @classmethod
-    def load(cls, path) -> tuple[ImageHead, dict]:
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-        model = cls(**saved["config"])
-        model.load_state_dict(saved["state_dict"])
-        return model.eval(), saved["info"]
 
 
 class ImageModel:
@@ -63,11 +50,9 @@ class ImageModel:
         torch.manual_seed(seed)
         model = ImageHead(dim=self.emb.shape[1], action_dim=self.target.shape[1], hidden=self.hp.hidden,
                           dropout=self.hp.dropout)
-        frames = np.unique(self.rows[train_rows])
-        model.mean.copy_(self.emb[frames].mean(0))
-        std = self.emb[frames].std(0)
-        # dims (nearly) constant on these frames, e.g. dead ReLUs, would blow up on others
-        model.std.copy_(std.clamp_min(0.1 * float(std.median().clamp_min(1e-8))))
+        mean, std = robust_standardiser(self.emb[np.unique(self.rows[train_rows])])
+        model.mean.copy_(mean)
+        model.std.copy_(std)
         return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed)
 
     def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:

@@ -61,6 +61,16 @@ def model_path(dataset: str, model: str) -> Path:
     return DATA / "models" / dataset / f"{model}{ext}"
 
 
+def strategies_dir(dataset: str, backbone: str) -> Path:
+    """The fusion strategies other than late for backbone B: <strategy>.parquet (predictions)
+    and <strategy>.pt (the refit model)."""
+    return DATA / "strategies" / dataset / backbone
+
+
+def strategy_curves_dir(dataset: str, backbone: str) -> Path:
+    return DVCLIVE / dataset / f"strategies-{backbone}"
+
+
 def headline_dir(dataset: str) -> Path:
     return MODELS / dataset / "headline"
 

@@ -175,7 +175,14 @@ class StateParams(_Strict):
         return self
 
 
+FUSION_STRATEGIES = ("late", "early", "hybrid")  # dmlram.fusion documents each
+
+
 class FusionParams(_Strict):
+    compare: Annotated[list[Literal[FUSION_STRATEGIES]], Field(min_length=1)]
+    hidden: PosInt  # early fusion's layer width
+    dropout: Annotated[float, Field(ge=0, lt=1)]
+    projection: PosInt  # hybrid: width of the embedding and state projections
     channels: PosInt
     kernel_size: PosInt
     lr: Annotated[float, Field(gt=0)]
@@ -183,6 +190,15 @@ class FusionParams(_Strict):
     epochs: PosInt
     patience: PosInt
     batch_size: PosInt
+
+
+    @model_validator(mode="after")
+    def _check(self):
+        _unique("fusion.compare", self.compare)
+        if "late" not in self.compare:
+            raise ValueError("fusion.compare: must hold late, the paper's strategy (the headline and its export use it); "
+                             f"got {self.compare}")
+        return self
 
 
 class EvaluateParams(_Strict):

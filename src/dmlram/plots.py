@@ -50,7 +50,8 @@ def contact_sheet(steps_path, meta: dict, out_png, episodes: int = 4, frames: in
 METRICS = ("mse", "mae", "rmse")
 FIGURES = {"image": ("fig2_image_models.png", "Figure 2: image models"),
            "state": ("fig3_state_models.png", "Figure 3: state models"),
-           "fusion": ("fig4_fusion_models.png", "Figure 4: late-fusion pairs")}
+           "fusion": ("fig4_fusion_models.png", "Figure 4: late-fusion pairs"),
+           "strategies": ("fig5_fusion_strategies.png", "Fusion strategies of the headline pair")}
 
 
 def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str | None = None) -> None:

@@ -61,7 +61,7 @@ class HeadlinePredictor:
     @torch.inference_mode()
     def step(self, image: np.ndarray, state: np.ndarray) -> np.ndarray:
         from .fusion import stack_inputs
-        from .state_models import state_features
+        from .windows import state_features
 
         if image.ndim != 3 or image.shape[2] != 3:
             raise ContractError(f"image must be HxWx3 uint8, got shape {image.shape}")

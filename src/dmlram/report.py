@@ -69,7 +69,30 @@ def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], *, weight
             head_pred, inputs[best_input][test], target, episodes, draws, ci)},
     }
     result["pretraining"] = pretraining_ablation(preds, test, target, episodes, draws, ci, regressor=r)
+    if "strategies" in preds:  # {backbone: {strategy: predictions}}, late comes from the fusion group
+        result["strategies"], result["strategy_comparison"] = compare_strategies(
+            preds, result, headline, test, target, episodes, draws, ci, std=std, names=names)
     return result
+
+
+def compare_strategies(preds, result, headline, test, target, episodes, draws, ci, *, std, names):
+    """The headline pair's fusion strategies: late (the paper's, `fusion` group), early (over
+    the backbone's features and the state window) and hybrid, scored, and each paired against
+    late and against the better of the pair's two single models."""
+    b, r = headline
+    pair = f"{b}+{r}"
+    by_strategy = {"late": preds["fusion"][pair], **preds["strategies"].get(b, {})}
+    scores = {s: score(p[test], target, episodes, std, names, draws, ci) for s, p in by_strategy.items()}
+    singles = {f"image-{b}": preds["image"][b], f"state-{r}": preds["state"][r]}
+    best_single = min(singles, key=lambda m: result["image" if m.startswith("image-") else "state"][m.split("-", 1)[1]]["mse"])
+    comparison = {}
+    for s, p in by_strategy.items():
+        comparison[s] = {
+            "vs_late": paired_difference(p[test], by_strategy["late"][test], target, episodes, draws, ci),
+            "vs_best_single": {"model": best_single,
+                               **paired_difference(p[test], singles[best_single][test], target, episodes, draws, ci)},
+        }
+    return scores, comparison
 
 
 def pretraining_ablation(preds, test, target, episodes, draws, ci, *, regressor: str) -> dict:
@@ -163,10 +186,32 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) ->
                              f"{_fmt(m['rmse'])} | " + " | ".join(ref_cells) + " |")
             lines.append("")
         lines += pretraining_markdown(result.get("pretraining", {}))
+        lines += strategies_markdown(result)
         dims = result.get("action_dims")
         if dims:
             lines += [f"Averages are over all {len(dims['averaged_over'])} action dimensions; {dims['note']}.", ""]
     return "\n".join(lines) + "\n"
+
+
+def strategies_markdown(result: dict) -> list[str]:
+    if not result.get("strategies"):
+        return []
+    pair = result["headline"]["pair"]
+    lines = [f"### Fusion strategies ({pair})", "",
+             "late = the paper's CNN over the two models' predictions; early = one network over the frame embeddings",
+             "and the state window; hybrid = the late CNN also seeing low-dimensional projections of both (fusion.py).",
+             "Differences are paired test-MSE differences with 95% episode-bootstrap intervals (negative: better).", "",
+             "| strategy | MSE | 95% CI | MAE | RMSE | minus late | 95% CI | minus best single | 95% CI |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s, m in result["strategies"].items():
+        c = result["strategy_comparison"][s]
+        late, single = c["vs_late"], c["vs_best_single"]
+        ci = m["ci95"]["mse"]
+        lines.append(f"| {s} | {_fmt(m['mse'])} | [{_fmt(ci[0])}, {_fmt(ci[1])}] | {_fmt(m['mae'])} | {_fmt(m['rmse'])} | "
+                     f"{_fmt(late['mse_difference'])} | [{_fmt(late['ci95'][0])}, {_fmt(late['ci95'][1])}] | "
+                     f"{_fmt(single['mse_difference'])} ({single['model']}) | "
+                     f"[{_fmt(single['ci95'][0])}, {_fmt(single['ci95'][1])}] |")
+    return lines + [""]
 
 
 def pretraining_markdown(ablation: dict) -> list[str]:

@@ -16,16 +16,7 @@ from sklearn.multioutput import MultiOutputRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from .windows import Windows
-
-
-def state_features(state_window: np.ndarray, history: int) -> np.ndarray:
-    """state_window: (N, history * S) standardised states, oldest first."""
-    n = len(state_window)
-    parts = [state_window]
-    if history > 1:
-        parts.append(np.diff(state_window.reshape(n, history, -1), axis=1).reshape(n, -1))
-    return np.concatenate(parts, axis=1).astype(np.float32)
+from .windows import Windows, state_features  # noqa: F401 (re-exported)
 
 
 def make_regressor(name: str, state_params, seed: int):

@@ -12,6 +12,34 @@ import torch
 from torch import nn
 
 
+class SavedModule(nn.Module):
+    """A module that saves beside itself what rebuilds it: `self.config` (its constructor's
+    keyword arguments), its weights, and a description (`info`) in one file; `load` returns
+    (module in eval mode, info). torch.load with weights_only: no pickled code."""
+
+    config: dict
+
+    def save(self, path, info: dict | None = None) -> None:
+        from .atomic import atomic_path
+
+        with atomic_path(path) as tmp:
+            torch.save({"config": self.config, "state_dict": self.state_dict(), "info": info or {}}, tmp)
+
+    @classmethod
+    def load(cls, path):
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        model = cls(**saved["config"])
+        model.load_state_dict(saved["state_dict"])
+        return model.eval(), saved["info"]
+
+
+def robust_standardiser(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std of the rows of x (embeddings of the frames a model is fitted on), with
+    (nearly) constant columns, e.g. dead ReLUs, floored so they cannot blow up on other rows."""
+    std = x.std(0)
+    return x.mean(0), std.clamp_min(0.1 * float(std.median().clamp_min(1e-8)))
+
+
 @dataclass
 class Fitted:
     model: nn.Module

@@ -173,6 +173,15 @@ class Windows:
         return standardised * np.asarray(self.norm["action_std"]) + np.asarray(self.norm["action_mean"])
 
 
+def state_features(state_window: np.ndarray, history: int) -> np.ndarray:
+    """state_window: (N, history * S) standardised states, oldest first."""
+    n = len(state_window)
+    parts = [state_window]
+    if history > 1:
+        parts.append(np.diff(state_window.reshape(n, history, -1), axis=1).reshape(n, -1))
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
 def write_windows(folder, windows: Windows) -> None:
     folder = Path(folder)
     cols = {c: pa.array(getattr(windows, c)) for c in SCALAR_COLUMNS}

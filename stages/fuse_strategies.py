@@ -1,0 +1,49 @@
+"""fuse_strategies@D-B: the other fusion strategies of `fusion.compare` (early, hybrid) for
+backbone B and the headline regressor, beside the late fusion that fuse@D-B-R trains."""
+
+import torch
+
+from dmlram import layout
+from dmlram.atomic import atomic_path
+from dmlram.cli import stage_main, stage_setup
+from dmlram.crossfit import crossfit, read_preds, write_preds
+from dmlram.errors import ContractError
+from dmlram.features import read_features
+from dmlram.fusion import EarlyFusionModel, HybridFusionModel
+from dmlram.training import log_curves
+from dmlram.windows import read_windows, state_features
+
+
+@stage_main
+def main() -> None:
+    args, params = stage_setup(__doc__, "dataset", "backbone")
+    d, b, r = args.dataset, args.backbone, params.state.regressor
+    torch.set_num_threads(1)  # small models: one thread is as fast and bitwise reproducible
+    windows = read_windows(layout.windows_dir(d))
+    emb, feat_info = read_features(layout.features_path(d, b))
+    if len(emb) <= windows.frame_rows.max():
+        raise ContractError(f"{layout.features_path(d, b)} has {len(emb)} frames, the windows use "
+                            f"{windows.frame_rows.max() + 1}; re-run `dvc repro`")
+    states = state_features(windows.state, windows.norm["state_history"])
+    out = layout.strategies_dir(d, b)
+    with atomic_path(out, is_dir=True) as tmp:
+        for strategy in [s for s in params.fusion.compare if s != "late"]:
+            if strategy == "early":
+                model = EarlyFusionModel(emb, states, windows, params.fusion)
+                inputs = [f"features {b}", "state window"]
+            else:
+                image_pred, _ = read_preds(layout.preds_path(d, layout.image_model(b)), windows)
+                state_pred, _ = read_preds(layout.preds_path(d, layout.state_model(r)), windows)
+                model = HybridFusionModel(image_pred, state_pred, emb, states, windows, params.fusion)
+                inputs = [layout.image_model(b), layout.state_model(r), f"features {b}", "state window"]
+            name = f"{strategy}-{b}" if strategy == "early" else f"{strategy}-{b}+{r}"
+            result = crossfit(windows, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
+            info = {"model": name, "strategy": strategy, "dataset": d, "inputs": inputs, "features": feat_info,
+                    "fusion": params.fusion.model_dump(), "refit": result.final.summary()}
+            write_preds(tmp / f"{strategy}.parquet", windows, result, info)
+            result.final.model.save(tmp / f"{strategy}.pt", info)
+            log_curves(layout.strategy_curves_dir(d, b) / strategy, result.final, f"{d}/{name}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,70 @@
+"""The early and hybrid fusion strategies: trained with the late fusion's protocol, seeded,
+saved and loaded beside their class."""
+
+import numpy as np
+import pytest
+import torch
+
+from dmlram.contract import read_steps
+from dmlram.crossfit import crossfit
+from dmlram.embedder import Embedder, featurize
+from dmlram.features import read_features
+from dmlram.fusion import EarlyFusionModel, EarlyFusionNet, HybridFusionModel, HybridFusionNet
+from dmlram.image_model import ImageModel
+from dmlram.state_models import StateModel, state_features
+from dmlram.windows import build_windows
+
+from conftest import section
+
+FUSION = section("fusion", epochs=8, patience=3, hidden=16, projection=4)
+
+
+@pytest.fixture(scope="module")
+def data(tiny_steps, tmp_path_factory):
+    steps, meta = read_steps(tiny_steps[0])
+    windows = build_windows(steps, meta, section("window", folds=3), seed=0)
+    out = tmp_path_factory.mktemp("f") / "resnet.parquet"
+    featurize(tiny_steps[0], out, Embedder("resnet", "random", 32, "fp32", "cpu", seed=0), batch_size=32)
+    emb = read_features(out)[0]
+    states = state_features(windows.state, windows.norm["state_history"])
+    image = ImageModel(emb, windows, section("image.head", hidden=16, epochs=5, patience=2))
+    state = StateModel("rf", windows, section("state"))
+    image_pred = crossfit(windows, image.fit, image.predict, seed=0).preds
+    state_pred = crossfit(windows, state.fit, state.predict, seed=0).preds
+    return windows, emb, states, image_pred, state_pred
+
+
+def test_early_fusion_is_seeded_and_predicts_every_row(data):
+    windows, emb, states, _, _ = data
+    model = EarlyFusionModel(emb, states, windows, FUSION)
+    a, b, c = (crossfit(windows, model.fit, model.predict, seed=s) for s in (0, 0, 1))
+    assert a.preds.shape == windows.target.shape and np.isfinite(a.preds).all()
+    assert np.array_equal(a.preds, b.preds) and not np.allclose(a.preds, c.preds)
+    train = windows.split == "train"
+    assert (a.produced_by[train] == windows.fold[train]).all()  # out of fold on train
+
+
+def test_hybrid_sees_the_predictions_and_the_projections(data):
+    windows, emb, states, image_pred, state_pred = data
+    model = HybridFusionModel(image_pred, state_pred, emb, states, windows, FUSION)
+    result = crossfit(windows, model.fit, model.predict, seed=0)
+    net = result.final.model
+    assert isinstance(net, HybridFusionNet) and net.image_projection.out_features == 4
+    rows = np.flatnonzero(windows.split == "test")[:5]
+    base = model.predict(result.final, rows)
+    model.preds = model.preds.clone()
+    model.preds[torch.from_numpy(rows)] += 1.0  # the inputs' predictions matter
+    assert not np.allclose(model.predict(result.final, rows), base)
+
+
+@pytest.mark.parametrize("cls", [EarlyFusionNet, HybridFusionNet])
+def test_saved_beside_its_class_and_loaded_back(cls, tmp_path):
+    kwargs = {"dim": 8, "state_dim": 5, "action_dim": 7}
+    kwargs |= {"hidden": 4, "dropout": 0.0} if cls is EarlyFusionNet else {"channels": 3, "kernel_size": 3, "projection": 2}
+    torch.manual_seed(0)
+    net = cls(**kwargs).eval()
+    net.save(tmp_path / "m.pt", {"note": "x"})
+    back, info = cls.load(tmp_path / "m.pt")
+    assert info == {"note": "x"} and back.config == net.config
+    for (k, v), (k2, v2) in zip(net.state_dict().items(), back.state_dict().items()):
+        assert k == k2 and torch.equal(v, v2)
