@@ -70,12 +70,14 @@ def vega_scripts() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=ROOT / "dvc_plots")
+    parser.add_argument("--project", type=Path, default=ROOT, help="the DVC project (default: this one)")
+    parser.add_argument("--out", type=Path, default=None, help="default: <project>/dvc_plots")
     parser.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
     args = parser.parse_args()
+    args.out = (args.out or args.project / "dvc_plots").resolve()
     if not Path(args.chromium).is_file():
         fail(f"{args.chromium}: not found; install Debian's chromium (apt-get install chromium) or pass --chromium")
-    shown = json.loads(subprocess.run(["dvc", "plots", "show", "--json"], cwd=ROOT, capture_output=True,
+    shown = json.loads(subprocess.run(["dvc", "plots", "show", "--json"], cwd=args.project, capture_output=True,
                                       text=True, check=True).stdout)["data"]
     expected_charts = sum(1 for entries in shown.values() if entries[0]["type"] == "vega")
     expected_images = sum(1 for entries in shown.values() if entries[0]["type"] == "image")
@@ -85,7 +87,7 @@ def main() -> None:
     with tempfile.NamedTemporaryFile("w", suffix=".html", delete=False) as tmpl:
         tmpl.write(TEMPLATE.format(scripts_local=vega_scripts()))
     shown_run = subprocess.run(["dvc", "plots", "show", "--html-template", tmpl.name, "-o", str(args.out)],
-                               cwd=ROOT, capture_output=True, text=True, check=True)
+                               cwd=args.project, capture_output=True, text=True, check=True)
     if "WARNING" in shown_run.stdout + shown_run.stderr:
         fail(f"dvc plots show warned: {shown_run.stdout + shown_run.stderr}")
     page = (args.out / "index.html").as_uri()
