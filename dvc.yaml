@@ -344,6 +344,57 @@ stages:
       - metrics/timing/plot@${item.dataset}.json:
           cache: false
 
+  explain:
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/explain.py ${item.dataset}
+    deps:
+      - stages/explain.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
+      - src/dmlram/cli.py
+      - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
+      - src/dmlram/backbones.py
+      - src/dmlram/crossfit.py
+      - src/dmlram/embedder.py
+      - src/dmlram/explain.py
+      - src/dmlram/export.py
+      - src/dmlram/features.py
+      - src/dmlram/fusion.py
+      - src/dmlram/image_model.py
+      - src/dmlram/progress.py
+      - src/dmlram/training.py
+      - src/dmlram/windows.py
+      - data/raw/${item.dataset}
+      - data/windows/${item.dataset}
+      # the headline pair's files only (params.yaml values are dvc.yaml variables)
+      - data/preds/${item.dataset}/image-${image.backbone}.parquet
+      - data/preds/${item.dataset}/state-${state.regressor}.parquet
+      - data/preds/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet
+      - models/${item.dataset}/headline
+    params:
+      - seed
+      - image.backbone
+      - state.regressor
+    outs:
+      # per-modality occlusion, state-group importance, saliency summary (an ordinary output)
+      - metrics/explain/${item.dataset}.json:
+          cache: false
+      - metrics/timing/explain@${item.dataset}.json:
+          cache: false
+    plots:
+      - plots/${item.dataset}/explain_modalities.png:
+          cache: false
+      - plots/${item.dataset}/explain_state.png:
+          cache: false
+      - plots/${item.dataset}/explain_saliency.png:
+          cache: false
+
 plots:
   # one chart per trained model: train and val loss per epoch (dvclive custom plots)
   - dvclive:

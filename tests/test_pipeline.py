@@ -208,6 +208,22 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
         os.chdir(cwd)
 
 
+def test_explanations_of_the_headline_are_deterministic_and_consistent(project):
+    repo, _ = project
+    written = (repo / "metrics/explain/tiny.json").read_text()
+    run([sys.executable, "stages/explain.py", "tiny"], repo)  # again, outside DVC
+    assert (repo / "metrics/explain/tiny.json").read_text() == written  # same seed, same bytes
+    out = json.loads(written)
+    fused = json.loads((repo / "metrics/metrics.json").read_text())["tiny"]["fusion"]["resnet+rf"]
+    assert out["modalities"]["mse"]["intact"]["mean"] == pytest.approx(fused["mse"], rel=1e-3)
+    assert out["modalities"]["max_abs_diff_vs_fusion_preds"] < 1e-4
+    assert set(out["state_importance"]["groups"]) == {"joint positions", "joint velocities", "joint efforts",
+                                                      "end-effector pose", "gripper"}
+    assert len(out["saliency"]["frames"]) == 4
+    for name in ("modalities", "state", "saliency"):
+        assert (repo / f"plots/tiny/explain_{name}.png").stat().st_size > 1000
+
+
 def test_killed_mid_write_then_resumed_gives_identical_metrics(project):
     """SIGKILL while featurize writes leaves nothing that looks complete; `dvc repro` then
     finishes and gives the same metrics, byte for byte, as the uninterrupted run."""
@@ -255,7 +271,7 @@ def test_forced_refeaturize_with_identical_numbers_keeps_every_hash(project):
 def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(project):
     repo, _ = project
     ran, diff = repro_with(repo, False, **{"image.backbone": "vit"})  # left set: the next test does not care
-    assert ran == {"evaluate", "export@tiny", "plot@tiny"}
+    assert ran == {"evaluate", "export@tiny", "explain@tiny", "plot@tiny"}
     assert "summary.json" in diff and "tiny.headline.pair" in diff
     assert len(diff.strip().splitlines()) <= 40, diff
 
@@ -350,4 +366,4 @@ def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(project):
     ran, _ = repro_with(repo, False, **{"state.rf.n_estimators": 6})
     # rf is the headline's regressor: its export and the hybrid fusions (which read it) re-run too
     assert ran == {"train_state@tiny-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf", "fuse_strategies@tiny-resnet",
-                   "fuse_strategies@tiny-vit", "evaluate", "export@tiny", "plot@tiny"}
+                   "fuse_strategies@tiny-vit", "evaluate", "export@tiny", "explain@tiny", "plot@tiny"}
