@@ -344,6 +344,49 @@ stages:
       - metrics/timing/plot@${item.dataset}.json:
           cache: false
 
+  rollout:
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/rollout.py ${item.dataset}
+    deps:
+      - stages/rollout.py
+      - src/dmlram/__init__.py
+      - src/dmlram/arrow.py
+      - src/dmlram/atomic.py
+      - src/dmlram/cli.py
+      - src/dmlram/contract.py
+      - src/dmlram/errors.py
+      - src/dmlram/layout.py
+      - src/dmlram/params.py
+      - src/dmlram/timing.py
+      - src/dmlram/backbones.py
+      - src/dmlram/crossfit.py
+      - src/dmlram/embedder.py
+      - src/dmlram/export.py
+      - src/dmlram/features.py
+      - src/dmlram/fusion.py
+      - src/dmlram/image_model.py
+      - src/dmlram/predictor.py
+      - src/dmlram/progress.py
+      - src/dmlram/rollout.py
+      - src/dmlram/training.py
+      - src/dmlram/windows.py
+      - src/dmlram/sources
+      - data/raw/${item.dataset}
+      - data/windows/${item.dataset}
+      - models/${item.dataset}/headline
+    params:
+      - data.${item.dataset}
+    outs:
+      # closed-loop success of the headline and baseline policies from the test episodes' starts
+      - metrics/rollouts/${item.dataset}.json:
+          cache: false
+      - metrics/timing/rollout@${item.dataset}.json:
+          cache: false
+    plots:
+      - plots/${item.dataset}/rollouts.png:
+          cache: false
+
   explain:
     matrix:
       dataset: ${datasets}

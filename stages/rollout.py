@@ -17,7 +17,7 @@ def main() -> None:
         return
     result, film, seconds = rollout_dataset(d, cfg, layout.headline_dir(d))
     write_rollouts(d, result, film)
-    timing.record(episodes=next(iter(result[d].values()))["episodes"], seconds_per_policy=seconds)
+    timing.record(episodes=next(iter(result[d].values()))["episodes"], rollout_s=seconds)
 
 
 if __name__ == "__main__":

@@ -208,6 +208,70 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
         os.chdir(cwd)
 
 
+def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(project):
+    repo, _ = project
+    import pyarrow.parquet as pq
+
+    out = json.loads((repo / "metrics/rollouts/tiny.json").read_text())["tiny"]
+    windows = pq.read_table(repo / "data/windows/tiny/windows.parquet", columns=["episode", "split"]).to_pandas()
+    test_eps = sorted(windows.loc[windows["split"] == "test", "episode"].unique())
+    meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
+    recorded = {e["source_id"]: e["success"] for e in meta["episode_info"] if e["episode"] in test_eps}
+    assert set(out) == {"scripted", "headline", "image_only", "state_only", "mean_action"}
+    for name, block in out.items():
+        assert block["episodes"] == len(test_eps) and len(block["per_episode"]) == len(test_eps), name
+        assert {r["source_id"] for r in block["per_episode"]} == set(recorded), name
+        lo, hi = block["success_ci95"]
+        assert 0 <= lo <= block["success_rate"] <= hi <= 1, name
+        assert all(r["steps"] <= 12 for r in block["per_episode"])  # the dataset's max_steps
+    assert out["scripted"]["reproduces_recorded"]
+    assert {r["source_id"]: r["success"] for r in out["scripted"]["per_episode"]} == recorded
+    assert all(r["steps"] == 12 for r in out["headline"]["per_episode"])  # a learned policy plays the budget
+    assert (repo / "plots/tiny/rollouts.png").stat().st_size > 5000
+    timing = json.loads((repo / "metrics/timing/rollout@tiny.json").read_text())
+    assert set(timing["rollout_s"]) == {"scripted", "learned"} and timing["episodes"] == len(test_eps)
+
+
+def test_batched_policies_predict_what_the_headline_predictor_does(project, monkeypatch):
+    """Episodes stepped together, and policies sharing one backbone call, give what
+    HeadlinePredictor.step gives one episode at a time."""
+    import pyarrow.parquet as pq
+
+    from dmlram.contract import decode_image
+    from dmlram.predictor import HeadlinePredictor
+    from dmlram.rollout import ModelPolicy, Together, load_policies
+
+    monkeypatch.chdir(project[0])
+    steps = pq.read_table("data/raw/tiny/steps.parquet")
+    episode = steps["episode"].to_numpy()
+    images, states = steps["image"].to_pylist(), steps["state"].to_pylist()
+    starts = [int(np.flatnonzero(episode == e)[0]) for e in (0, 1)]
+    single = [HeadlinePredictor.load("models/tiny/headline") for _ in starts]
+    policies = load_policies("models/tiny/headline", ("headline", "image_only", "state_only"))
+    together = Together([policies[n] for n in ("headline", "image_only", "state_only")], 2)
+    together.reset()
+    alone = ModelPolicy(policies["headline"].p, "headline")
+    alone.reset(2)
+    for t in range(4):
+        rgbs = [decode_image(images[s + t]) for s in starts]
+        obs = [np.array(states[s + t]) for s in starts]
+        want = np.stack([p.step(rgb, st) for p, rgb, st in zip(single, rgbs, obs)])
+        assert np.allclose(alone.predict([0, 1], rgbs, obs), want, rtol=1e-3, atol=1e-4), t
+        # worlds 0-1: headline, 2-3: image only, 4-5: state only; world 2 stopped, say
+        got = together([0, 1, 3, 4, 5], rgbs + [rgbs[1]] + rgbs, obs + [obs[1]] + obs)
+        assert np.allclose(np.stack(got[:2])[:, :6], want[:, :6], rtol=1e-3, atol=1e-4), t
+        assert [a[6] for a in got[:2]] == [1.0 if g >= 0.5 else 0.0 for g in want[:, 6]]
+
+
+def test_rolling_out_again_gives_the_same_bytes_and_dvc_sees_nothing_to_do(project):
+    repo, _ = project
+    before = (repo / "metrics/rollouts/tiny.json").read_bytes()
+    ran = stages_run(run(["dvc", "repro", "--force", "--single-item", "rollout@tiny"], repo).stdout)
+    assert ran == {"rollout@tiny"}
+    assert (repo / "metrics/rollouts/tiny.json").read_bytes() == before
+    assert stages_run(run(["dvc", "repro"], repo).stdout) == set()
+
+
 def test_explanations_of_the_headline_are_deterministic_and_consistent(project):
     repo, _ = project
     written = (repo / "metrics/explain/tiny.json").read_text()
@@ -271,7 +335,7 @@ def test_forced_refeaturize_with_identical_numbers_keeps_every_hash(project):
 def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(project):
     repo, _ = project
     ran, diff = repro_with(repo, False, **{"image.backbone": "vit"})  # left set: the next test does not care
-    assert ran == {"evaluate", "export@tiny", "explain@tiny", "plot@tiny"}
+    assert ran == {"evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
     assert "summary.json" in diff and "tiny.headline.pair" in diff
     assert len(diff.strip().splitlines()) <= 40, diff
 
@@ -366,4 +430,4 @@ def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(project):
     ran, _ = repro_with(repo, False, **{"state.rf.n_estimators": 6})
     # rf is the headline's regressor: its export and the hybrid fusions (which read it) re-run too
     assert ran == {"train_state@tiny-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf", "fuse_strategies@tiny-resnet",
-                   "fuse_strategies@tiny-vit", "evaluate", "export@tiny", "explain@tiny", "plot@tiny"}
+                   "fuse_strategies@tiny-vit", "evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}

@@ -26,21 +26,29 @@ target compensates), so it does not swing them off their path. Roll and pitch mo
 1 cm of a waypoint, so the fingers close and open level).
 
 Everything is seeded per (seed, episode): same params, same bytes.
+
+Closed loop: `Scene.run_policy(rng, policy)` rebuilds the world of the episode that `rng` seeds
+(object, target and camera poses, the per-episode lean factor: the draws `run_episode` makes)
+and lets `policy(rgb, state) -> action` choose every action, for the same `max_steps`, through
+the same `apply_action` and the same success rule (`LIFT_SUCCESS_M`) as the scripted episodes.
+`policy=None` plays the scene's own scripted policy (`ScriptedPolicy`), which reproduces the
+recorded episode's success. `run_lockstep` steps several such episodes (one Scene each) together,
+so that a policy can act on all of them in one batch.
 """
 
 from __future__ import annotations
 
 import math
 import multiprocessing
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as pb
 import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
-from ..contract import Episode, encode_image
+from ..contract import Episode, decode_image, encode_image
 
 CONTROL_HZ = 10
 PHYSICS_HZ = 240
@@ -49,6 +57,8 @@ MAX_STEP_YAW = 0.15  # rad per control step
 MAX_STEP_TILT = 0.06  # rad per control step, for each of roll and pitch
 TILT_MAX = 0.25  # rad: the typical most the wrist leans from top-down while moving (14 degrees)
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+LIFT_SUCCESS_M = 0.05  # an episode succeeds when the held object rose more than this above its start
+GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, 0.0
 
 
 @dataclass(frozen=True)
@@ -193,17 +203,18 @@ class Scene:
         euler = [0, -math.pi, yaw] if self.robot is KUKA else [math.pi, 0, yaw]
         return self.client.getQuaternionFromEuler(euler)
 
-    def _target_orn(self) -> tuple[float, ...]:
+    def _target_orn(self, yaw: float | None = None, tilt: np.ndarray | None = None) -> tuple[float, ...]:
         """The level orientation at the yaw target, turned by the tilt target about the gripper's
-        own axes: pitch about its y axis, then roll about its (new) x axis."""
-        roll, pitch = self.tilt_target
+        own axes: pitch about its y axis, then roll about its (new) x axis. `yaw`/`tilt` stand
+        in for the current targets (to look at the orientation an action would set)."""
+        roll, pitch = self.tilt_target if tilt is None else tilt
         c = self.client
-        return c.multiplyTransforms([0, 0, 0], self._level_orn(self.yaw_target),
+        return c.multiplyTransforms([0, 0, 0], self._level_orn(self.yaw_target if yaw is None else yaw),
                                     [0, 0, 0], c.getQuaternionFromEuler([roll, pitch, 0]))[1]
 
-    def _tip_offset(self) -> np.ndarray:
+    def _tip_offset(self, yaw: float | None = None, tilt: np.ndarray | None = None) -> np.ndarray:
         """World vector from the ee link to the fingertips' centre at the target orientation."""
-        rot = np.reshape(self.client.getMatrixFromQuaternion(self._target_orn()), (3, 3))
+        rot = np.reshape(self.client.getMatrixFromQuaternion(self._target_orn(yaw, tilt)), (3, 3))
         return rot[:, 2] * self.robot.tcp_drop
 
     def _lean(self, goal: np.ndarray, phase: int, most: float) -> np.ndarray:
@@ -238,11 +249,15 @@ class Scene:
                                     targetPositions=fingers.tolist(), forces=[r.finger_force] * len(fingers))
 
     # --- observation -----------------------------------------------------------------------
-    def _image(self) -> bytes:
+    def render(self) -> np.ndarray:
+        """The camera's HxWx3 uint8 frame now (rendering does not touch the physics)."""
         w = h = self.image_size
         rgba = self.client.getCameraImage(w, h, self.view, self.proj, renderer=pb.ER_TINY_RENDERER,
                                           flags=pb.ER_NO_SEGMENTATION_MASK)[2]
-        return encode_image(np.reshape(rgba, (h, w, 4))[:, :, :3])
+        return np.reshape(rgba, (h, w, 4))[:, :, :3]
+
+    def _image(self) -> bytes:
+        return encode_image(self.render())
 
     def _state(self) -> np.ndarray:
         c, r = self.client, self.robot
@@ -255,6 +270,54 @@ class Scene:
 
     def _obj_pos(self) -> np.ndarray:
         return np.array(self.client.getBasePositionAndOrientation(self.obj)[0])
+
+    def state(self) -> np.ndarray:
+        """The measured robot state (`state_names`), as episodes record it."""
+        return self._state()
+
+    def place_error(self) -> float:
+        """The object's horizontal distance to the place target now (m)."""
+        return float(np.linalg.norm(self._obj_pos()[:2] - self.target_xy))
+
+    # --- acting and scoring: shared by the scripted episodes and closed-loop rollouts -----
+    def start_episode(self, rng: np.random.Generator) -> ScriptedPolicy:
+        """Reset the world to the initial conditions of the episode `rng` seeds and return that
+        episode's scripted policy (which holds its per-episode lean and its noise streams).
+        Draws exactly what `run_episode` draws before its first step."""
+        # the wrist's noise and per-episode lean come from a child stream (spawning does not
+        # advance `rng`), so the scene and the xyz noise do not depend on how the wrist tilts
+        tilt_rng = rng.spawn(1)[0]
+        self._build(rng)
+        self._start_z = self._obj_pos()[2]
+        return ScriptedPolicy(self, rng, tilt_rng)
+
+    def apply_action(self, action) -> float:
+        """Play one control step of a raw action [dx, dy, dz, droll, dpitch, dyaw, gripper]: move
+        the end-effector targets by it (xyz in m; roll/pitch about the gripper's own axes and yaw
+        about the vertical, rad), set the gripper command (1 open, 0 closed; in between drives the
+        fingers part way), drive IK there and run the physics for one control period.
+        Returns the object's height above its start (m) afterwards."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (len(ACTION_NAMES),) or not np.isfinite(a).all():
+            raise ValueError(f"action must be {len(ACTION_NAMES)} finite numbers, got {a!r}")
+        self.yaw_target += float(a[5])
+        self.tilt_target = self.tilt_target + a[3:5]
+        self.ee_target = self.ee_target + a[:3]
+        self.gripper_cmd = float(a[6])
+        self._drive()
+        for _ in range(SUBSTEPS):
+            self.client.stepSimulation()
+        return self.lift()
+
+    def lift(self) -> float:
+        """The object's height above where it rested at the episode's start (m)."""
+        return float(self._obj_pos()[2] - self._start_z)
+
+    def outcome(self, lifted_max: float) -> dict:
+        """The scene's success rule: the object held more than `LIFT_SUCCESS_M` above its start
+        at some step; with the final horizontal distance from the object to the place target."""
+        return {"success": bool(lifted_max > LIFT_SUCCESS_M), "lift_m": round(float(lifted_max), 4),
+                "place_error_m": round(self.place_error(), 4)}
 
     # --- the scripted policy -------------------------------------------------------------
     def _plan(self, rng: np.random.Generator) -> list[tuple[np.ndarray, float, float, int]]:
@@ -280,50 +343,20 @@ class Scene:
         ]
 
     def run_episode(self, rng: np.random.Generator) -> Episode:
-        # the wrist's noise and per-episode lean come from a child stream (spawning does not
-        # advance `rng`), so the scene and the xyz noise do not depend on how the wrist tilts
-        tilt_rng = rng.spawn(1)[0]
-        self._build(rng)
-        c = self.client
-        plan = self._plan(rng)
-        most_lean = TILT_MAX * float(tilt_rng.uniform(0.8, 1.2))  # this operator's habit
+        """One scripted episode, recorded: the observation before each action, then the action."""
+        script = self.start_episode(rng)
         images, states, actions = [], [], []
         lifted_max = 0.0
-        start_z = self._obj_pos()[2]
-        phase, held = 0, 0
-        while len(actions) < self.max_steps and phase < len(plan):
-            goal, yaw, grip, hold = plan[phase]
+        while len(actions) < self.max_steps:
+            action = script.next_action()  # computing it leaves the world as it is
+            if action is None:
+                break
             images.append(self._image())
             states.append(self._state())
-            step = self.robot.max_step_xyz
-            # the wrist's noise stops within 1 cm of a waypoint, so the fingers close and open level
-            moving = bool(np.linalg.norm(goal - self.ee_target - self._tip_offset()) > 0.01)
-            dyaw = float(np.clip(yaw - self.yaw_target, -MAX_STEP_YAW, MAX_STEP_YAW))
-            lean = self._lean(goal, phase, most_lean)
-            dtilt = np.clip(lean - self.tilt_target, -MAX_STEP_TILT, MAX_STEP_TILT)
-            dtilt = dtilt + tilt_rng.normal(0, self.noise * MAX_STEP_TILT, 2) * moving
-            self.yaw_target += dyaw
-            self.tilt_target = self.tilt_target + dtilt
-            # xyz chases the fingertips' goal at the new orientation, so leaning the wrist
-            # does not swing the fingertips off their path
-            delta = np.clip(goal - self._tip_offset() - self.ee_target, -step, step)
-            delta = delta + rng.normal(0, self.noise * step, 3) * (np.abs(delta) > 1e-3).any()
-            action = np.array([*delta, *dtilt, dyaw, grip], dtype=np.float32)
-            actions.append(action)
-            self.ee_target = self.ee_target + delta
-            self.gripper_cmd = grip
-            self._drive()
-            for _ in range(SUBSTEPS):
-                c.stepSimulation()
-            if phase >= 3 and grip == 0.0:
-                lifted_max = max(lifted_max, self._obj_pos()[2] - start_z)
-            reached = (np.linalg.norm(goal - self._tip_offset() - self.ee_target) < 0.01
-                       and abs(yaw - self.yaw_target) < 0.02
-                       and np.abs(self._lean(goal, phase, most_lean) - self.tilt_target).max() < MAX_STEP_TILT)
-            held = held + 1 if reached else 0
-            if reached and held > hold:
-                phase, held = phase + 1, 0
-        place_error = float(np.linalg.norm(self._obj_pos()[:2] - self.target_xy))
+            actions.append(action.astype(np.float32))
+            lift = self.apply_action(action)
+            if script.phase >= 3 and action[6] == GRIPPER_CLOSED:  # lifting, carrying, lowering
+                lifted_max = max(lifted_max, lift)
         return Episode(
             images=images,
             state=np.stack(states),
@@ -331,10 +364,165 @@ class Scene:
             instruction="pick up the block and drop it in the tray" if self.scene == "kuka"
             else "put the cube on the disc",
             source_split="train",
-            info={"success": bool(lifted_max > 0.05), "lift_m": round(float(lifted_max), 4),
-                  "place_error_m": round(place_error, 4), "completed_plan": phase == len(plan)},
+            info={**self.outcome(lifted_max), "completed_plan": script.done},
         )
 
+    def run_policy(self, rng: np.random.Generator, policy: Callable | None = None, *,
+                   images: bool = True, keep_frames: bool = False) -> Rollout:
+        """Closed loop from the initial conditions of the episode `rng` seeds (give it
+        `episode_rng(seed, index)` for fetch's episode `index`), for at most `max_steps` steps.
+
+        `policy(rgb, state)` gets the frame as fetch records it (JPEG-encoded and decoded,
+        HxWx3 uint8; None when `images` is False, which skips rendering) and the measured state,
+        and returns a raw action (7,) for `apply_action`, or None to stop early. `policy=None`
+        plays the scripted policy, which stops when its plan is done.
+        A step's lift counts toward success while the gripper command is closed (< 0.5).
+        `keep_frames` keeps each observed frame and one after the last step."""
+        batch = None if policy is None else (lambda which, rgbs, states: [policy(rgbs[0], states[0])])
+        return run_lockstep([self], [rng], batch, images=images, keep_frames=[keep_frames])[0]
+
+
+def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: Callable | None = None, *,
+                 images: bool | list[bool] = True, keep_frames: list[bool] | None = None) -> list[Rollout]:
+    """`Scene.run_policy` for several episodes at once, one scene (PyBullet world) each, stepped
+    together so that a policy can act on all of them in one batch: `policy(which, rgbs, states)`
+    gets the indices (into `scenes`) of the episodes still running and their observations, and
+    returns one action (or None: that episode stops) for each. Each episode's outcome is what
+    `run_policy` on its own gives with the same actions. `policy=None`: each scene's scripted
+    policy. `images` (one for all, or one per scene): whether that episode's frames are rendered
+    for the policy (its rgb is None otherwise)."""
+    if len(scenes) != len(rngs) or len({id(s) for s in scenes}) != len(scenes):
+        raise ValueError("one distinct scene per episode")
+    keep = list(keep_frames) if keep_frames is not None else [False] * len(scenes)
+    render = list(images) if isinstance(images, (list, tuple)) else [bool(images)] * len(scenes)
+    if len(keep) != len(scenes) or len(render) != len(scenes):
+        raise ValueError("images and keep_frames need one entry per scene")
+    loops = [_ClosedLoop(scene, rng, k) for scene, rng, k in zip(scenes, rngs, keep)]
+    active = list(range(len(loops)))
+    while active:
+        observed = [loops[i].observe(render[i]) for i in active]
+        rgbs, states = [o[0] for o in observed], [o[1] for o in observed]
+        if policy is None:
+            actions = [loops[i].script(rgb, state) for i, rgb, state in zip(active, rgbs, states)]
+        else:
+            actions = list(policy(list(active), rgbs, states))
+            if len(actions) != len(active):
+                raise ValueError(f"the policy gave {len(actions)} actions for {len(active)} episodes")
+        for i, action in zip(active, actions):
+            loops[i].act(action)
+        active = [i for i in active if not loops[i].finished]
+    return [loop.result(scripted=policy is None) for loop in loops]
+
+
+class _ClosedLoop:
+    """One closed-loop episode on its scene: observations, actions through `apply_action`, and
+    the scene's success rule, with a step's lift counting while the gripper command is closed."""
+
+    def __init__(self, scene: Scene, rng: np.random.Generator, keep_frames: bool):
+        self.scene, self.keep_frames = scene, keep_frames
+        self.script = scene.start_episode(rng)
+        self.frames, self.actions = [], []
+        self.lifted_max, self.lift_step = 0.0, None
+        self.finished = scene.max_steps <= 0
+        self._rgb = None
+
+    def observe(self, images: bool) -> tuple[np.ndarray | None, np.ndarray]:
+        s = self.scene
+        self._rgb = decode_image(s._image()) if images or self.keep_frames else None
+        return (self._rgb if images else None), s._state()
+
+    def act(self, action) -> None:
+        if action is None:
+            self.finished = True
+            return
+        if self.keep_frames:
+            self.frames.append(self._rgb)
+        action = np.asarray(action, dtype=np.float64)
+        self.actions.append(action.astype(np.float32))
+        lift = self.scene.apply_action(action)
+        if self.scene.gripper_cmd < 0.5:
+            self.lifted_max = max(self.lifted_max, lift)
+            if self.lift_step is None and lift > LIFT_SUCCESS_M:
+                self.lift_step = len(self.actions)
+        self.finished = len(self.actions) >= self.scene.max_steps
+
+    def result(self, scripted: bool) -> Rollout:
+        s = self.scene
+        if self.keep_frames:
+            self.frames.append(decode_image(s._image()))
+        info = s.outcome(self.lifted_max)
+        return Rollout(success=info["success"], lift_m=info["lift_m"], place_error_m=info["place_error_m"],
+                       steps=len(self.actions), steps_to_lift=self.lift_step,
+                       action=np.stack(self.actions) if self.actions else np.zeros((0, len(ACTION_NAMES)), np.float32),
+                       frames=self.frames, completed_plan=self.script.done if scripted else None)
+
+
+@dataclass
+class Rollout:
+    """One closed-loop episode's outcome (`Scene.run_policy`)."""
+
+    success: bool  # the scene's rule: the held object rose more than LIFT_SUCCESS_M
+    lift_m: float  # the most it rose while the gripper was closed
+    place_error_m: float  # final horizontal distance from the object to the place target
+    steps: int  # actions played
+    steps_to_lift: int | None  # actions played when it first rose more than LIFT_SUCCESS_M
+    action: np.ndarray  # (steps, 7) float32, as played
+    frames: list = field(default_factory=list)  # with keep_frames: observed frames and the last
+    completed_plan: bool | None = None  # the scripted policy only
+
+
+class ScriptedPolicy:
+    """The scene's scripted noisy pick-and-place for one episode (made by `Scene.start_episode`):
+    waypoints through `Scene._plan`, a per-episode lean, xyz noise from the episode's stream
+    and wrist noise from its child stream. `next_action()` gives the next raw action (float64)
+    or None when the plan is done; call it once per step, before `apply_action`."""
+
+    def __init__(self, scene: Scene, rng: np.random.Generator, tilt_rng: np.random.Generator):
+        self.scene, self.rng, self.tilt_rng = scene, rng, tilt_rng
+        self.plan = scene._plan(rng)
+        self.most_lean = TILT_MAX * float(tilt_rng.uniform(0.8, 1.2))  # this operator's habit
+        self.phase, self.held = 0, 0
+        self._acted = False
+
+    @property
+    def done(self) -> bool:
+        return self.phase >= len(self.plan)
+
+    def _advance(self) -> None:
+        """After a step: hold at the waypoint reached, or move on to the next."""
+        s = self.scene
+        goal, yaw, _, hold = self.plan[self.phase]
+        reached = (np.linalg.norm(goal - s._tip_offset() - s.ee_target) < 0.01
+                   and abs(yaw - s.yaw_target) < 0.02
+                   and np.abs(s._lean(goal, self.phase, self.most_lean) - s.tilt_target).max() < MAX_STEP_TILT)
+        self.held = self.held + 1 if reached else 0
+        if reached and self.held > hold:
+            self.phase, self.held = self.phase + 1, 0
+
+    def next_action(self) -> np.ndarray | None:
+        if self._acted:
+            self._advance()
+        if self.done:
+            return None
+        s = self.scene
+        goal, yaw, grip, _ = self.plan[self.phase]
+        step = s.robot.max_step_xyz
+        # the wrist's noise stops within 1 cm of a waypoint, so the fingers close and open level
+        moving = bool(np.linalg.norm(goal - s.ee_target - s._tip_offset()) > 0.01)
+        dyaw = float(np.clip(yaw - s.yaw_target, -MAX_STEP_YAW, MAX_STEP_YAW))
+        lean = s._lean(goal, self.phase, self.most_lean)
+        dtilt = np.clip(lean - s.tilt_target, -MAX_STEP_TILT, MAX_STEP_TILT)
+        dtilt = dtilt + self.tilt_rng.normal(0, s.noise * MAX_STEP_TILT, 2) * moving
+        # xyz chases the fingertips' goal at the new orientation, so leaning the wrist
+        # does not swing the fingertips off their path
+        yaw_next, tilt_next = s.yaw_target + dyaw, s.tilt_target + dtilt
+        delta = np.clip(goal - s._tip_offset(yaw_next, tilt_next) - s.ee_target, -step, step)
+        delta = delta + self.rng.normal(0, s.noise * step, 3) * (np.abs(delta) > 1e-3).any()
+        self._acted = True
+        return np.array([*delta, *dtilt, dyaw, grip], dtype=np.float64)
+
+    def __call__(self, rgb, state) -> np.ndarray | None:
+        return self.next_action()
 
 def _wrap(angle: float, period: float) -> float:
     """The equivalent turn of smallest size, for an object symmetric under `period`."""
@@ -366,10 +554,25 @@ def _init_worker(scene: str, image_size: int, max_steps: int, action_noise: floa
     _worker_scene = Scene(scene, image_size, max_steps, action_noise)
 
 
+def episode_rng(seed: int, index: int) -> np.random.Generator:
+    """The stream that seeds episode `index` of a sim dataset with `seed`."""
+    return np.random.default_rng([seed, index])
+
+
+def source_id(scene: str, seed: int, index: int) -> str:
+    return f"{scene}-{seed}-{index}"
+
+
+def parse_source_id(sid: str) -> tuple[str, int, int]:
+    """(scene, seed, index) of a sim episode's `source_id`."""
+    scene, seed, index = sid.rsplit("-", 2)
+    return scene, int(seed), int(index)
+
+
 def _run_one(args: tuple[int, int, str]) -> Episode:
     seed, index, scene = args
-    ep = _worker_scene.run_episode(np.random.default_rng([seed, index]))
-    ep.source_id = f"{scene}-{seed}-{index}"
+    ep = _worker_scene.run_episode(episode_rng(seed, index))
+    ep.source_id = source_id(scene, seed, index)
     return ep
 
 

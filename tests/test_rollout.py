@@ -1,0 +1,129 @@
+"""Closed-loop rollouts: the scripted policy through the new path reproduces fetch's episodes,
+rollouts are deterministic, the Wilson interval is right (the stage on a tiny trained pipeline:
+tests/test_pipeline.py)."""
+
+import json
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+
+def sim_cfg(scene, episodes, **kw):
+    base = dict(source="sim", scene=scene, episodes=episodes, max_steps=45, image_size=32, action_noise=0.1, seed=3)
+    return SimpleNamespace(**{**base, **kw})
+
+
+@pytest.mark.parametrize("scene", ["kuka", "bridge"])
+def test_scripted_policy_through_the_closed_loop_reproduces_fetch(scene):
+    from dmlram.sources.sim import Scene, episode_rng, iter_sim_episodes
+
+    cfg = sim_cfg(scene, 5)
+    recorded = list(iter_sim_episodes(cfg))
+    world = Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise)
+    try:
+        for i, ep in enumerate(recorded):
+            # rendering touches no physics: with or without frames the same episode
+            r = world.run_policy(episode_rng(cfg.seed, i), None, images=i == 0)
+            assert r.success == ep.info["success"], (scene, i)
+            assert r.lift_m == ep.info["lift_m"] and r.place_error_m == ep.info["place_error_m"], (scene, i)
+            assert r.completed_plan == ep.info["completed_plan"] and r.steps == len(ep.action)
+            assert r.action.tobytes() == ep.action.tobytes(), (scene, i)
+            assert (r.steps_to_lift is not None) == r.success
+    finally:
+        world.close()
+    if scene == "kuka":  # seed 3 has a failed grasp among its first episodes: both outcomes are checked
+        assert {ep.info["success"] for ep in recorded} == {True, False}
+
+
+def test_a_callback_policy_drives_the_scene_and_is_deterministic():
+    from dmlram.sources.sim import Scene, episode_rng
+
+    world = Scene("bridge", 32, 10, 0.1)
+    seen = []
+
+    def down_and_close(rgb, state):
+        seen.append((rgb.shape, rgb.dtype, state.shape))
+        return np.array([0.0, 0.0, -0.01, 0.0, 0.0, 0.0, 0.0 if len(seen) % 10 > 5 else 1.0])
+
+    try:
+        a = world.run_policy(episode_rng(0, 1), down_and_close, keep_frames=True)
+        b = world.run_policy(episode_rng(0, 1), down_and_close, keep_frames=True)
+        other = world.run_policy(episode_rng(0, 2), down_and_close)
+    finally:
+        world.close()
+    assert len(seen) == 30
+    assert seen[0] == ((32, 32, 3), np.uint8, (28,))
+    assert a.steps == 10 and len(a.frames) == 11  # every observation and the one after the last step
+    assert (a.success, a.lift_m, a.place_error_m) == (b.success, b.lift_m, b.place_error_m)
+    assert all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames))
+    assert a.place_error_m != other.place_error_m  # another episode's initial conditions
+
+
+def test_wilson_interval():
+    from dmlram.rollout import wilson_interval
+
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and math.isclose(hi, 1.959964 ** 2 / (10 + 1.959964 ** 2), rel_tol=1e-6)  # 0.2775
+    lo, hi = wilson_interval(5, 10)
+    assert math.isclose(lo, 0.2366, abs_tol=1e-4) and math.isclose(hi, 0.7634, abs_tol=1e-4)
+    for n in (1, 7, 40):
+        for k in range(n + 1):
+            lo, hi = wilson_interval(k, n)
+            assert 0 <= lo <= k / n <= hi <= 1
+            mlo, mhi = wilson_interval(n - k, n)
+            assert math.isclose(lo, 1 - mhi, abs_tol=1e-12) and math.isclose(hi, 1 - mlo, abs_tol=1e-12)
+    assert np.diff(wilson_interval(7, 10)) > np.diff(wilson_interval(70, 100))
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_gripper_threshold_and_summary():
+    from dmlram.rollout import summarize, to_command
+
+    assert to_command([0.01, 0, 0, 0, 0, 0, 0.7])[6] == 1.0 and to_command([0, 0, 0, 0, 0, 0, 0.49])[6] == 0.0
+    assert to_command([0.01, 0, 0, 0, 0, 0, 0.5])[0] == 0.01
+    rows = [{"source_id": f"s{i}", "success": s, "steps_to_success": t, "final_distance_m": d, "recorded_success": s}
+            for i, (s, t, d) in enumerate([(True, 20, 0.01), (False, None, 0.2), (True, 24, 0.03)])]
+    out = summarize(rows)
+    assert out["successes"] == 2 and out["success_rate"] == round(2 / 3, 4) and out["mean_steps_to_success"] == 22
+    assert out["final_distance_m"]["median"] == 0.03 and out["reproduces_recorded"] and out["mismatches"] == []
+
+
+def test_a_non_sim_dataset_gets_files_saying_rollouts_are_not_available(tmp_path):
+    from dmlram.rollout import write_unavailable
+
+    write_unavailable("bridge_debug", "rlds", tmp_path / "r.json", tmp_path / "r.png")
+    out = json.loads((tmp_path / "r.json").read_text())["bridge_debug"]
+    assert out["available"] is False and "sim" in out["reason"]
+    assert (tmp_path / "r.png").stat().st_size > 1000
+
+
+def test_stale_data_are_refused(tmp_path, monkeypatch):
+    """Test episodes map through meta.json's source_id; data fetched with another seed stop the stage."""
+    from dmlram.errors import ContractError
+    from dmlram.rollout import held_out_episodes
+
+    monkeypatch.chdir(tmp_path)
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    Path("data/windows/d").mkdir(parents=True)
+    Path("data/raw/d").mkdir(parents=True)
+    pq.write_table(pa.table({"episode": [0, 0, 1, 2], "split": ["train", "train", "test", "test"]}),
+                   "data/windows/d/windows.parquet")
+    # episode 1 of the dataset is fetch's index 3: index 1 was dropped
+    info = [{"episode": 0, "source_id": "bridge-0-0", "success": True},
+            {"episode": 1, "source_id": "bridge-0-3", "success": False},
+            {"episode": 2, "source_id": "bridge-0-4", "success": True}]
+    Path("data/raw/d/meta.json").write_text(json.dumps({"source": "sim", "image_shape": [32, 32, 3],
+                                                        "episode_info": info}))
+    eps = held_out_episodes("d", sim_cfg("bridge", 5, seed=0))
+    assert [(e.episode, e.index, e.recorded_success) for e in eps] == [(1, 3, False), (2, 4, True)]
+    with pytest.raises(ContractError, match="seed"):
+        held_out_episodes("d", sim_cfg("bridge", 5, seed=1))
+    with pytest.raises(ContractError, match="px"):
+        held_out_episodes("d", sim_cfg("bridge", 5, seed=0, image_size=64))
