@@ -11,7 +11,7 @@ data:
     scene: kuka
     episodes: 36
     max_steps: 40
-    image_size: 224
+    image_size: 128
     action_noise: 0.1
     seed: 0
   sim_bridge:                   # PyBullet Franka Panda tabletop pick-and-place (like BridgeData)
@@ -19,7 +19,7 @@ data:
     scene: bridge
     episodes: 36
     max_steps: 40
-    image_size: 224
+    image_size: 128
     action_noise: 0.1
     seed: 0
   bridge:                       # Open X-Embodiment bridge 0.1.0 (not run by default)
@@ -96,7 +96,7 @@ state:
 
 fusion:
   compare: [late, early, hybrid] # late = the paper's; early and hybrid: see src/dmlram/fusion.py
-  hidden: 128                   # early fusion's layer width
+  hidden: 64                    # early fusion's layer width
   dropout: 0.1
   projection: 8                 # hybrid: width of the embedding and state projections
   channels: 16

@@ -22,10 +22,11 @@ def main() -> None:
     metrics, summary, twins = {}, {"headline": layout.pair(*headline)}, {}
     for d in params.datasets:
         windows = read_windows(layout.windows_dir(d))
-        preds, weights = {"image": {}, "state": {}, "fusion": {}}, {}
+        preds, weights, precision = {"image": {}, "state": {}, "fusion": {}}, {}, {}
         for b in params.image.compare:
             preds["image"][b], info = read_preds(layout.preds_path(d, layout.image_model(b)), windows)
             weights[b] = weights_label(info["features"])
+            precision[b] = f"{info['features']['precision']} on {info['features']['device']}"
         for r in params.state.compare:
             preds["state"][r], _ = read_preds(layout.preds_path(d, layout.state_model(r)), windows)
         for b in params.image.compare:
@@ -37,6 +38,7 @@ def main() -> None:
             for b in params.image.compare}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed)
+        metrics[d]["precision"] = precision  # hardware is an input: bf16 and fp32 differ slightly
         summary[d] = compact_summary(metrics[d])
         twins[d] = paper_counterpart(read_meta(layout.steps_path(d)))
     write_json(layout.METRICS_FULL, metrics)
