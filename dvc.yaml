@@ -367,6 +367,7 @@ stages:
       - src/dmlram/fusion.py
       - src/dmlram/image_model.py
       - src/dmlram/predictor.py
+      - src/dmlram/plots.py
       - src/dmlram/progress.py
       - src/dmlram/rollout.py
       - src/dmlram/training.py
@@ -410,6 +411,7 @@ stages:
       - src/dmlram/features.py
       - src/dmlram/fusion.py
       - src/dmlram/image_model.py
+      - src/dmlram/plots.py
       - src/dmlram/progress.py
       - src/dmlram/training.py
       - src/dmlram/windows.py

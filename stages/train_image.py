@@ -1,5 +1,7 @@
 """train_image@D-B: the image head on backbone B's features, out-of-fold on train, refit for val/test."""
 
+import torch
+
 from dmlram import layout
 from dmlram.cli import stage_main, stage_setup
 from dmlram.crossfit import crossfit, write_preds
@@ -14,6 +16,10 @@ from dmlram.windows import read_windows
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset", "backbone")
     d, name = args.dataset, layout.image_model(args.backbone)
+    # As in fuse: with two threads, re-runs of the same stage differed in the last bits (seen on
+    # the default run: other image-head predictions, other early-stopping epochs); one thread is
+    # bitwise reproducible and the head is small.
+    torch.set_num_threads(1)
     windows = read_windows(layout.windows_dir(d))
     features = layout.features_path(d, args.backbone)
     emb, feat_info = read_features(features)

@@ -11,8 +11,8 @@ from dmlram.embedder import Embedder, featurize
 from dmlram.features import read_features
 from dmlram.fusion import EarlyFusionModel, EarlyFusionNet, HybridFusionModel, HybridFusionNet
 from dmlram.image_model import ImageModel
-from dmlram.state_models import StateModel, state_features
-from dmlram.windows import build_windows
+from dmlram.state_models import StateModel
+from dmlram.windows import build_windows, state_features
 
 from conftest import section
 

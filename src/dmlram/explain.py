@@ -52,8 +52,9 @@ import numpy as np
 import torch
 
 from . import layout, timing
-from .atomic import atomic_path, write_json
+from .atomic import write_json
 from .errors import ContractError
+from .plots import pyplot, save_figure
 
 log = logging.getLogger(__name__)
 
@@ -411,24 +412,10 @@ def read_frames(steps_path, frame_rows: np.ndarray) -> np.ndarray:
 
 # --- plots ----------------------------------------------------------------------------------------
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path) -> None:
-    plt = _plt()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
 
 
 def plot_modalities(result: dict, title: str, out_png) -> None:
-    plt = _plt()
+    plt = pyplot()
     mse = result["mse"]
     dims = list(mse["intact"]["per_dimension"])
     labels = dims + ["mean"]
@@ -446,11 +433,11 @@ def plot_modalities(result: dict, title: str, out_png) -> None:
     ax.set_title(title, fontsize=9)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=7)
-    _save(fig, out_png)
+    save_figure(fig, out_png)
 
 
 def plot_state_importance(result: dict, title: str, out_png) -> None:
-    plt = _plt()
+    plt = pyplot()
     groups = result["ranking"][::-1]  # the most important on top
     g = result["groups"]
     y = np.arange(len(groups))
@@ -467,12 +454,12 @@ def plot_state_importance(result: dict, title: str, out_png) -> None:
     ax.set_title(title, fontsize=9)
     ax.grid(axis="x", alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
-    _save(fig, out_png)
+    save_figure(fig, out_png)
 
 
 def plot_saliency(frames: np.ndarray, maps: np.ndarray, labels: list[str], title: str, out_png) -> None:
     """One row per window: frames t-2, t-1, t and |attribution| over frame t (99th percentile = 1)."""
-    plt = _plt()
+    plt = pyplot()
     k, n_frames = frames.shape[:2]
     cols = n_frames + 1
     fig, axes = plt.subplots(k, cols, figsize=(2.1 * cols, 2.2 * k), squeeze=False)
@@ -493,7 +480,7 @@ def plot_saliency(frames: np.ndarray, maps: np.ndarray, labels: list[str], title
             ax.set_yticks([])
     fig.colorbar(im, ax=axes[:, -1].tolist(), shrink=0.6, label="relative attribution")
     fig.suptitle(title, fontsize=9)
-    _save(fig, out_png)
+    save_figure(fig, out_png)
 
 
 # --- the stage ------------------------------------------------------------------------------------

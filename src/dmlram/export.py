@@ -11,7 +11,8 @@ import shutil
 
 from . import layout
 from .atomic import atomic_path
-from .crossfit import read_preds
+from .contract import file_metadata
+from .crossfit import META_KEY as PREDS_META_KEY
 from .errors import ContractError
 
 MANIFEST = "headline.json"
@@ -23,10 +24,11 @@ def export_headline(folder, *, dataset: str, backbone: str, regressor: str, norm
     sources = {"image_head": layout.model_path(dataset, layout.image_model(backbone)),
                "state_model": layout.model_path(dataset, layout.state_model(regressor)),
                "fusion": layout.model_path(dataset, layout.fusion_model(backbone, regressor))}
-    for path in sources.values():
+    image_preds = layout.preds_path(dataset, layout.image_model(backbone))
+    for path in (*sources.values(), image_preds):
         if not path.is_file():
             raise ContractError(f"{path}: not found; run `dvc repro` (a train stage writes it)")
-    _, image_info = read_preds(layout.preds_path(dataset, layout.image_model(backbone)))
+    image_info = file_metadata(image_preds, PREDS_META_KEY)  # the features the head was trained on
     manifest = {
         "dataset": dataset, "backbone": backbone, "regressor": regressor,
         "features": image_info["features"], "frames": norm["frames"],

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import Fitted, SavedModule, fit, predict, robust_standardiser
+from .training import Fitted, SavedModule, fit, predict, project_frames, robust_standardiser
 from .windows import FRAMES, Windows
 
 
@@ -116,9 +116,7 @@ class EarlyFusionModel:
         self.hp = hp
 
     def _forward(self, model: EarlyFusionNet, idx: np.ndarray) -> torch.Tensor:
-        rows = torch.from_numpy(self.rows[idx])
-        uniq, inverse = torch.unique(rows, return_inverse=True)  # each distinct frame projected once
-        z = model.project((self.emb[uniq] - model.mean) / model.std)[inverse].flatten(1)
+        z = project_frames(model.project, model.mean, model.std, self.emb, self.rows[idx])
         return model.mlp(torch.cat([z, model.state(self.state[torch.from_numpy(np.asarray(idx))])], dim=1))
 
     def fit(self, train_rows, val_rows, seed) -> Fitted:

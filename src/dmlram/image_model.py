@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import Fitted, SavedModule, fit, predict, robust_standardiser
+from .training import Fitted, SavedModule, fit, predict, project_frames, robust_standardiser
 from .windows import FRAMES, Windows
 
 
@@ -41,10 +41,7 @@ class ImageModel:
         self.hp = hp
 
     def _forward(self, model: ImageHead, idx: np.ndarray) -> torch.Tensor:
-        rows = torch.from_numpy(self.rows[idx])
-        uniq, inverse = torch.unique(rows, return_inverse=True)  # each distinct frame projected once
-        z = model.project((self.emb[uniq] - model.mean) / model.std)
-        return model.mlp(z[inverse].flatten(1))
+        return model.mlp(project_frames(model.project, model.mean, model.std, self.emb, self.rows[idx]))
 
     def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
         torch.manual_seed(seed)

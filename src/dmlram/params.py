@@ -191,7 +191,6 @@ class FusionParams(_Strict):
     patience: PosInt
     batch_size: PosInt
 
-
     @model_validator(mode="after")
     def _check(self):
         _unique("fusion.compare", self.compare)

@@ -1,11 +1,8 @@
-"""Figures: the episodes contact sheet and the paper's Figures 2-4 (bar charts per model)."""
+"""Figures: the episodes contact sheet and the paper's Figures 2-4 (bar charts per model), and
+the figure plumbing every stage that draws shares (`pyplot`, `save_figure`)."""
 
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")  # no screen here or in CI
-import matplotlib.pyplot as plt
 import numpy as np
 import pyarrow.parquet as pq
 
@@ -13,14 +10,27 @@ from .atomic import atomic_path
 from .contract import decode_image
 
 
-def _save(fig, path) -> None:
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (no screen here or in CI), imported on first use so
+    that importing this module costs a stage nothing until it draws."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path) -> None:
+    """Write a figure as PNG atomically, then free it."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    pyplot().close(fig)
 
 
 def contact_sheet(steps_path, meta: dict, out_png, episodes: int = 4, frames: int = 6) -> None:
     """A grid: one row per episode (the first few), `frames` evenly spaced steps across it."""
+    plt = pyplot()
     table = pq.read_table(steps_path, columns=["episode", "step"])
     ep, step = table["episode"].to_numpy(), table["step"].to_numpy()
     chosen = np.unique(ep)[:episodes]
@@ -44,7 +54,7 @@ def contact_sheet(steps_path, meta: dict, out_png, episodes: int = 4, frames: in
             label += " ok" if info[int(e)]["success"] else " failed"
         axes[r][0].text(-0.1, 0.5, label, transform=axes[r][0].transAxes, ha="right", va="center", fontsize=8)
     fig.suptitle(f"{meta['dataset']}: first {len(rows)} episodes ({meta['source']})", fontsize=9)
-    _save(fig, out_png)
+    save_figure(fig, out_png)
 
 
 METRICS = ("mse", "mae", "rmse")
@@ -56,6 +66,7 @@ FIGURES = {"image": ("fig2_image_models.png", "Figure 2: image models"),
 
 def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str | None = None) -> None:
     """MSE, MAE, RMSE per model of `group` with 95% intervals; the baselines as dashed lines."""
+    plt = pyplot()
     models = list(result[group])
     fig, axes = plt.subplots(1, 3, figsize=(4.2 * 3, 3.8))
     colours = plt.get_cmap("tab10")
@@ -86,11 +97,12 @@ def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str |
         title += f"\nbackbone weights: {weights}; hatched = the same architecture with random weights"
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    _save(fig, out_png)
+    save_figure(fig, out_png)
 
 
 def pred_vs_actual(actual: np.ndarray, predicted: np.ndarray, names: list[str], title: str, out_png) -> None:
     cols = min(4, len(names))
+    plt = pyplot()
     rows = int(np.ceil(len(names) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.8 * rows), squeeze=False)
     for i, name in enumerate(names):
@@ -106,4 +118,4 @@ def pred_vs_actual(actual: np.ndarray, predicted: np.ndarray, names: list[str], 
         axes[j // cols][j % cols].axis("off")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    _save(fig, out_png)
+    save_figure(fig, out_png)

@@ -45,8 +45,9 @@ from pathlib import Path
 import numpy as np
 
 from . import layout
-from .atomic import atomic_path, write_json
+from .atomic import write_json
 from .errors import ContractError
+from .plots import pyplot, save_figure
 
 log = logging.getLogger(__name__)
 
@@ -398,35 +399,21 @@ def write_unavailable(dataset: str, source: str, json_path=None, png_path=None) 
               "so closed-loop rollouts are only available for sim datasets")
     write_json(rollouts_path(dataset) if json_path is None else json_path,
                {dataset: {"available": False, "reason": reason}})
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 1.4))
     ax.axis("off")
     ax.text(0.5, 0.5, f"{dataset}: closed-loop rollouts not available\n(recorded {source} data, no simulator)",
             ha="center", va="center", fontsize=10)
-    _save(fig, rollouts_plot_path(dataset) if png_path is None else png_path)
+    save_figure(fig, rollouts_plot_path(dataset) if png_path is None else png_path)
 
 
 # --- figures -----------------------------------------------------------------------------
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")  # no screen here or in CI
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path) -> None:
-    plt = _pyplot()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
 
 
 def plot_rollouts(dataset: str, summary: dict, film: dict | None, out_png, frames: int = FILM_FRAMES) -> None:
     """Success rate per policy with its 95% Wilson interval (bars), and a filmstrip of `frames`
     evenly spaced frames of one rollout (the headline's, when run)."""
-    plt = _pyplot()
+    plt = pyplot()
     names = [n for n in POLICIES if n in summary] + [n for n in summary if n not in POLICIES]
     has_film = bool(film and film["frames"])
     fig = plt.figure(figsize=(1.7 * frames, 5.6 if has_film else 3.4))
@@ -471,4 +458,4 @@ def plot_rollouts(dataset: str, summary: dict, film: dict | None, out_png, frame
         fig.text((first.x0 + last.x1) / 2, first.y0 - 0.02, f"{film['policy']} policy from the initial conditions "
                  f"of {film['source_id']}: {outcome}, final distance to target {100 * film['final_distance_m']:.1f} cm",
                  ha="center", va="top", fontsize=8)
-    _save(fig, out_png)
+    save_figure(fig, out_png)

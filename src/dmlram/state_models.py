@@ -16,7 +16,7 @@ from sklearn.multioutput import MultiOutputRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from .windows import Windows, state_features  # noqa: F401 (re-exported)
+from .windows import Windows, state_features
 
 
 def make_regressor(name: str, state_params, seed: int):

@@ -40,6 +40,14 @@ def robust_standardiser(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return x.mean(0), std.clamp_min(0.1 * float(std.median().clamp_min(1e-8)))
 
 
+def project_frames(project: nn.Module, mean: torch.Tensor, std: torch.Tensor, embeddings: torch.Tensor,
+                   frame_rows: np.ndarray) -> torch.Tensor:
+    """(B, FRAMES * width): `project` over the standardised embeddings of each window's frames,
+    each distinct frame of the batch computed once (consecutive windows share two of three)."""
+    uniq, inverse = torch.unique(torch.from_numpy(frame_rows), return_inverse=True)
+    return project((embeddings[uniq] - mean) / std)[inverse].flatten(1)
+
+
 @dataclass
 class Fitted:
     model: nn.Module
