@@ -75,6 +75,7 @@ stages:
       - src/dmlram/timing.py
       - src/dmlram/backbones.py
       - src/dmlram/embedder.py
+      - src/dmlram/inference.py
       - src/dmlram/features.py
       - src/dmlram/progress.py
       - data/raw/${item.dataset}
@@ -84,6 +85,7 @@ stages:
       - image.input_size
       - image.precision
       - image.device
+      - image.compile
       - image.batch_size
     outs:
       - data/features/${item.dataset}/${item.backbone}.parquet
@@ -237,6 +239,7 @@ stages:
       - src/dmlram/layout.py
       - src/dmlram/params.py
       - src/dmlram/timing.py
+      - src/dmlram/features.py
       - src/dmlram/crossfit.py
       - src/dmlram/metrics.py
       - src/dmlram/report.py
@@ -362,6 +365,7 @@ stages:
       - src/dmlram/backbones.py
       - src/dmlram/crossfit.py
       - src/dmlram/embedder.py
+      - src/dmlram/inference.py
       - src/dmlram/export.py
       - src/dmlram/features.py
       - src/dmlram/fusion.py
@@ -406,6 +410,7 @@ stages:
       - src/dmlram/backbones.py
       - src/dmlram/crossfit.py
       - src/dmlram/embedder.py
+      - src/dmlram/inference.py
       - src/dmlram/explain.py
       - src/dmlram/export.py
       - src/dmlram/features.py

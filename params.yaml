@@ -65,6 +65,7 @@ image:
   weights: auto                 # auto | imagenet | random | path/to/state_dict.pth
   precision: auto               # auto | fp32 | bf16 (auto: bf16 where the hardware has it)
   device: auto                  # auto | cpu | cuda
+  compile: auto                 # auto | always | never: torch.compile (auto: where it was measured to pay, for runs big enough to repay its compile time)
   input_size:                   # backbone input (crop) size per architecture; null = the weights' native 224
     vgg16: 64                   # 64 keeps the default run in minutes on a 2-core CPU without AMX
     resnet: 64
@@ -88,6 +89,7 @@ state:
     max_depth: 12
     min_samples_leaf: 2
     max_features: 0.5
+    max_rows: 200000            # fit on a seeded subsample of at most this many train rows (null: all); bounds memory at full-dataset scale
   sgd:
     alpha: 0.0001
     max_iter: 1000

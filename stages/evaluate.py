@@ -6,6 +6,7 @@ from dmlram.atomic import write_json, write_text
 from dmlram.cli import stage_main, stage_setup
 from dmlram.contract import read_meta
 from dmlram.crossfit import read_preds
+from dmlram.features import embedded_with
 from dmlram.report import compact_summary, evaluate_dataset, load_paper_tables, paper_counterpart, tables_markdown
 from dmlram.windows import read_windows
 
@@ -26,9 +27,11 @@ def main() -> None:
         for b in params.image.compare:
             preds["image"][b], info = read_preds(layout.preds_path(d, layout.image_model(b)), windows)
             weights[b] = weights_label(info["features"])
-            precision[b] = f"{info['features']['precision']} on {info['features']['device']}"
+            precision[b] = embedded_with(info["features"])
+        fit_rows = {}
         for r in params.state.compare:
-            preds["state"][r], _ = read_preds(layout.preds_path(d, layout.state_model(r)), windows)
+            preds["state"][r], info = read_preds(layout.preds_path(d, layout.state_model(r)), windows)
+            fit_rows[r] = info.get("fit_rows")
         for b in params.image.compare:
             for r in params.state.compare:
                 preds["fusion"][layout.pair(b, r)], _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows)
@@ -39,7 +42,9 @@ def main() -> None:
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed)
         metrics[d]["precision"] = precision  # hardware is an input: bf16 and fp32 differ slightly
+        metrics[d]["state_fit_rows"] = fit_rows  # rows each state-model fit used (state.rf.max_rows)
         summary[d] = compact_summary(metrics[d])
+        summary[d]["headline"]["embedded_with"] = precision[params.image.backbone]
         twins[d] = paper_counterpart(read_meta(layout.steps_path(d)))
     write_json(layout.METRICS_FULL, metrics)
     write_json(layout.SUMMARY, summary)

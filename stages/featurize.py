@@ -12,7 +12,7 @@ def main() -> None:
     embedder = Embedder(args.backbone, img.weights, img.input_size_for(args.backbone), img.precision, img.device,
                         params.seed)
     featurize(layout.steps_path(args.dataset), layout.features_path(args.dataset, args.backbone), embedder,
-              batch_size=img.batch_size)
+              batch_size=img.batch_size, compile=img.compile)
 
 
 if __name__ == "__main__":

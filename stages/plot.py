@@ -10,7 +10,7 @@ from dmlram.atomic import atomic_path
 from dmlram.cli import stage_main, stage_setup
 from dmlram.crossfit import read_preds
 from dmlram.errors import ContractError
-from dmlram.plots import FIGURES, metric_bars, pred_vs_actual
+from dmlram.plots import FIGURES, embedded_with_line, metric_bars, pred_vs_actual
 from dmlram.windows import read_windows
 
 
@@ -34,7 +34,8 @@ def main() -> None:
     test = windows.mask("test")
     actual, predicted = windows.action[test], windows.to_raw(preds[test])
     names = windows.norm["action_names"]
-    pred_vs_actual(actual, predicted, names, f"{d}: headline {b}+{r}, test episodes", out / "headline_pred_vs_actual.png")
+    title = f"{d}: headline {b}+{r}, test episodes\n{embedded_with_line({b: metrics[d]['precision'][b]})}"
+    pred_vs_actual(actual, predicted, names, title, out / "headline_pred_vs_actual.png")
     rows = pd.DataFrame({
         "dimension": np.repeat(np.array(names)[None], test.sum(), 0).ravel(),
         "actual": actual.ravel(), "predicted": predicted.ravel()})

@@ -18,7 +18,7 @@ def main() -> None:
     windows = read_windows(layout.windows_dir(d))
     model = StateModel(r, windows, params.state)
     result = crossfit(windows, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
-    info = {"model": name, "dataset": d, "params": getattr(params.state, r).model_dump()}
+    info = {"model": name, "dataset": d, "params": getattr(params.state, r).model_dump(), "fit_rows": model.fit_rows}
     write_preds(layout.preds_path(d, name), windows, result, info)
     with atomic_path(layout.model_path(d, name)) as tmp:
         tmp.write_bytes(pickle.dumps(result.final))

@@ -8,6 +8,7 @@ from dmlram.backbones import SPECS, build_embedder, checkpoint_path, preprocess_
 from dmlram.embedder import Embedder, featurize
 from dmlram.errors import WeightsError
 from dmlram.features import read_features
+from dmlram.inference import cpu_model, isa
 from dmlram.params import ARCHITECTURES, BACKBONES
 
 
@@ -97,6 +98,10 @@ def test_each_frame_embedded_once(tiny_steps, tmp_path, monkeypatch):
     emb, back = read_features(tmp_path / "f.parquet")
     assert sum(seen) == meta["steps"] == len(emb) == info["frames"]
     assert back["weights_used"] == "random" and back["precision"] == "float32" and back["input_size"] == 32
+    # what ran is recorded: a tiny run stays eager, resnet's BatchNorms are folded, the CPU is named
+    assert back["execution"]["compiled"] is False and "below" in back["execution"]["compile_reason"]
+    assert back["execution"]["batchnorm_folded"] == 53 and back["execution"]["channels_last"] is True
+    assert back["hardware"].startswith(cpu_model()) and back["hardware"].endswith(f"({isa()})")
 
 
 def test_every_backbone_name_has_a_spec_and_preprocessing():

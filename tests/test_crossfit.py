@@ -46,3 +46,20 @@ def test_refitting_one_fold_independently_reproduces_its_predictions(tiny_steps)
     alone = StateModel("rf", w, section("state"))
     m = alone.fit(np.flatnonzero(train & (w.fold != k)), np.flatnonzero(w.split == "val"), seed=0 + 1 + k)
     assert np.allclose(alone.predict(m, held), preds[held])
+
+
+def test_forest_fits_on_a_bounded_seeded_subsample_of_train_rows(tiny_steps):
+    w = windows(tiny_steps)
+    state = section("state")
+    limit = 50
+    bounded = StateModel("rf", w, state.model_copy(update={"rf": state.rf.model_copy(update={"max_rows": limit})}))
+    train = np.flatnonzero(w.split == "train")
+    assert len(train) > limit
+    rows = bounded.rows_for_fit(train, seed=3)
+    assert len(rows) == limit and set(rows) <= set(train) and np.all(np.diff(rows) > 0)
+    assert np.array_equal(rows, bounded.rows_for_fit(train, seed=3))  # seeded: the same rows again
+    assert not np.array_equal(rows, bounded.rows_for_fit(train, seed=4))
+    bounded.fit(train, np.flatnonzero(w.split == "val"), seed=3)
+    assert bounded.fit_rows == [{"available": len(train), "used": limit}]
+    unbounded = StateModel("sgd", w, state)  # the bound is the forest's only
+    assert np.array_equal(unbounded.rows_for_fit(train, seed=3), train)

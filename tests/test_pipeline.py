@@ -16,6 +16,8 @@ import pandas as pd
 import pytest
 import yaml
 
+from dmlram.inference import cpu_model
+
 from conftest import ROOT, SHARED_BRIDGE, tiny_params
 
 pytestmark = pytest.mark.slow
@@ -113,6 +115,10 @@ def test_repro_writes_every_output(project):
     summary = json.loads((repo / "metrics/summary.json").read_text())
     assert summary["headline"] == "resnet+rf" and summary["tiny"]["headline"]["mse"] == metrics["tiny"]["fusion"]["resnet+rf"]["mse"]
     assert summary["tiny"]["best_pair"]["name"] in ("resnet+rf", "vit+rf")
+    # hardware is an input: the summary, the tables and the figures' data name what embedded the frames
+    assert summary["tiny"]["headline"]["embedded_with"] == metrics["tiny"]["precision"]["resnet"]
+    assert summary["tiny"]["headline"]["embedded_with"].startswith(f"fp32 on {cpu_model()}")
+    assert metrics["tiny"]["precision"]["vit"] in (repo / "metrics/tables.md").read_text()
     numbers = [v for v in pd.json_normalize(summary).iloc[0] if isinstance(v, float)]
     assert 10 <= len(numbers) <= 40  # compact: the full detail is metrics.json
     assert "vs_best_baseline" in metrics["tiny"]["headline"]

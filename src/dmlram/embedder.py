@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
+from collections.abc import Iterator
+from queue import Full, Queue
 
 import numpy as np
 import psutil
@@ -20,13 +23,16 @@ from .backbones import architecture, build_embedder, preprocess_for, resolve_dev
 from .contract import decode_image, iter_images, read_meta
 from .errors import ContractError
 from .features import META_KEY
+from .inference import BatchRunner, compile_frozen, fold_batchnorm, forward_gflop, hardware, should_compile
 from .progress import progress
 
 log = logging.getLogger(__name__)
 
 
 class Embedder:
-    """A backbone ready for batched inference with the chosen device and precision."""
+    """A backbone ready for batched inference with the chosen device and precision, made fast as
+    dmlram.inference describes (BatchNorm folded, channels-last convnets, torch.compile where it
+    pays: `prepare`), and describing what it did."""
 
     def __init__(self, name: str, weights: str, input_size: int | None, precision: str, device: str, seed: int):
         self.name = name
@@ -35,18 +41,31 @@ class Embedder:
         self.dtype = resolve_precision(precision, self.device)
         self.weights = resolve_weights(name, weights)
         self.preprocess = preprocess_for(name, input_size)
-        model = build_embedder(name, self.weights, self.preprocess.crop, seed)
-        self.channels_last = architecture(name)[0] != "vit"  # oneDNN's conv kernels are fastest in NHWC; ViT is mostly matmuls
-        if self.channels_last:
-            model = model.to(memory_format=torch.channels_last)
-        self.model = model.to(self.device, self.dtype)
+        self.arch = architecture(name)[0]
+        model, self.batchnorm_folded = fold_batchnorm(build_embedder(name, self.weights, self.preprocess.crop, seed))
+        self.memory_format = torch.contiguous_format if self.arch == "vit" else torch.channels_last
+        self.model = model.to(self.device, self.dtype, memory_format=self.memory_format)
+        self._run = self.model
+        self.compiled, self.compile_reason = False, "not asked (Embedder.prepare)"
+
+    def gflop_per_frame(self) -> float:
+        crop = self.preprocess.crop
+        x = torch.zeros(1, 3, crop, crop, dtype=self.dtype, device=self.device)
+        return forward_gflop(self.model, x.contiguous(memory_format=self.memory_format))
+
+    def prepare(self, frames: int, batch_size: int, compile: str = "auto") -> None:
+        """Choose the execution for a run of `frames` frames: torch.compile where it pays
+        (`dmlram.inference.should_compile`; image.compile: auto | always | never)."""
+        work = frames * self.gflop_per_frame() if compile == "auto" else 0.0
+        self.compiled, self.compile_reason = should_compile(self.arch, compile, work)
+        self._run = BatchRunner(compile_frozen(self.model), batch_size, self.memory_format) if self.compiled \
+            else self.model
 
     @torch.inference_mode()
     def embed(self, batch_uint8: torch.Tensor) -> np.ndarray:
         x = self.preprocess(batch_uint8.to(self.device))
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
-        return self.model(x.to(self.dtype)).float().cpu().numpy()
+        x = x.to(self.dtype).contiguous(memory_format=self.memory_format)
+        return self._run(x).float().cpu().numpy()
 
     def describe(self) -> dict:
         return {
@@ -60,6 +79,13 @@ class Embedder:
             "resize": self.preprocess.resize,
             "precision": str(self.dtype).replace("torch.", ""),
             "device": str(self.device),
+            "hardware": hardware(self.device),
+            "execution": {
+                "batchnorm_folded": self.batchnorm_folded,
+                "channels_last": self.memory_format == torch.channels_last,
+                "compiled": self.compiled,
+                "compile_reason": self.compile_reason,
+            },
             "seed": self.seed,
             "torch": torch.__version__,
         }
@@ -67,7 +93,7 @@ class Embedder:
     @classmethod
     def from_description(cls, desc: dict, device: str = "auto") -> Embedder:
         """The embedder that `describe()` described, e.g. to embed new frames exactly as the
-        features a model was trained on were embedded."""
+        features a model was trained on were embedded (eager: compiled and eager agree to cos >= 0.9999)."""
         weights = desc["weights_detail"] if desc["weights_used"] == "file" else desc["weights_used"]
         precision = {"float32": "fp32", "bfloat16": "bf16"}[desc["precision"]]
         return cls(desc["backbone"], weights, desc["input_size"], precision, device, desc["seed"])
@@ -85,9 +111,51 @@ def decode_batch(images: list[bytes], first_row: int = 0, source: str = "") -> t
     return torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2)
 
 
-def featurize(steps_path, out_path, embedder: Embedder, *, batch_size: int) -> dict:
+def decoded_batches(steps_path, batch_size: int, depth: int = 2) -> Iterator[torch.Tensor]:
+    """The frames of steps.parquet as uint8 NCHW batches, in row order. A thread reads and
+    decodes up to `depth` batches ahead (PIL and Parquet release the GIL), so the model does
+    not wait for JPEG decoding; an error in that thread is raised here."""
+    queue: Queue = Queue(maxsize=depth)
+    stop = threading.Event()
+    end = object()
+
+    def offer(item) -> bool:
+        """Put unless the consumer has gone (then False)."""
+        while not stop.is_set():
+            try:
+                queue.put(item, timeout=0.1)
+                return True
+            except Full:
+                continue
+        return False
+
+    def produce() -> None:
+        first = 0
+        try:
+            for images in iter_images(steps_path, batch_size):
+                if not offer(decode_batch(images, first, str(steps_path))):
+                    return
+                first += len(images)
+            offer(end)
+        except BaseException as exc:  # handed to the consumer
+            offer(exc)
+
+    thread = threading.Thread(target=produce, name="decode", daemon=True)
+    thread.start()
+    try:
+        while (item := queue.get()) is not end:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
+def featurize(steps_path, out_path, embedder: Embedder, *, batch_size: int, compile: str = "auto") -> dict:
     meta = read_meta(steps_path)
     n = meta["steps"]
+    embedder.prepare(n, batch_size, compile)
     dim = spec(embedder.name).dim
     schema = pa.schema([("embedding", pa.list_(pa.float32(), dim))])
     proc = psutil.Process()
@@ -96,20 +164,21 @@ def featurize(steps_path, out_path, embedder: Embedder, *, batch_size: int) -> d
     done = 0
     bar = progress(total=n, desc=f"featurize {meta['dataset']}/{embedder.name}", unit="frame")
     with atomic_path(out_path) as tmp, pq.ParquetWriter(tmp, schema) as writer, bar:
-        for images in iter_images(steps_path, batch_size):
-            emb = embedder.embed(decode_batch(images, done, str(steps_path)))
+        for frames in decoded_batches(steps_path, batch_size):
+            emb = embedder.embed(frames)
             if not np.isfinite(emb).all():
-                raise ContractError(f"{embedder.name}: non-finite embedding at frames {done}..{done + len(images) - 1}")
+                raise ContractError(f"{embedder.name}: non-finite embedding at frames {done}..{done + len(emb) - 1}")
             writer.write_table(pa.table({"embedding": to_fixed_list(emb, np.float32)}, schema=schema))
-            done += len(images)
-            bar.update(len(images))
+            done += len(emb)
+            bar.update(len(emb))
             peak_rss = max(peak_rss, proc.memory_info().rss)
         seconds = time.perf_counter() - start
         info = {**embedder.describe(), "dataset": meta["dataset"], "frames": done, "batch_size": batch_size}
         writer.add_key_value_metadata({META_KEY: json.dumps(info)})
     speed = {"frames": done, "embed_s": round(seconds, 3), "frames_per_s": round(done / seconds, 2) if seconds else None,
-             "peak_rss_mib": round(peak_rss / 2**20, 1)}
+             "peak_rss_mib": round(peak_rss / 2**20, 1), "compiled": embedder.compiled}
     timing.record(**speed)
-    log.info("%s/%s: %d frames at %.1f frames/s (%s, %s weights)", meta["dataset"], embedder.name, done,
-             speed["frames_per_s"] or 0, info["precision"], info["weights_used"])
+    log.info("%s/%s: %d frames at %.1f frames/s (%s on %s, %s weights, %s)", meta["dataset"], embedder.name, done,
+             speed["frames_per_s"] or 0, info["precision"], info["hardware"], info["weights_used"],
+             "compiled" if embedder.compiled else "eager")
     return {**info, **speed}

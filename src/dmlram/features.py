@@ -29,3 +29,12 @@ def read_features(path) -> tuple[np.ndarray, dict]:
     if info is None:
         raise ContractError(f"{path}: has no featurize metadata; re-run `dvc repro`")
     return from_fixed_list(pq.read_table(path, columns=["embedding"])["embedding"]), info
+
+
+def embedded_with(info: dict) -> str:
+    """How features were computed, for tables and figures: precision and hardware, e.g.
+    'bf16 on Intel(R) Xeon(R) ... (amx)'. Hardware is an input: bf16 and fp32, or two CPUs,
+    give slightly different embeddings and so slightly different metrics."""
+    precision = {"float32": "fp32", "bfloat16": "bf16"}.get(info["precision"], info["precision"])
+    return f"{precision} on {info.get('hardware', info['device'])}"
+

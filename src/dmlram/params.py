@@ -119,6 +119,7 @@ class ImageParams(_Strict):
     weights: str
     precision: Literal["auto", "fp32", "bf16"]
     device: Literal["auto", "cpu", "cuda"]
+    compile: Literal["auto", "always", "never"]  # torch.compile (dmlram.inference.should_compile)
     # one size for every backbone, or per architecture (a `<arch>_random` ablation uses its arch's)
     input_size: Union[Optional[ImagePx], dict[Architecture, Optional[ImagePx]]]
     batch_size: PosInt
@@ -153,6 +154,7 @@ class RfParams(_Strict):
     max_depth: Optional[PosInt]
     min_samples_leaf: PosInt
     max_features: Annotated[float, Field(gt=0, le=1)]
+    max_rows: Optional[PosInt]  # fit on a seeded subsample of at most this many train rows (null: all)
 
 
 class SgdParams(_Strict):

@@ -28,6 +28,14 @@ def save_figure(fig, path) -> None:
     pyplot().close(fig)
 
 
+def embedded_with_line(labels: dict[str, str]) -> str:
+    """One line naming what each backbone was embedded with (one label when all agree)."""
+    unique = sorted(set(labels.values()))
+    if len(unique) == 1:
+        return f"embedded in {unique[0]}"
+    return "embedded in " + "; ".join(f"{b}: {label}" for b, label in labels.items())
+
+
 def contact_sheet(steps_path, meta: dict, out_png, episodes: int = 4, frames: int = 6) -> None:
     """A grid: one row per episode (the first few), `frames` evenly spaced steps across it."""
     plt = pyplot()
@@ -95,6 +103,8 @@ def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str |
     title = f"{FIGURES[group][1]} on {dataset} (test episodes, 95% bootstrap CI)"
     if weights and group in ("image", "fusion"):
         title += f"\nbackbone weights: {weights}; hatched = the same architecture with random weights"
+    if result.get("precision") and group != "state":
+        title += f"\n{embedded_with_line(result['precision'])}"
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     save_figure(fig, out_png)

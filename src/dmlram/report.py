@@ -171,8 +171,9 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) ->
         lines.append(f"Backbone weights used: {weights}. Test set: {result['test']['episodes']} episodes, "
                      f"{result['test']['rows']} steps.")
         if result.get("precision"):
-            lines.append("Embedding precision (another CPU may differ slightly; pin image.precision: fp32 to compare "
-                         "across machines): " + ", ".join(f"{b}: {p}" for b, p in result["precision"].items()) + ".")
+            lines.append("Frames embedded with (precision on hardware; another CPU or precision moves the metrics within "
+                         "their intervals, pin image.precision: fp32 to compare across machines): "
+                         + ", ".join(f"{b}: {p}" for b, p in result["precision"].items()) + ".")
         lines.append("")
         for group in ("image", "state", "fusion"):
             table_no = numbering.get(f"{twin}.{group}", "?")
