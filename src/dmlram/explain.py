@@ -276,9 +276,7 @@ class FrameTModel(torch.nn.Module):
 
     def embed(self, pixels: torch.Tensor) -> torch.Tensor:
         x = preprocess_float(self.embedder.preprocess, pixels)
-        if self.embedder.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
-        return self.embedder.model(x)
+        return self.embedder.model(x.contiguous(memory_format=self.embedder.memory_format))
 
     def forward(self, pixels: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         return self.head(torch.cat([context, self.embed(pixels)[:, None]], dim=1))
