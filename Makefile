@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export PATH := $(abspath $(BIN)):$(PATH)
 export DVC_NO_ANALYTICS := 1
 
-.PHONY: install repro test lint bench bench-repro check-plots clean
+.PHONY: install repro test lint bench bench-repro bench-scale check-plots clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,10 @@ bench: $(STAMP)
 # cold `dvc repro` of the default pipeline in a scratch clone, with each stage's fixed cost
 bench-repro: $(STAMP)
 	$(BIN)/python bench/repro.py
+
+# time and peak memory (PSS of each stage's process tree) of `dvc repro` at N and 4N episodes
+bench-scale: $(STAMP)
+	$(BIN)/python bench/scale.py
 
 # render `dvc plots show` in headless Chromium (apt-get install chromium) and check every figure
 # and training curve is drawn; needs the pipeline's outputs (`make repro`) and npm for vega
