@@ -40,7 +40,6 @@ def project_params(episodes: int, args) -> dict:
     p["image"].update({"compare": [args.backbone], "backbone": args.backbone, "weights": "random",
                        "input_size": args.image_size, "precision": "fp32", "device": "cpu"})
     p["state"].update({"compare": [args.regressor], "regressor": args.regressor})
-    p["fusion"]["compare"] = ["late"]
     p["window"]["folds"] = 3
     return p
 
@@ -84,7 +83,7 @@ def repro(episodes: int, args) -> dict:
         subprocess.run(setup, shell=True, cwd=repo, check=True, capture_output=True, env=ENV)
         peaks: dict[str, int] = {}
         start = time.perf_counter()
-        proc = subprocess.Popen(["dvc", "repro", "-q"], cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+        proc = subprocess.Popen(["dvc", "repro"], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=ENV)
         done = threading.Event()
 
         def sample() -> None:
@@ -96,12 +95,13 @@ def repro(episodes: int, args) -> dict:
 
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
-        _, err = proc.communicate()
+        err, _ = proc.communicate()
         done.set()
         sampler.join()
         wall = time.perf_counter() - start
         if proc.returncode:
-            raise SystemExit(f"dvc repro at {episodes} episodes failed:\n{err.decode()[-2000:]}")
+            errors = [line for line in err.decode().splitlines() if "error" in line.lower()]
+            raise SystemExit(f"dvc repro at {episodes} episodes failed:\n" + "\n".join(errors[-10:]))
         steps = json.loads((repo / "data/raw/scale/meta.json").read_text())["steps"]
         stages = {}
         for path in sorted((repo / "metrics/timing").glob("*.json")):
