@@ -127,3 +127,33 @@ def test_stale_data_are_refused(tmp_path, monkeypatch):
         held_out_episodes("d", sim_cfg("bridge", 5, seed=1))
     with pytest.raises(ContractError, match="px"):
         held_out_episodes("d", sim_cfg("bridge", 5, seed=0, image_size=64))
+
+
+def test_rollouts_in_chunks_bound_the_worlds_and_give_the_same_results(monkeypatch):
+    """Memory holds (policies x chunk) PyBullet worlds, not one per test episode: the results
+    do not depend on how many run together."""
+    from dmlram import rollout
+    from dmlram.sources import sim
+
+    cfg = sim_cfg("bridge", 3, max_steps=20)
+    episodes = [rollout.HeldOutEpisode(i, f"bridge-3-{i}", i, 3, True) for i in range(3)]
+    alive, most = [0], [0]
+    original_init, original_close = sim.Scene.__init__, sim.Scene.close
+
+    def counted_init(self, *args, **kw):
+        original_init(self, *args, **kw)
+        alive[0] += 1
+        most[0] = max(most[0], alive[0])
+
+    def counted_close(self):
+        alive[0] -= 1
+        original_close(self)
+
+    monkeypatch.setattr(sim.Scene, "__init__", counted_init)
+    monkeypatch.setattr(sim.Scene, "close", counted_close)
+    together, _, _ = rollout.run_rollouts(cfg, episodes, {"scripted": None}, chunk=3)
+    assert most[0] == 3
+    most[0] = 0
+    chunked, _, _ = rollout.run_rollouts(cfg, episodes, {"scripted": None}, chunk=2)
+    assert most[0] == 2 and alive[0] == 0
+    assert chunked == together and len(chunked["scripted"]) == 3

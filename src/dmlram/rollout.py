@@ -58,6 +58,12 @@ FILM_FRAMES = 6
 Z95 = 1.959963984540054
 
 
+# Episodes stepped together: a learned policy's backbone call per step batches this many frames
+# per image policy, and memory holds (policies x this) PyBullet worlds. The default sim datasets
+# have fewer test episodes, so they run in one chunk.
+EPISODES_TOGETHER = 16
+
+
 def rollouts_path(dataset: str) -> Path:
     """Per dataset, so that a DVC matrix over datasets writes separate files."""
     return layout.METRICS / "rollouts" / f"{dataset}.json"
@@ -290,12 +296,29 @@ def load_policies(headline_dir, names=POLICIES) -> dict:
 
 
 # --- running and scoring -----------------------------------------------------------------
-def run_rollouts(cfg, episodes: list[HeldOutEpisode], policies: dict, *, film_policy: str = FILM_POLICY):
-    """Every policy from every episode's initial conditions, in one PyBullet world per
-    (policy, episode): the scripted episodes together, then every other policy's together
-    (`Together`, one backbone call per step). Returns ({policy: [per-episode result]}, film,
-    {"scripted"/"learned": seconds}), film being the frames and result of `film_policy`'s rollout
-    of the first episode (None when that policy is not run)."""
+def run_rollouts(cfg, episodes: list[HeldOutEpisode], policies: dict, *, film_policy: str = FILM_POLICY,
+                 chunk: int = EPISODES_TOGETHER):
+    """Every policy from every episode's initial conditions, `chunk` episodes at a time (each
+    (policy, episode) holds a PyBullet world, ~0.1 GB: memory stays bounded whatever the number
+    of test episodes). Returns ({policy: [per-episode result]}, film, {"scripted"/"learned":
+    seconds}), film being the frames and result of `film_policy`'s rollout of the first episode
+    (None when that policy is not run)."""
+    results: dict = {name: [] for name in policies}
+    seconds: dict = {}
+    film = None
+    for start in range(0, len(episodes), chunk):
+        part, part_film, part_seconds = _run_together(cfg, episodes[start:start + chunk], policies, film_policy)
+        for name, rows in part.items():
+            results[name] += rows
+        film = film or part_film
+        for key, value in part_seconds.items():
+            seconds[key] = round(seconds.get(key, 0) + value, 2)
+    return results, film, seconds
+
+
+def _run_together(cfg, episodes: list[HeldOutEpisode], policies: dict, film_policy: str):
+    """`episodes` in one PyBullet world per (policy, episode): the scripted episodes together,
+    then every other policy's together (`Together`, one backbone call per step)."""
     from .sources.sim import Scene, episode_rng, run_lockstep
 
     n = len(episodes)
