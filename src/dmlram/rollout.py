@@ -59,9 +59,9 @@ Z95 = 1.959963984540054
 
 
 # Episodes stepped together: a learned policy's backbone call per step batches this many frames
-# per image policy, and memory holds (policies x this) PyBullet worlds. The default sim datasets
-# have fewer test episodes, so they run in one chunk.
-EPISODES_TOGETHER = 16
+# per image policy, and memory holds (learned policies x this) PyBullet worlds of ~0.1 GB each
+# (bench/scale.py measured rollout's peak PSS at 1.7 GiB for 2 test episodes, 4.9 GiB for 10).
+EPISODES_TOGETHER = 4
 
 
 def rollouts_path(dataset: str) -> Path:
