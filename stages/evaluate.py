@@ -39,12 +39,10 @@ def main() -> None:
             b: {s: read_preds(layout.strategies_dir(d, b) / f"{s}.parquet", windows)[0]
                 for s in params.fusion.compare if s != "late"}
             for b in params.image.compare}
-        metrics[d] = evaluate_dataset(windows, preds, weights=weights, headline=headline,
+        metrics[d] = evaluate_dataset(windows, preds, weights=weights, embedded_with=precision, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed)
-        metrics[d]["precision"] = precision  # hardware is an input: bf16 and fp32 differ slightly
         metrics[d]["state_fit_rows"] = fit_rows  # rows each state-model fit used (state.rf.max_rows)
         summary[d] = compact_summary(metrics[d])
-        summary[d]["headline"]["embedded_with"] = precision[params.image.backbone]
         twins[d] = paper_counterpart(read_meta(layout.steps_path(d)))
     write_json(layout.METRICS_FULL, metrics)
     write_json(layout.SUMMARY, summary)

@@ -94,14 +94,14 @@ def test_flop_count_sees_vits_fused_attention():
 
 
 def test_compile_decision_follows_param_and_run_size():
-    assert should_compile("resnet", "never", 1e9) == (False, "image.compile: never")
+    assert should_compile("resnet", "never", lambda: 1e9) == (False, "image.compile: never")
     if not compile_available()[0]:
-        assert should_compile("resnet", "always", 0)[0] is False
+        assert should_compile("resnet", "always", lambda: 0)[0] is False
         return
-    assert should_compile("resnet", "always", 0)[0] is True
-    assert should_compile("resnet", "auto", COMPILE_BREAK_EVEN_GFLOP / 10)[0] is False
-    assert should_compile("resnet", "auto", COMPILE_BREAK_EVEN_GFLOP * 2)[0] is True
-    assert should_compile("vit", "auto", COMPILE_BREAK_EVEN_GFLOP * 100)[0] is False
+    assert should_compile("resnet", "always", lambda: 0)[0] is True
+    assert should_compile("resnet", "auto", lambda: COMPILE_BREAK_EVEN_GFLOP / 10)[0] is False
+    assert should_compile("resnet", "auto", lambda: COMPILE_BREAK_EVEN_GFLOP * 2)[0] is True
+    assert should_compile("vit", "auto", lambda: COMPILE_BREAK_EVEN_GFLOP * 100)[0] is False
 
 
 @pytest.mark.skipif(not compile_available()[0], reason="torch.compile needs a C++ compiler here")

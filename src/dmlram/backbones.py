@@ -42,6 +42,7 @@ from torchvision.models.vision_transformer import interpolate_embeddings
 from torchvision.transforms import InterpolationMode
 
 from .errors import WeightsError
+from .inference import isa
 from .params import BACKBONES, backbone_architecture
 
 log = logging.getLogger(__name__)
@@ -304,10 +305,8 @@ def preprocess_for(name: str, input_size: int | None) -> Preprocess:
 def bf16_supported(device: torch.device) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    cpu = torch.cpu
     # without AMX or AVX512-BF16, bf16 matmul is emulated and far slower than fp32
-    return bool(getattr(cpu, "_is_amx_tile_supported", lambda: False)()
-                or getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
+    return isa() in ("amx", "avx512_bf16")
 
 
 def resolve_device(requested: str) -> torch.device:

@@ -22,7 +22,7 @@ from .atomic import atomic_path
 from .backbones import architecture, build_embedder, preprocess_for, resolve_device, resolve_precision, resolve_weights, spec
 from .contract import decode_image, iter_images, read_meta
 from .errors import ContractError
-from .features import META_KEY
+from .features import META_KEY, PRECISIONS
 from .inference import BatchRunner, compile_frozen, fold_batchnorm, forward_gflop, hardware, should_compile
 from .progress import progress
 
@@ -56,8 +56,7 @@ class Embedder:
     def prepare(self, frames: int, batch_size: int, compile: str = "auto") -> None:
         """Choose the execution for a run of `frames` frames: torch.compile where it pays
         (`dmlram.inference.should_compile`; image.compile: auto | always | never)."""
-        work = frames * self.gflop_per_frame() if compile == "auto" else 0.0
-        self.compiled, self.compile_reason = should_compile(self.arch, compile, work)
+        self.compiled, self.compile_reason = should_compile(self.arch, compile, lambda: frames * self.gflop_per_frame())
         self._run = BatchRunner(compile_frozen(self.model), batch_size, self.memory_format) if self.compiled \
             else self.model
 
@@ -95,7 +94,7 @@ class Embedder:
         """The embedder that `describe()` described, e.g. to embed new frames exactly as the
         features a model was trained on were embedded (eager: compiled and eager agree to cos >= 0.9999)."""
         weights = desc["weights_detail"] if desc["weights_used"] == "file" else desc["weights_used"]
-        precision = {"float32": "fp32", "bfloat16": "bf16"}[desc["precision"]]
+        precision = PRECISIONS[desc["precision"]]
         return cls(desc["backbone"], weights, desc["input_size"], precision, device, desc["seed"])
 
 

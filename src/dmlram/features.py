@@ -19,6 +19,8 @@ from .contract import file_metadata
 from .errors import ContractError
 
 META_KEY = b"dmlram.features"
+# the features metadata names torch dtypes; params and labels name precisions
+PRECISIONS = {"float32": "fp32", "bfloat16": "bf16"}
 
 
 def read_features(path) -> tuple[np.ndarray, dict]:
@@ -35,6 +37,5 @@ def embedded_with(info: dict) -> str:
     """How features were computed, for tables and figures: precision and hardware, e.g.
     'bf16 on Intel(R) Xeon(R) ... (amx)'. Hardware is an input: bf16 and fp32, or two CPUs,
     give slightly different embeddings and so slightly different metrics."""
-    precision = {"float32": "fp32", "bfloat16": "bf16"}.get(info["precision"], info["precision"])
+    precision = PRECISIONS.get(info["precision"], info["precision"])
     return f"{precision} on {info.get('hardware', info['device'])}"
-

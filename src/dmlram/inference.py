@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import logging
 import platform
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -35,7 +36,6 @@ COMPILE_PAYS = ("resnet",)
 # ResNet work (61 -> 92 GFLOP/s): it pays off from ~10 TFLOP of embedding work, i.e. ~1,200
 # frames at 224 px or ~15,000 at 64 px. Below that the eager model is faster end to end.
 COMPILE_BREAK_EVEN_GFLOP = 10_000.0
-COMPILE_CHOICES = ("auto", "always", "never")
 
 
 class _ConvBnLeaves(fx.Tracer):
@@ -99,8 +99,9 @@ def compile_available() -> tuple[bool, str]:
     return True, "available"
 
 
-def should_compile(arch: str, requested: str, work_gflop: float) -> tuple[bool, str]:
-    """Whether to torch.compile this backbone for a run of `work_gflop` GFLOP, and why."""
+def should_compile(arch: str, requested: str, work_gflop: Callable[[], float]) -> tuple[bool, str]:
+    """Whether to torch.compile this backbone for a run of `work_gflop()` GFLOP, and why (the
+    work is counted only when the decision turns on it: counting costs a forward pass)."""
     if requested == "never":
         return False, "image.compile: never"
     ok, why = compile_available()
@@ -112,10 +113,11 @@ def should_compile(arch: str, requested: str, work_gflop: float) -> tuple[bool, 
         return True, "image.compile: always"
     if arch not in COMPILE_PAYS:
         return False, f"torch.compile was not measured to speed up {arch}"
-    if work_gflop < COMPILE_BREAK_EVEN_GFLOP:
-        return False, (f"{work_gflop / 1e3:.1f} TFLOP of work is below the {COMPILE_BREAK_EVEN_GFLOP / 1e3:.0f} "
+    work = work_gflop()
+    if work < COMPILE_BREAK_EVEN_GFLOP:
+        return False, (f"{work / 1e3:.1f} TFLOP of work is below the {COMPILE_BREAK_EVEN_GFLOP / 1e3:.0f} "
                        "TFLOP at which compile time pays off")
-    return True, f"{work_gflop / 1e3:.1f} TFLOP of work repays the compile time"
+    return True, f"{work / 1e3:.1f} TFLOP of work repays the compile time"
 
 
 def compile_frozen(model: nn.Module) -> nn.Module:

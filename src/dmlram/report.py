@@ -30,8 +30,10 @@ def baseline_predictions(windows) -> dict[str, np.ndarray]:
 
 
 def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], *, weights: dict, headline: tuple[str, str],
-                     n_boot: int, ci: float, seed: int) -> dict:
+                     n_boot: int, ci: float, seed: int, embedded_with: dict | None = None) -> dict:
     """preds: {group: {model: (N, A) standardised predictions for every window row}}.
+    weights / embedded_with: per backbone, the weights used and the precision and hardware its
+    frames were embedded with (hardware is an input: bf16 and fp32 differ slightly).
 
     Returns the full result for metrics.json: every model's scores, and under `headline` the
     headline pair's paired comparisons (the compact summary is `compact_summary` of it)."""
@@ -44,6 +46,8 @@ def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], *, weight
     result = {g: {m: score(p[test], target, episodes, std, names, draws, ci) for m, p in preds[g].items()}
               for g in GROUPS if g in preds}
     result["weights"] = weights
+    if embedded_with:
+        result["precision"] = embedded_with
     result["test"] = {"episodes": int(len(np.unique(episodes))), "rows": int(test.sum())}
     constant = windows.norm.get("constant_action_dims", [])
     result["action_dims"] = {
@@ -63,6 +67,7 @@ def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], *, weight
     result["headline"] = {
         "pair": pair,
         "weights": weights.get(b),
+        **({"embedded_with": embedded_with[b]} if embedded_with else {}),
         "vs_best_baseline": {"baseline": best_base, **paired_difference(
             head_pred, preds["baseline"][best_base][test], target, episodes, draws, ci)},
         "vs_best_input": {"model": best_input, **paired_difference(
@@ -137,7 +142,8 @@ def compact_summary(result: dict) -> dict:
 
     return {
         "headline": {"pair": h["pair"], "mse": fused["mse"], "mse_lo": fused["ci95"]["mse"][0],
-                     "mse_hi": fused["ci95"]["mse"][1], "mae": fused["mae"], "rmse": fused["rmse"]},
+                     "mse_hi": fused["ci95"]["mse"][1], "mae": fused["mae"], "rmse": fused["rmse"],
+                     **({"embedded_with": h["embedded_with"]} if "embedded_with" in h else {})},
         "best_baseline": _best(result["baseline"]),
         "best_single": _best(singles),
         "best_pair": _best(result["fusion"]),

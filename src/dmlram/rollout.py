@@ -307,10 +307,11 @@ def run_rollouts(cfg, episodes: list[HeldOutEpisode], policies: dict, *, film_po
     seconds: dict = {}
     film = None
     for start in range(0, len(episodes), chunk):
-        part, part_film, part_seconds = _run_together(cfg, episodes[start:start + chunk], policies, film_policy)
+        part, part_film, part_seconds = _run_together(cfg, episodes[start:start + chunk], policies,
+                                                      film_policy if film is None else None)
         for name, rows in part.items():
             results[name] += rows
-        film = film or part_film
+        film = film or part_film  # the first episode's: later chunks keep no frames
         for key, value in part_seconds.items():
             seconds[key] = round(seconds.get(key, 0) + value, 2)
     return results, film, seconds
