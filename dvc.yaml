@@ -22,11 +22,16 @@ stages:
       - src/dmlram/plots.py
       - src/dmlram/progress.py
       - src/dmlram/sources
+      - src/dmlram/fetch.py
+      - src/dmlram/cluster.py
     params:
       - data.${item.dataset}
       - data.on_bad_episode
     outs:
-      - data/raw/${item.dataset}
+      # persist: a killed fetch leaves its finished parts for the re-run to skip (each part
+      # carries the fingerprint of the params and code that made it; dmlram.fetch)
+      - data/raw/${item.dataset}:
+          persist: true
       - plots/${item.dataset}/episodes.png:
           cache: false
       - metrics/timing/fetch@${item.dataset}.json:
@@ -78,6 +83,7 @@ stages:
       - src/dmlram/inference.py
       - src/dmlram/features.py
       - src/dmlram/progress.py
+      - src/dmlram/cluster.py
       - data/raw/${item.dataset}
     params:
       - seed
@@ -87,8 +93,9 @@ stages:
       - image.device
       - image.compile
       - image.batch_size
+      - image.feature_dtype
     outs:
-      - data/features/${item.dataset}/${item.backbone}.parquet
+      - data/features/${item.dataset}/${item.backbone}
       - metrics/timing/featurize@${item.dataset}-${item.backbone}.json:
           cache: false
 
@@ -114,7 +121,7 @@ stages:
       - src/dmlram/training.py
       - src/dmlram/windows.py
       - data/windows/${item.dataset}
-      - data/features/${item.dataset}/${item.backbone}.parquet
+      - data/features/${item.dataset}/${item.backbone}
     params:
       - seed
       - image.head
@@ -212,7 +219,7 @@ stages:
       - src/dmlram/training.py
       - src/dmlram/windows.py
       - data/windows/${item.dataset}
-      - data/features/${item.dataset}/${item.backbone}.parquet
+      - data/features/${item.dataset}/${item.backbone}
       - data/preds/${item.dataset}/image-${item.backbone}.parquet
       - data/preds/${item.dataset}/state-${state.regressor}.parquet
     params:

@@ -72,6 +72,7 @@ image:
     vit: 64
     efficientnet: 96            # the smallest size at which ImageNet photos are still classified right
   batch_size: 32
+  feature_dtype: float32        # float32 | float16: how features are stored (float16 halves disk and memory; full datasets)
   head:
     hidden: 128
     dropout: 0.1

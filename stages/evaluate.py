@@ -43,7 +43,7 @@ def main() -> None:
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed)
         metrics[d]["state_fit_rows"] = fit_rows  # rows each state-model fit used (state.rf.max_rows)
         summary[d] = compact_summary(metrics[d])
-        twins[d] = paper_counterpart(read_meta(layout.steps_path(d)))
+        twins[d] = paper_counterpart(read_meta(layout.raw_dir(d)))
     write_json(layout.METRICS_FULL, metrics)
     write_json(layout.SUMMARY, summary)
     write_text(layout.TABLES, tables_markdown(metrics, twins, paper))

@@ -1,18 +1,18 @@
-"""featurize@D-B: embed every frame of data/raw/<D>/steps.parquet with backbone B."""
+"""featurize@D-B: embed every frame of data/raw/<D>/ with backbone B into data/features/<D>/<B>/ (Ray Data by default)."""
 
 from dmlram import layout
 from dmlram.cli import stage_main, stage_setup
-from dmlram.embedder import Embedder, featurize
+from dmlram.featurize import EmbedJob, engine_from_env, featurize
 
 
 @stage_main
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset", "backbone")
     img = params.image
-    embedder = Embedder(args.backbone, img.weights, img.input_size_for(args.backbone), img.precision, img.device,
-                        params.seed)
-    featurize(layout.steps_path(args.dataset), layout.features_path(args.dataset, args.backbone), embedder,
-              batch_size=img.batch_size, compile=img.compile)
+    engine = engine_from_env()
+    job = EmbedJob(args.backbone, img.weights, img.input_size_for(args.backbone), img.precision, img.device, params.seed,
+                   batch_size=img.batch_size, compile=img.compile, feature_dtype=img.feature_dtype)
+    featurize(layout.raw_dir(args.dataset), layout.features_dir(args.dataset, args.backbone), job, engine=engine)
 
 
 if __name__ == "__main__":

@@ -7,8 +7,7 @@ from dmlram import layout
 from dmlram.atomic import atomic_path
 from dmlram.cli import stage_main, stage_setup
 from dmlram.crossfit import crossfit, read_preds, write_preds
-from dmlram.errors import ContractError
-from dmlram.features import read_features
+from dmlram.features import read_aligned_features
 from dmlram.fusion import EarlyFusionModel, HybridFusionModel
 from dmlram.training import log_curves
 from dmlram.windows import read_windows, state_features
@@ -20,10 +19,7 @@ def main() -> None:
     d, b, r = args.dataset, args.backbone, params.state.regressor
     torch.set_num_threads(1)  # small models: one thread is as fast and bitwise reproducible
     windows = read_windows(layout.windows_dir(d))
-    emb, feat_info = read_features(layout.features_path(d, b))
-    if len(emb) <= windows.frame_rows.max():
-        raise ContractError(f"{layout.features_path(d, b)} has {len(emb)} frames, the windows use "
-                            f"{windows.frame_rows.max() + 1}; re-run `dvc repro`")
+    emb, feat_info = read_aligned_features(layout.features_dir(d, b), windows)
     states = state_features(windows.state, windows.norm["state_history"])
     out = layout.strategies_dir(d, b)
     with atomic_path(out, is_dir=True) as tmp:

@@ -5,8 +5,7 @@ import torch
 from dmlram import layout
 from dmlram.cli import stage_main, stage_setup
 from dmlram.crossfit import crossfit, write_preds
-from dmlram.errors import ContractError
-from dmlram.features import read_features
+from dmlram.features import read_aligned_features
 from dmlram.image_model import ImageModel
 from dmlram.training import log_curves
 from dmlram.windows import read_windows
@@ -21,11 +20,7 @@ def main() -> None:
     # bitwise reproducible and the head is small.
     torch.set_num_threads(1)
     windows = read_windows(layout.windows_dir(d))
-    features = layout.features_path(d, args.backbone)
-    emb, feat_info = read_features(features)
-    if len(emb) <= windows.frame_rows.max():
-        raise ContractError(f"{features} has {len(emb)} frames, the windows use {windows.frame_rows.max() + 1}; "
-                            "re-run `dvc repro`")
+    emb, feat_info = read_aligned_features(layout.features_dir(d, args.backbone), windows)
     model = ImageModel(emb, windows, params.image.head)
     result = crossfit(windows, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
     info = {"model": name, "dataset": d, "features": feat_info, "head": params.image.head.model_dump(),

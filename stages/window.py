@@ -13,7 +13,7 @@ log = logging.getLogger("window")
 @stage_main
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
-    steps, meta = read_steps(layout.steps_path(args.dataset))
+    steps, meta = read_steps(layout.raw_dir(args.dataset))
     windows = build_windows(steps, meta, params.window, params.seed)
     write_windows(layout.windows_dir(args.dataset), windows)
     log.info("%s: %s episodes, %s rows per split", args.dataset,

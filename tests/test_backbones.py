@@ -5,9 +5,11 @@ import pytest
 import torch
 
 from dmlram.backbones import SPECS, build_embedder, checkpoint_path, preprocess_for, resolve_weights, spec
-from dmlram.embedder import Embedder, featurize
+from dmlram.embedder import Embedder
+from dmlram.featurize import featurize
 from dmlram.errors import WeightsError
 from dmlram.features import read_features
+from dmlram.featurize import EmbedJob
 from dmlram.inference import cpu_model, isa
 from dmlram.params import ARCHITECTURES, BACKBONES
 
@@ -90,13 +92,13 @@ def test_bf16_agrees_with_fp32():
 
 def test_each_frame_embedded_once(tiny_steps, tmp_path, monkeypatch):
     path, meta = tiny_steps
-    e = Embedder("resnet", "random", 32, "fp32", "cpu", seed=0)
     seen = []
-    original = e.embed
-    monkeypatch.setattr(e, "embed", lambda batch: seen.append(len(batch)) or original(batch))
-    info = featurize(path, tmp_path / "f.parquet", e, batch_size=7)
-    emb, back = read_features(tmp_path / "f.parquet")
+    original = Embedder.embed
+    monkeypatch.setattr(Embedder, "embed", lambda self, batch: seen.append(len(batch)) or original(self, batch))
+    info = featurize(path, tmp_path / "f", EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=7), engine="local")
+    emb, back, keys = read_features(tmp_path / "f")
     assert sum(seen) == meta["steps"] == len(emb) == info["frames"]
+    assert keys[:, 1].tolist() == [s for e in meta["episode_info"] for s in range(e["steps"])]
     assert back["weights_used"] == "random" and back["precision"] == "float32" and back["input_size"] == 32
     # what ran is recorded: a tiny run stays eager, resnet's BatchNorms are folded, the CPU is named
     assert back["execution"]["compiled"] is False and "below" in back["execution"]["compile_reason"]

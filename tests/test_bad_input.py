@@ -30,7 +30,7 @@ def project(tmp_path, tiny_steps):
     """A working directory with valid params and a valid fetched + windowed tiny dataset."""
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(tiny_params()))
     raw = tmp_path / "data" / "raw" / "tiny"
-    shutil.copytree(tiny_steps[0].parent, raw)
+    shutil.copytree(tiny_steps[0], raw)
     return tmp_path
 
 
@@ -40,7 +40,7 @@ def write_params(project, **overrides):
 
 
 def rewrite_steps(project, change):
-    path = project / "data/raw/tiny/steps.parquet"
+    path = project / "data/raw/tiny/part-00000.parquet"
     pf = pq.ParquetFile(path)
     table = change(pq.read_table(path))
     meta = {k: v for k, v in pf.metadata.metadata.items() if k != b"ARROW:schema"}
@@ -98,20 +98,21 @@ CASES = [
     ("headline not compared", lambda p: write_params(p, **{"state.regressor": "sgd"}), ("window", "tiny"), "state.regressor: 'sgd' is not in state.compare", "data/windows/tiny"),
     ("window longer than episodes", lambda p: write_params(p, **{"window.state_history": 500}), ("window", "tiny"), "window.state_history=500 is longer than every episode", "data/windows/tiny"),
     ("dataset too small", lambda p: write_params(p, **{"window.folds": 7}), ("window", "tiny"), "8 episode(s) outside a test split, the split needs at least 9", "data/windows/tiny"),
-    ("missing steps.parquet", lambda p: (p / "data/raw/tiny/steps.parquet").unlink(), ("window", "tiny"), "data/raw/tiny/steps.parquet: not found", "data/windows/tiny"),
-    ("corrupt steps.parquet", lambda p: (p / "data/raw/tiny/steps.parquet").write_bytes(b"PAR1 not really"), ("window", "tiny"), "not a readable Parquet file", "data/windows/tiny"),
+    ("missing part", lambda p: (p / "data/raw/tiny/part-00000.parquet").unlink(), ("window", "tiny"), "data/raw/tiny/part-00000.parquet: not found", "data/windows/tiny"),
+    ("missing meta.json", lambda p: (p / "data/raw/tiny/meta.json").unlink(), ("window", "tiny"), "data/raw/tiny/meta.json: not found", "data/windows/tiny"),
+    ("corrupt part", lambda p: (p / "data/raw/tiny/part-00000.parquet").write_bytes(b"PAR1 not really"), ("window", "tiny"), "not a readable Parquet file", "data/windows/tiny"),
     ("missing column", lambda p: rewrite_steps(p, lambda t: t.drop_columns(["action"])), ("window", "tiny"), "missing column(s) ['action']", "data/windows/tiny"),
     ("wrong vector length", lambda p: rewrite_steps(p, lambda t: set_vectors(t, "state", lambda v: v[:, :5])), ("window", "tiny"), "column 'state' holds vectors of length 5, but its metadata names 28 state dimensions", "data/windows/tiny"),
     ("NaN in state", lambda p: rewrite_steps(p, nan_state), ("window", "tiny"), "column 'state' holds NaN or inf", "data/windows/tiny"),
     ("inf in action", lambda p: rewrite_steps(p, lambda t: set_vectors(t, "action", lambda v: v + np.inf)), ("window", "tiny"), "column 'action' holds NaN or inf", "data/windows/tiny"),
-    ("undecodable image", lambda p: rewrite_steps(p, bad_image), ("featurize", "tiny", "resnet"), "the image of row 5 cannot be decoded", "data/features/tiny/resnet.parquet"),
-    ("empty dataset", lambda p: rewrite_steps(p, lambda t: t.slice(0, 0)), ("window", "tiny"), "holds no steps", "data/windows/tiny"),
+    ("undecodable image", lambda p: rewrite_steps(p, bad_image), ("featurize", "tiny", "resnet"), "the image of row 5 (episode 0, step 5) cannot be decoded", "data/features/tiny/resnet"),
+    ("empty dataset", lambda p: rewrite_steps(p, lambda t: t.slice(0, 0)), ("window", "tiny"), "holds 0 rows but meta.json says 96", "data/windows/tiny"),
     ("rlds missing folder", lambda p: rlds(p, path=str(p / "nowhere")), ("fetch", "real"), "data.real.path: folder", "data/raw/real"),
     ("rlds not a dataset", lambda p: rlds(p, path=str(p)), ("fetch", "real"), "is not a TFDS dataset folder", "data/raw/real"),
-    ("rlds truncated shard", truncated_shard, ("fetch", "real"), "truncated or corrupt", "data/raw/real/steps.parquet"),
+    ("rlds truncated shard", truncated_shard, ("fetch", "real"), "truncated or corrupt", "data/raw/real/meta.json"),
     ("rlds unknown layout", lambda p: rlds(p, layout="oxe_kuka"), ("fetch", "real"), "layout=oxe_kuka: the dataset lacks", "data/raw/real"),
     ("rlds missing camera", lambda p: rlds(p, camera="wrist"), ("fetch", "real"), "camera=wrist: the dataset has no such camera", "data/raw/real"),
-    ("weights of another architecture", wrong_arch, ("featurize", "tiny", "resnet"), "does not fit torchvision's resnet50", "data/features/tiny/resnet.parquet"),
+    ("weights of another architecture", wrong_arch, ("featurize", "tiny", "resnet"), "does not fit torchvision's resnet50", "data/features/tiny/resnet"),
     ("missing features", lambda p: None, ("train_image", "tiny", "resnet"), "windows.parquet or norm.json not found", "data/preds"),
 ]
 

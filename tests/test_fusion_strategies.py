@@ -7,7 +7,7 @@ import torch
 
 from dmlram.contract import read_steps
 from dmlram.crossfit import crossfit
-from dmlram.embedder import Embedder, featurize
+from dmlram.featurize import EmbedJob, featurize
 from dmlram.features import read_features
 from dmlram.fusion import EarlyFusionModel, EarlyFusionNet, HybridFusionModel, HybridFusionNet
 from dmlram.image_model import ImageModel
@@ -23,8 +23,8 @@ FUSION = section("fusion", epochs=8, patience=3, hidden=16, projection=4)
 def data(tiny_steps, tmp_path_factory):
     steps, meta = read_steps(tiny_steps[0])
     windows = build_windows(steps, meta, section("window", folds=3), seed=0)
-    out = tmp_path_factory.mktemp("f") / "resnet.parquet"
-    featurize(tiny_steps[0], out, Embedder("resnet", "random", 32, "fp32", "cpu", seed=0), batch_size=32)
+    out = tmp_path_factory.mktemp("f") / "resnet"
+    featurize(tiny_steps[0], out, EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=32), engine="local")
     emb = read_features(out)[0]
     states = state_features(windows.state, windows.norm["state_history"])
     image = ImageModel(emb, windows, section("image.head", hidden=16, epochs=5, patience=2))

@@ -118,7 +118,8 @@ def test_compiled_path_matches_the_plain_model_with_a_padded_last_batch(frames):
 def test_decode_thread_stops_when_the_reader_stops(tiny_steps):
     before = threading.active_count()
     batches = decoded_batches(tiny_steps[0], batch_size=4)
-    first = next(batches)
+    row, first = next(batches)
+    assert row == 0
     assert first.dtype == torch.uint8 and first.shape[0] == 4
     batches.close()  # the consumer gives up early: the producer must not stay blocked
     assert threading.active_count() == before

@@ -6,7 +6,7 @@ import pytest
 
 from dmlram.contract import read_steps
 from dmlram.crossfit import crossfit
-from dmlram.embedder import Embedder, featurize
+from dmlram.featurize import EmbedJob, featurize
 from dmlram.features import read_features
 from dmlram.fusion import FusionModel
 from dmlram.image_model import ImageModel
@@ -23,8 +23,8 @@ HEAD = section("image.head", hidden=16, epochs=30, patience=5)
 def data(tiny_steps, tmp_path_factory):
     steps, meta = read_steps(tiny_steps[0])
     windows = build_windows(steps, meta, section("window", folds=3), seed=0)
-    out = tmp_path_factory.mktemp("f") / "resnet.parquet"
-    featurize(tiny_steps[0], out, Embedder("resnet", "random", 32, "fp32", "cpu", seed=0), batch_size=32)
+    out = tmp_path_factory.mktemp("f") / "resnet"
+    featurize(tiny_steps[0], out, EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=32), engine="local")
     return windows, read_features(out)[0]
 
 

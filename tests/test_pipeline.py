@@ -193,7 +193,7 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
     repo, _ = project
     import pyarrow.parquet as pq
 
-    from dmlram.contract import decode_image
+    from dmlram.contract import decode_image, read_steps
     from dmlram.crossfit import read_preds
     from dmlram.predictor import HeadlinePredictor
     from dmlram.windows import read_windows
@@ -203,7 +203,7 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
     try:
         windows = read_windows("data/windows/tiny")
         preds, _ = read_preds("data/preds/tiny/fusion-resnet+rf.parquet", windows)
-        steps = pq.read_table("data/raw/tiny/steps.parquet")
+        steps, _ = read_steps("data/raw/tiny", columns=["episode", "image", "state"])
         policy = HeadlinePredictor.load("models/tiny/headline")
         start = int(np.flatnonzero((windows.split == "test") & (windows.step == 0))[0])
         images, states = steps["image"].to_pylist(), steps["state"].to_pylist()
@@ -243,12 +243,12 @@ def test_batched_policies_predict_what_the_headline_predictor_does(project, monk
     HeadlinePredictor.step gives one episode at a time."""
     import pyarrow.parquet as pq
 
-    from dmlram.contract import decode_image
+    from dmlram.contract import decode_image, read_steps
     from dmlram.predictor import HeadlinePredictor
     from dmlram.rollout import ModelPolicy, Together, load_policies
 
     monkeypatch.chdir(project[0])
-    steps = pq.read_table("data/raw/tiny/steps.parquet")
+    steps, _ = read_steps("data/raw/tiny", columns=["episode", "image", "state"])
     episode = steps["episode"].to_numpy()
     images, states = steps["image"].to_pylist(), steps["state"].to_pylist()
     starts = [int(np.flatnonzero(episode == e)[0]) for e in (0, 1)]

@@ -26,7 +26,7 @@ def fetch(tmp_path, **cfg):
     source = open_source("d", cfg)
     out = tmp_path / "raw"
     meta = write_episodes(out, source.meta, source.episodes())
-    table, _ = read_steps(out / "steps.parquet", columns=list(COLUMNS))
+    table, _ = read_steps(out, columns=list(COLUMNS))
     return table, meta
 
 
@@ -50,7 +50,7 @@ def test_real_bridge_slice_matches_tfds(tmp_path):
     assert table["instruction"][0].as_py() == steps[0]["language_instruction"].decode()
     diff = np.abs(decode_image(table["image"][3].as_py()).astype(int) - steps[3]["observation"]["image_0"].astype(int))
     assert diff.mean() < 3  # the same picture, re-encoded as JPEG
-    windows = build_windows(*read_steps(tmp_path / "raw" / "steps.parquet"), section("window", folds=3), seed=0)
+    windows = build_windows(*read_steps(tmp_path / "raw"), section("window", folds=3), seed=0)
     assert windows.norm["episodes_per_split"] == {"train": 16, "val": 4, "test": 5}
 
 
@@ -63,7 +63,7 @@ def test_oxe_bridge_fixture_goes_through_fetch_and_window(tmp_path, oxe):
     assert table["source_split"].to_pylist()[-1] == "test"
     img = decode_image(table["image"][0].as_py())
     assert img[:2].max() < 20 and img[14:18].mean() > 20  # letterboxed: black bars above, picture in the middle
-    w = build_windows(*read_steps(tmp_path / "raw" / "steps.parquet"), section("window", folds=2, val_fraction=0.2), seed=0)
+    w = build_windows(*read_steps(tmp_path / "raw"), section("window", folds=2, val_fraction=0.2), seed=0)
     assert set(w.episode[w.split == "test"]) == {6, 7}  # the source's own test split stays test
 
 
@@ -78,7 +78,7 @@ def test_oxe_kuka_fixture_decodes_zlib_state(tmp_path, oxe):
     assert np.allclose(state[:, :7], expected, atol=1e-5)
     assert np.array_equal(state[:, 7], (step >= 2).astype(np.float32))
     assert not np.isin(9.0, action)  # base displacement is not part of the arm's action
-    w = build_windows(*read_steps(tmp_path / "raw" / "steps.parquet"), section("window", folds=2, val_fraction=0.2), seed=0)
+    w = build_windows(*read_steps(tmp_path / "raw"), section("window", folds=2, val_fraction=0.2), seed=0)
     assert len(w) == 32
 
 
@@ -109,4 +109,4 @@ def test_truncated_shard_stops_with_no_output(tmp_path):
     source = open_source("d", rlds(path=str(copy), max_episodes=25))
     with pytest.raises(SourceError, match="truncated or corrupt"):
         write_episodes(tmp_path / "raw", source.meta, source.episodes())
-    assert not (tmp_path / "raw" / "steps.parquet").exists()
+    assert not (tmp_path / "raw").exists() or list((tmp_path / "raw").iterdir()) == []

@@ -1,32 +1,20 @@
-"""Embed every frame of steps.parquet once with a frozen backbone, streamed in batches
-(the featurize stage; the file it writes is described in dmlram.features)."""
+"""A frozen backbone ready for batched inference (`Embedder`), and the local decode thread that
+feeds it; dmlram.featurize runs it over a dataset, in this process or in Ray actors."""
 
 from __future__ import annotations
 
-import json
-import logging
 import threading
-import time
 from collections.abc import Iterator
 from queue import Full, Queue
 
 import numpy as np
-import psutil
-import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
-from . import timing
-from .arrow import to_fixed_list
-from .atomic import atomic_path
 from .backbones import architecture, build_embedder, preprocess_for, resolve_device, resolve_precision, resolve_weights, spec
-from .contract import decode_image, iter_images, read_meta
+from .contract import decode_image, iter_images
 from .errors import ContractError
-from .features import META_KEY, PRECISIONS
+from .features import PRECISIONS
 from .inference import BatchRunner, compile_frozen, fold_batchnorm, forward_gflop, hardware, should_compile
-from .progress import progress
-
-log = logging.getLogger(__name__)
 
 
 class Embedder:
@@ -57,8 +45,7 @@ class Embedder:
         """Choose the execution for a run of `frames` frames: torch.compile where it pays
         (`dmlram.inference.should_compile`; image.compile: auto | always | never)."""
         self.compiled, self.compile_reason = should_compile(self.arch, compile, lambda: frames * self.gflop_per_frame())
-        self._run = BatchRunner(compile_frozen(self.model), batch_size, self.memory_format) if self.compiled \
-            else self.model
+        self._run = BatchRunner(compile_frozen(self.model) if self.compiled else self.model, batch_size, self.memory_format)
 
     @torch.inference_mode()
     def embed(self, batch_uint8: torch.Tensor) -> np.ndarray:
@@ -110,10 +97,10 @@ def decode_batch(images: list[bytes], first_row: int = 0, source: str = "") -> t
     return torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2)
 
 
-def decoded_batches(steps_path, batch_size: int, depth: int = 2) -> Iterator[torch.Tensor]:
-    """The frames of steps.parquet as uint8 NCHW batches, in row order. A thread reads and
-    decodes up to `depth` batches ahead (PIL and Parquet release the GIL), so the model does
-    not wait for JPEG decoding; an error in that thread is raised here."""
+def decoded_batches(raw_dir, batch_size: int, depth: int = 2, meta: dict | None = None) -> Iterator[tuple[int, torch.Tensor]]:
+    """(first global row, uint8 NCHW batch) of the steps parts, in row order, no batch spanning
+    two parts. A thread reads and decodes up to `depth` batches ahead (PIL and Parquet release
+    the GIL), so the model does not wait for JPEG decoding; an error in that thread is raised here."""
     queue: Queue = Queue(maxsize=depth)
     stop = threading.Event()
     end = object()
@@ -129,12 +116,10 @@ def decoded_batches(steps_path, batch_size: int, depth: int = 2) -> Iterator[tor
         return False
 
     def produce() -> None:
-        first = 0
         try:
-            for images in iter_images(steps_path, batch_size):
-                if not offer(decode_batch(images, first, str(steps_path))):
+            for first, images in iter_images(raw_dir, batch_size, meta):
+                if not offer((first, decode_batch(images, first, str(raw_dir)))):
                     return
-                first += len(images)
             offer(end)
         except BaseException as exc:  # handed to the consumer
             offer(exc)
@@ -149,35 +134,3 @@ def decoded_batches(steps_path, batch_size: int, depth: int = 2) -> Iterator[tor
     finally:
         stop.set()
         thread.join()
-
-
-def featurize(steps_path, out_path, embedder: Embedder, *, batch_size: int, compile: str = "auto") -> dict:
-    meta = read_meta(steps_path)
-    n = meta["steps"]
-    embedder.prepare(n, batch_size, compile)
-    dim = spec(embedder.name).dim
-    schema = pa.schema([("embedding", pa.list_(pa.float32(), dim))])
-    proc = psutil.Process()
-    peak_rss = proc.memory_info().rss
-    start = time.perf_counter()
-    done = 0
-    bar = progress(total=n, desc=f"featurize {meta['dataset']}/{embedder.name}", unit="frame")
-    with atomic_path(out_path) as tmp, pq.ParquetWriter(tmp, schema) as writer, bar:
-        for frames in decoded_batches(steps_path, batch_size):
-            emb = embedder.embed(frames)
-            if not np.isfinite(emb).all():
-                raise ContractError(f"{embedder.name}: non-finite embedding at frames {done}..{done + len(emb) - 1}")
-            writer.write_table(pa.table({"embedding": to_fixed_list(emb, np.float32)}, schema=schema))
-            done += len(emb)
-            bar.update(len(emb))
-            peak_rss = max(peak_rss, proc.memory_info().rss)
-        seconds = time.perf_counter() - start
-        info = {**embedder.describe(), "dataset": meta["dataset"], "frames": done, "batch_size": batch_size}
-        writer.add_key_value_metadata({META_KEY: json.dumps(info)})
-    speed = {"frames": done, "embed_s": round(seconds, 3), "frames_per_s": round(done / seconds, 2) if seconds else None,
-             "peak_rss_mib": round(peak_rss / 2**20, 1), "compiled": embedder.compiled}
-    timing.record(**speed)
-    log.info("%s/%s: %d frames at %.1f frames/s (%s on %s, %s weights, %s)", meta["dataset"], embedder.name, done,
-             speed["frames_per_s"] or 0, info["precision"], info["hardware"], info["weights_used"],
-             "compiled" if embedder.compiled else "eager")
-    return {**info, **speed}

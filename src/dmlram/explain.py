@@ -393,18 +393,11 @@ def choose_frames(windows, n: int, seed: int) -> np.ndarray:
     return np.sort(np.asarray(rows, int))
 
 
-def read_frames(steps_path, frame_rows: np.ndarray) -> np.ndarray:
-    """Decoded frames (K, FRAMES, H, W, 3) uint8 for rows (K, FRAMES) of steps.parquet."""
-    import pyarrow.parquet as pq
+def read_frames(raw_dir, frame_rows: np.ndarray) -> np.ndarray:
+    """Decoded frames (K, FRAMES, H, W, 3) uint8 for global rows (K, FRAMES) of the steps parts."""
+    from .contract import decode_image, take_images
 
-    from .contract import decode_image
-
-    path = Path(steps_path)
-    if not path.is_file():
-        raise ContractError(f"{path}: not found; run `dvc repro` (the fetch stage writes it)")
-    wanted = np.unique(frame_rows)
-    images = pq.read_table(path, columns=["image"]).take(wanted)["image"].to_pylist()
-    decoded = dict(zip(wanted.tolist(), (decode_image(b) for b in images)))
+    decoded = {row: decode_image(b) for row, b in take_images(raw_dir, frame_rows).items()}
     return np.stack([[decoded[int(r)] for r in rows] for rows in frame_rows])
 
 
@@ -535,7 +528,7 @@ def explain_headline(dataset: str, *, backbone: str, regressor: str, seed: int, 
     t_state = time.perf_counter()
 
     rows = choose_frames(windows, n_frames, seed)
-    frames = read_frames(layout.steps_path(d), windows.frame_rows[rows])
+    frames = read_frames(layout.raw_dir(d), windows.frame_rows[rows])
     features = m["features"]
     embedder = Embedder.from_description(features, device="cpu" if features["device"] == "cpu" else "auto")
     maps, per_frame = saliency_maps(embedder, h["head"], frames, baseline=baseline, n_steps=n_steps)

@@ -1,36 +1,87 @@
-"""The features file: `data/features/<D>/<B>.parquet`.
+"""The features of one backbone: `data/features/<D>/<B>/`.
 
-Column `embedding` (fixed-size float32 list), row i being frame i of steps.parquet; its
-metadata (key `dmlram.features`) says which weights, input size, precision and device were
-really used: deterministic facts only (how fast it ran goes to the stage's timing file), so an
-identical re-run gives an identical file. Written by dmlram.embedder.featurize; read without
-torch, so the stages that only read features do not pay for importing it.
+One part per steps part, with the same file name (`part-00000.parquet`, ...): columns
+`episode`, `step` (the frame's key) and `embedding` (fixed-size list of float32, or float16
+with `image.feature_dtype: float16`, which halves disk and memory; readers always get float32).
+Every part's metadata (key `dmlram.features`) and `meta.json` say which weights, input size,
+precision and hardware were really used: deterministic facts only (how fast it ran goes to the
+stage's timing file), so an identical re-run gives identical files. Readers join features to
+windows by (episode, step), checked, never by position alone. Written by dmlram.embedder;
+read without torch, so the stages that only read features do not pay for importing it.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .arrow import from_fixed_list
+from .arrow import from_fixed_list, to_fixed_list
 from .contract import file_metadata
 from .errors import ContractError
 
 META_KEY = b"dmlram.features"
 # the features metadata names torch dtypes; params and labels name precisions
 PRECISIONS = {"float32": "fp32", "bfloat16": "bf16"}
+STORAGE = {"float32": np.float32, "float16": np.float16}  # image.feature_dtype
 
 
-def read_features(path) -> tuple[np.ndarray, dict]:
-    path = Path(path)
-    if not path.is_file():
-        raise ContractError(f"{path}: not found; run `dvc repro` (the featurize stage writes it)")
-    info = file_metadata(path, META_KEY)
-    if info is None:
-        raise ContractError(f"{path}: has no featurize metadata; re-run `dvc repro`")
-    return from_fixed_list(pq.read_table(path, columns=["embedding"])["embedding"]), info
+def features_schema(dim: int, feature_dtype: str) -> pa.Schema:
+    value = pa.float16() if feature_dtype == "float16" else pa.float32()
+    return pa.schema([("episode", pa.int32()), ("step", pa.int32()), ("embedding", pa.list_(value, dim))])
+
+
+def features_table(episode: np.ndarray, step: np.ndarray, embedding: np.ndarray, feature_dtype: str) -> pa.Table:
+    schema = features_schema(embedding.shape[1], feature_dtype)
+    return pa.table({"episode": pa.array(episode, pa.int32()), "step": pa.array(step, pa.int32()),
+                     "embedding": to_fixed_list(embedding, STORAGE[feature_dtype])}, schema=schema)
+
+
+def _missing(path: Path, what: str) -> ContractError:
+    return ContractError(f"{path}: {what}; run `dvc repro` (the featurize stage writes it)")
+
+
+def read_features(folder) -> tuple[np.ndarray, dict, np.ndarray]:
+    """(embeddings (N, dim) float32, the featurize metadata, keys (N, 2) = episode, step)."""
+    folder = Path(folder)
+    meta_path = folder / "meta.json"
+    if not meta_path.is_file():
+        raise _missing(meta_path, "not found")
+    index = json.loads(meta_path.read_text())
+    embeddings, keys = [], []
+    for part in index["parts"]:
+        path = folder / part["file"]
+        if not path.is_file():
+            raise _missing(path, "not found (listed in meta.json)")
+        if file_metadata(path, META_KEY) is None:
+            raise _missing(path, "has no featurize metadata")
+        table = pq.read_table(path)
+        if table.num_rows != part["rows"]:
+            raise _missing(path, f"holds {table.num_rows} rows but meta.json says {part['rows']}")
+        embeddings.append(from_fixed_list(table["embedding"]).astype(np.float32, copy=False))
+        keys.append(np.stack([table["episode"].to_numpy(), table["step"].to_numpy()], axis=1))
+    if not embeddings:
+        raise _missing(folder, "holds no parts")
+    return np.concatenate(embeddings), index["info"], np.concatenate(keys)
+
+
+def read_aligned_features(folder, windows) -> tuple[np.ndarray, dict]:
+    """Features whose row r is frame r of the steps table, checked against the windows: the
+    frame each window ends on must carry that window's (episode, step)."""
+    emb, info, keys = read_features(folder)
+    last = windows.frame_rows[:, -1]
+    if last.max() >= len(keys):
+        raise _missing(Path(folder), f"has {len(keys)} frames, the windows use {last.max() + 1}")
+    bad = (keys[last, 0] != windows.episode) | (keys[last, 1] != windows.step)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise _missing(Path(folder), f"frame {last[i]} is (episode {keys[last[i], 0]}, step {keys[last[i], 1]}) but window {i} "
+                                     f"is (episode {windows.episode[i]}, step {windows.step[i]}): features and windows "
+                                     "come from different fetches")
+    return emb, info
 
 
 def embedded_with(info: dict) -> str:

@@ -23,16 +23,13 @@ def raw_dir(dataset: str) -> Path:
     return DATA / "raw" / dataset
 
 
-def steps_path(dataset: str) -> Path:
-    return raw_dir(dataset) / "steps.parquet"
-
-
 def windows_dir(dataset: str) -> Path:
     return DATA / "windows" / dataset
 
 
-def features_path(dataset: str, backbone: str) -> Path:
-    return DATA / "features" / dataset / f"{backbone}.parquet"
+def features_dir(dataset: str, backbone: str) -> Path:
+    """One features part per steps part, same file names (dmlram.features)."""
+    return DATA / "features" / dataset / backbone
 
 
 def image_model(backbone: str) -> str:

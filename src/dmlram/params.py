@@ -120,6 +120,7 @@ class ImageParams(_Strict):
     precision: Literal["auto", "fp32", "bf16"]
     device: Literal["auto", "cpu", "cuda"]
     compile: Literal["auto", "always", "never"]  # torch.compile (dmlram.inference.should_compile)
+    feature_dtype: Literal["float32", "float16"]  # how features are stored (float16 halves disk and memory)
     # one size for every backbone, or per architecture (a `<arch>_random` ablation uses its arch's)
     input_size: Union[Optional[ImagePx], dict[Architecture, Optional[ImagePx]]]
     batch_size: PosInt

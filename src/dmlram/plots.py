@@ -4,10 +4,11 @@ the figure plumbing every stage that draws shares (`pyplot`, `save_figure`)."""
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .atomic import atomic_path
-from .contract import decode_image
+from .contract import decode_image, part_paths, take_images
 
 
 def pyplot():
@@ -36,10 +37,10 @@ def embedded_with_line(labels: dict[str, str]) -> str:
     return "embedded in " + "; ".join(f"{b}: {label}" for b, label in labels.items())
 
 
-def contact_sheet(steps_path, meta: dict, out_png, episodes: int = 4, frames: int = 6) -> None:
+def contact_sheet(raw_dir, meta: dict, out_png, episodes: int = 4, frames: int = 6) -> None:
     """A grid: one row per episode (the first few), `frames` evenly spaced steps across it."""
     plt = pyplot()
-    table = pq.read_table(steps_path, columns=["episode", "step"])
+    table = pa.concat_tables(pq.read_table(p, columns=["episode", "step"]) for p in part_paths(raw_dir, meta))
     ep, step = table["episode"].to_numpy(), table["step"].to_numpy()
     chosen = np.unique(ep)[:episodes]
     info = {e["episode"]: e for e in meta.get("episode_info", [])}
@@ -48,7 +49,7 @@ def contact_sheet(steps_path, meta: dict, out_png, episodes: int = 4, frames: in
         idx = np.flatnonzero(ep == e)
         rows.append(idx[np.linspace(0, len(idx) - 1, min(frames, len(idx))).round().astype(int)])
     wanted = sorted({int(i) for r in rows for i in r})
-    images = dict(zip(wanted, pq.read_table(steps_path, columns=["image"]).take(wanted)["image"].to_pylist()))
+    images = take_images(raw_dir, wanted)
     fig, axes = plt.subplots(len(rows), frames, figsize=(1.6 * frames, 1.7 * len(rows)), squeeze=False)
     for r, (e, idx) in enumerate(zip(chosen, rows)):
         for c in range(frames):

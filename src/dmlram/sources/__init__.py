@@ -1,28 +1,62 @@
-"""Episode sources. Each gives the dataset's meta (names, shapes, rate) and an episode iterator.
+"""Episode sources. Each gives the dataset's meta (names, shapes, rate), its plan of parts and
+the episodes of each part.
 
-`open_source` checks what it can (paths, layouts, cameras) before any episode is produced.
+`open_source` checks what it can (paths, layouts, cameras) before any episode is produced. A
+part is a JSON-able dict (`index` plus whatever the source needs to find its episodes: a block
+of sim episodes, one TFDS shard) so that a fetch task anywhere in a Ray cluster can re-open the
+source and read just that part.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 from ..contract import Episode
+
+SIM_EPISODES_PER_PART = 8  # a sim part: 8 episodes, a few MB at 128 px; enough parts to keep 2+ cores busy
 
 
 @dataclass
 class Source:
     meta: dict
     total: int  # episodes it will try to produce (for progress bars)
-    episodes: Callable[[], Iterator[Episode]]
+    parts: list[dict]  # the plan: one dict per part, in episode-id order
+    part_episodes: Callable[[dict], Iterator[tuple[int, Episode]]]  # (episode id, episode) of one part
+
+    def episodes(self) -> Iterator[Episode]:
+        """Every episode, in id order, in this process."""
+        for part in self.parts:
+            for _, ep in self.part_episodes(part):
+                yield ep
 
 
-def open_source(name: str, cfg, workers: int = 1) -> Source:
+def open_source(name: str, cfg) -> Source:
     if cfg.source == "sim":
         from .sim import iter_sim_episodes, sim_meta
 
-        return Source(sim_meta(name, cfg), cfg.episodes, lambda: iter_sim_episodes(cfg, workers))
+        parts = [{"index": i, "episodes": [start, min(start + SIM_EPISODES_PER_PART, cfg.episodes)]}
+                 for i, start in enumerate(range(0, cfg.episodes, SIM_EPISODES_PER_PART))]
+
+        def part_episodes(part: dict) -> Iterator[tuple[int, Episode]]:
+            start, stop = part["episodes"]
+            return zip(range(start, stop), iter_sim_episodes(cfg, start=start, stop=stop))
+
+        return Source(sim_meta(name, cfg), cfg.episodes, parts, part_episodes)
     from .rlds import open_rlds
 
     return open_rlds(name, cfg)
+
+
+def fingerprint(cfg, on_bad: str) -> str:
+    """What makes a dataset's parts: its params and the code of the sources and the contract.
+    A part written under another fingerprint is re-made, so a resumed fetch never keeps a part
+    from other params or older code."""
+    digest = hashlib.sha256(json.dumps({"cfg": cfg.model_dump(mode="json"), "on_bad": on_bad}, sort_keys=True).encode())
+    package = Path(__file__).resolve().parents[1]
+    for path in sorted([*Path(__file__).parent.glob("*.py"), package / "contract.py", package / "arrow.py"]):
+        digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()[:16]

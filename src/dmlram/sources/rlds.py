@@ -194,42 +194,71 @@ def open_rlds(name: str, cfg) -> Source:
         "image_format": "JPEG", "control_hz": {"bridge_dataset": 5, "oxe_bridge": 5, "oxe_kuka": 10}[layout.name],
         "splits": counts,
     }
-    return Source(meta, sum(counts.values()), lambda: _episodes(name, cfg, builder, layout, camera, counts))
+    parts = shard_plan(splits, counts)
+
+    def part_episodes(part: dict) -> Iterator[tuple[int, Episode]]:
+        return _shard_episodes(name, cfg, builder, layout, camera, part)
+
+    return Source(meta, sum(counts.values()), parts, part_episodes)
 
 
-def _episodes(name, cfg, builder, layout: Layout, camera: str, counts: dict) -> Iterator[Episode]:
+def shard_plan(splits, counts: dict) -> list[dict]:
+    """One part per TFDS shard holding any of the first `counts[split]` episodes of each split,
+    as LeRobot's and Octo's converters read them (`split[{k}shard]`); episode ids number the
+    episodes of all splits in order, so a part's ids are known before it is read."""
+    parts, first_id = [], 0
+    for split, n in counts.items():
+        info = splits[split]
+        lengths = list(info.shard_lengths) or [info.num_examples]
+        files = list(getattr(info, "filenames", []) or [])
+        left, split_first_id = n, first_id
+        for shard, length in enumerate(lengths):
+            if left <= 0:
+                break
+            take = min(length, left)
+            parts.append({"index": len(parts), "split": split, "shard": shard, "shards": len(lengths), "take": take,
+                          "first_id": first_id, "split_first_id": split_first_id,
+                          "file": files[shard] if shard < len(files) else f"shard {shard}"})
+            first_id += take
+            left -= take
+    return parts
+
+
+def _shard_episodes(name, cfg, builder, layout: Layout, camera: str, part: dict) -> Iterator[tuple[int, Episode]]:
     import tensorflow as tf
     import tensorflow_datasets as tfds
 
-    for split, n in counts.items():
-        ds = builder.as_dataset(split=f"{split}[:{n}]", shuffle_files=False)
-        it = iter(tfds.as_numpy(ds))
-        index = 0
-        while True:
-            try:
-                episode = next(it)
-                steps = list(episode["steps"])
-            except StopIteration:
-                break
-            except (tf.errors.DataLossError, tf.errors.InvalidArgumentError, tf.errors.OutOfRangeError) as exc:
-                raise SourceError(f"data.{name}: split {split} of {cfg.path} is truncated or corrupt near episode "
-                                  f"{index} ({type(exc).__name__}); re-download that shard") from None
-            images, states, actions = [], [], []
-            for step in steps:
-                rgb = np.asarray(_get(step, f"observation/{camera}"))
-                images.append(encode_image(square(rgb, cfg.image_size, cfg.resize)))
-                states.append(layout.state(step))
-                actions.append(layout.action(step))
-            instruction = _get(steps[0], layout.instruction_key) if steps else b""
-            meta = episode.get("episode_metadata", {})
-            source_id = meta.get("file_path", b"") if isinstance(meta, dict) else b""
-            source_id = source_id.decode() if isinstance(source_id, bytes) else str(source_id)
-            yield Episode(
-                images=images,
-                state=np.stack(states) if states else np.zeros((0, len(layout.state_names)), np.float32),
-                action=np.stack(actions) if actions else np.zeros((0, len(layout.action_names)), np.float32),
-                instruction=instruction.decode() if isinstance(instruction, bytes) else str(instruction or ""),
-                source_split=split,
-                source_id=f"{split}/{index}" + (f" ({source_id})" if source_id else ""),
-            )
-            index += 1
+    split = part["split"]
+    instruction = f"{split}[{part['shard']}shard]" if part["shards"] > 1 else split
+    ds = builder.as_dataset(split=instruction, shuffle_files=False).take(part["take"])
+    it = iter(tfds.as_numpy(ds))
+    index = 0
+    while True:
+        try:
+            episode = next(it)
+            steps = list(episode["steps"])
+        except StopIteration:
+            break
+        except (tf.errors.DataLossError, tf.errors.InvalidArgumentError, tf.errors.OutOfRangeError) as exc:
+            raise SourceError(f"data.{name}: shard {part['file']} (split {split}) of {cfg.path} is truncated or corrupt "
+                              f"near episode {index} of that shard ({type(exc).__name__}); re-download that shard") from None
+        images, states, actions = [], [], []
+        for step in steps:
+            rgb = np.asarray(_get(step, f"observation/{camera}"))
+            images.append(encode_image(square(rgb, cfg.image_size, cfg.resize)))
+            states.append(layout.state(step))
+            actions.append(layout.action(step))
+        instruction_text = _get(steps[0], layout.instruction_key) if steps else b""
+        meta = episode.get("episode_metadata", {})
+        source_id = meta.get("file_path", b"") if isinstance(meta, dict) else b""
+        source_id = source_id.decode() if isinstance(source_id, bytes) else str(source_id)
+        where = f"{split}/{part['first_id'] - part['split_first_id'] + index}"
+        yield part["first_id"] + index, Episode(
+            images=images,
+            state=np.stack(states) if states else np.zeros((0, len(layout.state_names)), np.float32),
+            action=np.stack(actions) if actions else np.zeros((0, len(layout.action_names)), np.float32),
+            instruction=instruction_text.decode() if isinstance(instruction_text, bytes) else str(instruction_text or ""),
+            source_split=split,
+            source_id=where + (f" ({source_id})" if source_id else ""),
+        )
+        index += 1

@@ -576,11 +576,11 @@ def _run_one(args: tuple[int, int, str]) -> Episode:
     return ep
 
 
-def iter_sim_episodes(cfg, workers: int = 1) -> Iterator[Episode]:
-    """Episodes in index order. Each depends only on (seed, index), so running them in
-    `workers` processes gives the same bytes as running them in one."""
+def iter_sim_episodes(cfg, workers: int = 1, start: int = 0, stop: int | None = None) -> Iterator[Episode]:
+    """Episodes start..stop-1 (default: all) in index order. Each depends only on (seed, index),
+    so running them in `workers` processes, or in parts on many machines, gives the same bytes."""
     init = (cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise)
-    jobs = [(cfg.seed, i, cfg.scene) for i in range(cfg.episodes)]
+    jobs = [(cfg.seed, i, cfg.scene) for i in range(start, cfg.episodes if stop is None else stop)]
     if workers <= 1:
         _init_worker(*init)
         try:

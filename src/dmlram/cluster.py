@@ -1,0 +1,91 @@
+"""Ray, the engine that fetch and featurize run on.
+
+By default `connect` starts a local Ray instance sized to this machine (Ray counts its CPUs and
+GPUs); with `RAY_ADDRESS` set (e.g. `RAY_ADDRESS=auto` after `ray start --head`, or
+`ray://head:10001`) the same stages run on that cluster with no other change. `make repro`
+starts one local head for the whole `dvc repro`, so each stage connects in about a second
+instead of starting Ray itself (~8 s on 2 cores). Tasks get absolute paths: a worker's working
+directory is not the project's.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterable
+
+from .errors import DmlramError
+from .progress import progress
+
+log = logging.getLogger(__name__)
+
+
+def connect():
+    """The `ray` module, initialised once per process (local instance, or RAY_ADDRESS)."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network calls home
+    import ray
+
+    if not ray.is_initialized():
+        address = os.environ.get("RAY_ADDRESS") or None
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
+                 configure_logging=False)
+        log.info("ray: %s, %s", "cluster at " + address if address else "local instance", ray.cluster_resources())
+    return ray
+
+
+def data_context():
+    """Ray Data's context, set for stages: the user's own error raised as itself (it names the file
+    and the fix), and Ray Data's console output limited to critical lines: its error reports
+    repeat that error with a remote traceback, and its full log stays in the Ray session's
+    logs/ray-data folder."""
+    import ray.data
+
+    connect()
+    ctx = ray.data.DataContext.get_current()
+    ctx.raise_original_map_exception = True
+    ctx.enable_progress_bars = False  # the stage draws its own bar
+    ctx.print_on_execution_start = False
+    for handler in logging.getLogger("ray.data").handlers:
+        if isinstance(handler, logging.StreamHandler) and not isinstance(handler, logging.FileHandler):
+            handler.setLevel(logging.CRITICAL)
+    return ctx
+
+
+def node_cpus() -> int:
+    """CPUs of the smallest node with any (what one task or actor can count on)."""
+    ray = connect()
+    cpus = [n["Resources"].get("CPU", 0) for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) > 0]
+    return int(min(cpus)) if cpus else 1
+
+
+def unwrap(exc: BaseException) -> BaseException:
+    """The user's error inside a RayTaskError (a ContractError names the file and the fix;
+    Ray's wrapper would bury it in a remote traceback)."""
+    seen, node = set(), exc
+    while node is not None and id(node) not in seen:
+        seen.add(id(node))
+        cause = getattr(node, "cause", None)  # a RayTaskError: may itself subclass the user's error
+        if isinstance(node, DmlramError) and not isinstance(cause, BaseException):
+            return node
+        node = cause if isinstance(cause, BaseException) else node.__cause__ or node.__context__
+    return exc
+
+
+def gather(refs: Iterable, desc: str, unit: str) -> list:
+    """Results of Ray object refs in their order, with progress as they finish; the first error
+    raised as the user's error, the remaining tasks cancelled."""
+    ray = connect()
+    refs = list(refs)
+    pending, done = list(refs), 0
+    with progress(total=len(refs), desc=desc, unit=unit) as bar:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            try:
+                ray.get(ready)
+            except Exception as exc:
+                for ref in pending:
+                    ray.cancel(ref, force=True)
+                raise unwrap(exc) from None
+            done += 1
+            bar.update(1)
+    return ray.get(refs)

@@ -1,0 +1,271 @@
+"""featurize: embed every frame of a dataset once with a frozen backbone (the files it writes are
+described in dmlram.features).
+
+Two engines give the same features. `ray` (the default) reads the steps parts with Ray Data,
+decodes in `map_batches` tasks and embeds in an actor pool (one actor per GPU, or per node on
+CPUs), so the same stage runs on every node of a cluster. `local` does it in this process with
+a decode thread (`DMLRAM_ENGINE=local`; also the reference the Ray path is measured against).
+Every batch has exactly `batch_size` rows (the last one padded), so a frame's embedding does
+not depend on which frames share its batch, and the engines agree bit for bit. This module does
+not import torch: with the ray engine only the actors do.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pyarrow.parquet as pq
+
+from . import timing
+from .atomic import atomic_path, write_json
+from .contract import decode_image, part_paths, read_meta
+from .errors import ContractError, DmlramError, ParamsError
+from .features import META_KEY, features_table
+from .progress import progress
+
+log = logging.getLogger(__name__)
+
+ENGINES = ("ray", "local")
+
+
+def engine_from_env() -> str:
+    engine = os.environ.get("DMLRAM_ENGINE", "ray")
+    if engine not in ENGINES:
+        raise ParamsError(f"DMLRAM_ENGINE={engine!r}: expected one of {list(ENGINES)} (unset: ray)")
+    return engine
+
+
+@dataclass(frozen=True)
+class EmbedJob:
+    """Everything needed to build the embedder anywhere (a Ray actor re-builds it from this)."""
+
+    backbone: str
+    weights: str
+    input_size: int | None
+    precision: str
+    device: str
+    seed: int
+    batch_size: int = 32
+    compile: str = "auto"
+    feature_dtype: str = "float32"
+
+    def embedder(self, frames: int, threads: int | None = None):
+        import torch
+
+        from .embedder import Embedder
+
+        if threads:
+            torch.set_num_threads(threads)
+        e = Embedder(self.backbone, self.weights, self.input_size, self.precision, self.device, self.seed)
+        e.prepare(frames, self.batch_size, self.compile)
+        return e
+
+
+class FeaturesWriter:
+    """Collect embeddings in global row order and write each features part as it fills; the
+    whole directory appears atomically when `close` completes."""
+
+    def __init__(self, out_dir, raw_meta: dict, feature_dtype: str):
+        self.parts = raw_meta["parts"]
+        self.feature_dtype = feature_dtype
+        self._ctx = atomic_path(Path(out_dir), is_dir=True)
+        self.tmp = self._ctx.__enter__()
+        self.current, self.pending, self.rows = 0, [], 0
+
+    def add(self, episode: np.ndarray, step: np.ndarray, embedding: np.ndarray) -> None:
+        if not np.isfinite(embedding).all():
+            raise ContractError(f"non-finite embedding at frames {self.rows}..{self.rows + len(embedding) - 1}")
+        self.pending.append((episode, step, embedding))
+        self.rows += len(embedding)
+        self._flush()
+
+    def _flush(self) -> None:
+        while self.current < len(self.parts):
+            part = self.parts[self.current]
+            held = sum(len(e) for _, _, e in self.pending)
+            if held < part["rows"]:
+                return
+            cat = [np.concatenate(c) for c in zip(*self.pending)]
+            n = part["rows"]
+            pq.write_table(features_table(cat[0][:n], cat[1][:n], cat[2][:n], self.feature_dtype), self.tmp / part["file"])
+            self.pending = [(cat[0][n:], cat[1][n:], cat[2][n:])] if held > n else []
+            self.current += 1
+
+    def close(self, info: dict) -> None:
+        if self.current != len(self.parts) or self.pending:
+            raise ContractError(f"featurize produced {self.rows} embeddings for {sum(p['rows'] for p in self.parts)} frames")
+        for part in self.parts:  # the same facts on every part, and once for the folder
+            path = self.tmp / part["file"]
+            table = pq.read_table(path)
+            pq.write_table(table.replace_schema_metadata({META_KEY: json.dumps(info)}), path)
+        write_json(self.tmp / "meta.json", {"info": info, "parts": [{"file": p["file"], "rows": p["rows"]} for p in self.parts]})
+        self._ctx.__exit__(None, None, None)
+
+    def abort(self, exc: BaseException) -> None:
+        try:
+            self._ctx.__exit__(type(exc), exc, None)
+        except BaseException:
+            pass
+
+
+def featurize(raw_dir, out_dir, job: EmbedJob, engine: str = "ray") -> dict:
+    """Embed every frame of raw_dir's parts into out_dir's parts; returns the metadata and speed."""
+    meta = read_meta(raw_dir)
+    n = meta["steps"]
+    writer = FeaturesWriter(out_dir, meta, job.feature_dtype)
+    start = time.perf_counter()
+    try:
+        if engine == "local":
+            info, peak_rss = _embed_local(raw_dir, meta, job, writer)
+        else:
+            info, peak_rss = _embed_ray(raw_dir, meta, job, writer)
+        seconds = time.perf_counter() - start
+        info = {**info, "dataset": meta["dataset"], "frames": writer.rows, "batch_size": job.batch_size,
+                "feature_dtype": job.feature_dtype}
+        writer.close(info)
+    except BaseException as exc:
+        writer.abort(exc)
+        raise
+    speed = {"frames": n, "engine": engine, "embed_s": round(seconds, 3), "frames_per_s": round(n / seconds, 2) if seconds else None,
+             "peak_rss_mib": round(peak_rss / 2**20, 1), "compiled": info["execution"]["compiled"]}
+    timing.record(**speed)
+    log.info("%s/%s: %d frames at %.1f frames/s via %s (%s on %s, %s weights, %s)", meta["dataset"], job.backbone, n,
+             speed["frames_per_s"] or 0, engine, info["precision"], info["hardware"], info["weights_used"],
+             "compiled" if speed["compiled"] else "eager")
+    return {**info, **speed}
+
+
+def _part_keys(raw_dir, meta: dict) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    for path in part_paths(raw_dir, meta):
+        table = pq.read_table(path, columns=["episode", "step"])
+        yield table["episode"].to_numpy(), table["step"].to_numpy()
+
+
+def _embed_local(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tuple[dict, int]:
+    from .embedder import decoded_batches
+
+    embedder = job.embedder(meta["steps"])
+    proc = psutil.Process()
+    peak_rss = proc.memory_info().rss
+    keys = _part_keys(raw_dir, meta)
+    episode, step, used = np.zeros(0, np.int32), np.zeros(0, np.int32), 0
+    with progress(total=meta["steps"], desc=f"featurize {meta['dataset']}/{job.backbone}", unit="frame") as bar:
+        for _, frames in decoded_batches(raw_dir, job.batch_size, meta=meta):
+            if used == len(episode):
+                episode, step = next(keys)
+                used = 0
+            emb = embedder.embed(frames)
+            writer.add(episode[used:used + len(emb)], step[used:used + len(emb)], emb)
+            used += len(emb)
+            bar.update(len(emb))
+            peak_rss = max(peak_rss, proc.memory_info().rss)
+    return embedder.describe(), peak_rss
+
+
+DECODE_ROWS = 256  # frames per block between the decode tasks and the actors (bounded object-store use)
+
+
+def read_and_decode(batch: dict) -> Iterator[dict]:
+    """Ray Data map_batches over parts: read a part's image column in row groups and decode it,
+    yielding uint8 NHWC frames with their (episode, step) keys, DECODE_ROWS at a time."""
+    for path, row in zip(batch["path"], batch["first_row"]):
+        for rows in pq.ParquetFile(path).iter_batches(batch_size=DECODE_ROWS, columns=["episode", "step", "image"]):
+            images = rows.column("image").to_pylist()
+            try:
+                frames = np.stack([decode_image(b) for b in images])
+            except Exception:
+                bad = next(i for i, b in enumerate(images) if _undecodable(b))
+                raise ContractError(f"{path}: the image of row {row + bad} (episode {rows.column('episode')[bad]}, step "
+                                    f"{rows.column('step')[bad]}) cannot be decoded; re-create it with "
+                                    "`dvc repro --force fetch`") from None
+            row += len(images)
+            yield {"episode": rows.column("episode").to_numpy(), "step": rows.column("step").to_numpy(), "frames": frames}
+
+
+def _undecodable(data: bytes) -> bool:
+    try:
+        decode_image(data)
+        return False
+    except Exception:
+        return True
+
+
+class EmbedActor:
+    """A Ray Data actor: builds the embedder once, embeds batches of decoded frames. The first
+    row of each output batch carries the embedder's description (the driver records it). A
+    user error while building (e.g. weights of another architecture) is raised on the first
+    batch: Ray reports a failed actor constructor only as text, a failed batch as the error."""
+
+    def __init__(self, job: EmbedJob, frames: int, threads: int):
+        self.error = None
+        try:
+            self.embedder = job.embedder(frames, threads)
+            self.description = json.dumps(self.embedder.describe())
+        except DmlramError as exc:
+            self.error = exc
+        self.fault = os.environ.get("DMLRAM_FAULT_ONCE")  # tests: die once, mid-run, to check the retry
+
+    def __call__(self, batch: dict) -> dict:
+        if self.error is not None:
+            raise self.error
+        if self.fault and not os.path.exists(self.fault):
+            Path(self.fault).write_text(str(os.getpid()))
+            os._exit(1)
+        import torch
+
+        frames = torch.from_numpy(np.ascontiguousarray(batch["frames"])).permute(0, 3, 1, 2)
+        emb = self.embedder.embed(frames)
+        described = np.full(len(emb), "", dtype=object)
+        described[0] = self.description
+        return {"episode": batch["episode"], "step": batch["step"], "embedding": emb, "described": described}
+
+
+def _embed_ray(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tuple[dict, int]:
+    from .cluster import data_context, node_cpus, unwrap
+
+    ctx = data_context()
+    ctx.execution_options.preserve_order = True  # the parts are written in row order as they fill
+    import ray
+    import ray.data
+
+    cpus = node_cpus()
+    gpus = int(ray.cluster_resources().get("GPU", 0)) if job.device != "cpu" else 0
+    nodes = max(1, sum(1 for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) > 0))
+    # ray#44687: actors holding every CPU starve the read and decode tasks and the run hangs. So an
+    # actor reserves all but one CPU of its node and leaves that one to reading and decoding, while
+    # its torch uses every core (Ray would set its threads to the reservation; decoding is ~7% of
+    # the work, so the model is worth the whole node)
+    actor_cpus = max(1, cpus - 1) if cpus > 1 else 0.5
+    pool = ray.data.ActorPoolStrategy(size=gpus or nodes)
+    env = {k: os.environ[k] for k in ("DMLRAM_FAULT_ONCE",) if k in os.environ}
+    # the parts are listed, not globbed: ray.data.read_parquet costs seconds of file listing and
+    # metadata reads per run here; each decode task reads its part with pyarrow in row groups
+    parts = [{"path": str(p.resolve()), "first_row": e["first_row"]} for p, e in zip(part_paths(raw_dir, meta), meta["parts"])]
+    ds = ray.data.from_items(parts, override_num_blocks=len(parts))
+    ds = ds.map_batches(read_and_decode, batch_size=1, batch_format="numpy", num_cpus=0.5 if cpus > 1 else 0.25)
+    ds = ds.map_batches(EmbedActor, fn_constructor_kwargs={"job": job, "frames": meta["steps"], "threads": cpus},
+                        batch_size=job.batch_size, batch_format="numpy", compute=pool, num_cpus=actor_cpus,
+                        num_gpus=1 if gpus else None, **({"runtime_env": {"env_vars": env}} if env else {}))
+    descriptions = set()
+    with progress(total=meta["steps"], desc=f"featurize {meta['dataset']}/{job.backbone} (ray)", unit="frame") as bar:
+        try:
+            for batch in ds.iter_batches(batch_size=None, batch_format="numpy"):
+                descriptions.update(d for d in batch["described"] if d)
+                writer.add(batch["episode"], batch["step"], batch["embedding"])
+                bar.update(len(batch["episode"]))
+        except Exception as exc:
+            raise unwrap(exc) from None
+    infos = [json.loads(d) for d in sorted(descriptions)]
+    info = infos[0]
+    hardware_seen = sorted({i["hardware"] for i in infos})
+    if len(hardware_seen) > 1:  # a mixed cluster: every kind of machine that embedded a frame
+        info["hardware"] = " + ".join(hardware_seen)
+    return info, psutil.Process().memory_info().rss
