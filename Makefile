@@ -11,13 +11,17 @@ export DVC_NO_ANALYTICS := 1
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet -e '.[test]'
-	$(BIN)/python -c "import dmlram, torch, torchvision, timm, dvc, pybullet, tensorflow_datasets"
+	$(BIN)/python -c "import dmlram, torch, torchvision, timm, dvc, pybullet, tensorflow_datasets, ray.data"
 	touch $(STAMP)
 
 install: $(STAMP)
 
+# one local Ray head for the whole run (each stage connects in ~1 s instead of starting Ray);
+# with RAY_ADDRESS already set, the stages use that cluster instead
 repro: $(STAMP)
-	$(BIN)/dvc repro
+	@if [ -n "$$RAY_ADDRESS" ]; then $(BIN)/dvc repro; else \
+	  $(BIN)/ray start --head --include-dashboard=false --disable-usage-stats >/dev/null && \
+	  RAY_ADDRESS=auto $(BIN)/dvc repro; status=$$?; $(BIN)/ray stop >/dev/null 2>&1; exit $$status; fi
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -84,6 +84,7 @@ stages:
       - src/dmlram/features.py
       - src/dmlram/progress.py
       - src/dmlram/cluster.py
+      - src/dmlram/featurize.py
       - data/raw/${item.dataset}
     params:
       - seed

@@ -97,5 +97,8 @@ def ray_head():
     try:
         yield address
     finally:
+        import ray as ray_module
+
+        ray_module.shutdown()  # this process's own connection first, so the head stops quietly
         os.environ.pop("RAY_ADDRESS", None)
         subprocess.run([ray, "stop", "--force"], capture_output=True)

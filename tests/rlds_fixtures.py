@@ -120,7 +120,8 @@ class Unknown(tfds.core.GeneratorBasedBuilder, skip_registration=True):
             yield i, {"steps": [{"obs": np.zeros(3, np.float32)}]}
 
 
-def build(builder_cls, data_dir) -> str:
+def build(builder_cls, data_dir, shards: int | None = None) -> str:
+    """Prepare the dataset under data_dir; `shards` TFRecord shards per split (TFDS picks by size if None)."""
     builder = builder_cls(data_dir=str(data_dir))
-    builder.download_and_prepare()
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(num_shards=shards))
     return builder.data_dir

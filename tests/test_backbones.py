@@ -6,10 +6,9 @@ import torch
 
 from dmlram.backbones import SPECS, build_embedder, checkpoint_path, preprocess_for, resolve_weights, spec
 from dmlram.embedder import Embedder
-from dmlram.featurize import featurize
 from dmlram.errors import WeightsError
 from dmlram.features import read_features
-from dmlram.featurize import EmbedJob
+from dmlram.featurize import EmbedJob, featurize
 from dmlram.inference import cpu_model, isa
 from dmlram.params import ARCHITECTURES, BACKBONES
 

@@ -7,8 +7,8 @@ import torch
 
 from dmlram.contract import read_steps
 from dmlram.crossfit import crossfit
-from dmlram.featurize import EmbedJob, featurize
 from dmlram.features import read_features
+from dmlram.featurize import EmbedJob, featurize
 from dmlram.fusion import EarlyFusionModel, EarlyFusionNet, HybridFusionModel, HybridFusionNet
 from dmlram.image_model import ImageModel
 from dmlram.state_models import StateModel

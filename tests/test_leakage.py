@@ -6,8 +6,8 @@ import pytest
 
 from dmlram.contract import read_steps
 from dmlram.crossfit import crossfit
-from dmlram.featurize import EmbedJob, featurize
 from dmlram.features import read_features
+from dmlram.featurize import EmbedJob, featurize
 from dmlram.fusion import FusionModel
 from dmlram.image_model import ImageModel
 from dmlram.metrics import bootstrap_draws, paired_difference

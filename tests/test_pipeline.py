@@ -191,7 +191,6 @@ def test_dvc_metrics_and_plots_commands_work(project):
 
 def test_exported_headline_predicts_what_the_pipeline_predicted(project):
     repo, _ = project
-    import pyarrow.parquet as pq
 
     from dmlram.contract import decode_image, read_steps
     from dmlram.crossfit import read_preds
@@ -241,7 +240,6 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
 def test_batched_policies_predict_what_the_headline_predictor_does(project, monkeypatch):
     """Episodes stepped together, and policies sharing one backbone call, give what
     HeadlinePredictor.step gives one episode at a time."""
-    import pyarrow.parquet as pq
 
     from dmlram.contract import decode_image, read_steps
     from dmlram.predictor import HeadlinePredictor

@@ -107,6 +107,6 @@ def test_truncated_shard_stops_with_no_output(tmp_path):
     shard = copy / "bridge_dataset-train.tfrecord-00000-of-00001"
     shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
     source = open_source("d", rlds(path=str(copy), max_episodes=25))
-    with pytest.raises(SourceError, match="truncated or corrupt"):
+    with pytest.raises(SourceError, match="shard bridge_dataset-train.tfrecord-00000-of-00001 .split train. .* truncated or corrupt"):
         write_episodes(tmp_path / "raw", source.meta, source.episodes())
     assert not (tmp_path / "raw").exists() or list((tmp_path / "raw").iterdir()) == []

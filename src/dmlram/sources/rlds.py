@@ -215,6 +215,8 @@ def shard_plan(splits, counts: dict) -> list[dict]:
         for shard, length in enumerate(lengths):
             if left <= 0:
                 break
+            if length == 0:  # TFDS may leave a shard of a small split empty
+                continue
             take = min(length, left)
             parts.append({"index": len(parts), "split": split, "shard": shard, "shards": len(lengths), "take": take,
                           "first_id": first_id, "split_first_id": split_first_id,
