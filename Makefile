@@ -16,12 +16,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# one local Ray head for the whole run (each stage connects in ~1 s instead of starting Ray);
-# with RAY_ADDRESS already set, the stages use that cluster instead
+# one private local Ray head for the whole run (each stage connects in ~1 s instead of starting
+# Ray); with RAY_ADDRESS already set, the stages use that cluster instead
 repro: $(STAMP)
-	@if [ -n "$$RAY_ADDRESS" ]; then $(BIN)/dvc repro; else \
-	  $(BIN)/ray start --head --include-dashboard=false --disable-usage-stats >/dev/null && \
-	  RAY_ADDRESS=auto $(BIN)/dvc repro; status=$$?; $(BIN)/ray stop >/dev/null 2>&1; exit $$status; fi
+	$(BIN)/python -m dmlram.cluster $(BIN)/dvc repro
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

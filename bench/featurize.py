@@ -9,7 +9,8 @@ Per backbone and precision (fp32 always, bf16 where the CPU has AMX or AVX512-BF
             number of frames after which it pays off against `eager`
 and, from the FLOPs torch counts for one forward pass, the share of the matmul peak (measured in
 the same run, same precision) each reaches. Then the whole featurize stage, fixed cost included,
-at the default params (fetch + featurize of sim_kuka in a scratch directory).
+at the default params (fetch + featurize of sim_kuka in a scratch directory), through Ray Data and through the
+single-process path, on the same data in the same run.
 
     python bench/featurize.py [--frames 64] [--backbones vgg16 resnet vit efficientnet]
                               [--no-compile] [--no-stage] [--json bench/results/featurize-<isa>.json]
@@ -17,6 +18,7 @@ at the default params (fetch + featurize of sim_kuka in a scratch directory).
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -95,21 +97,34 @@ def measure(name: str, precision: str, images: list[np.ndarray], args, peak: flo
     return row
 
 
-def whole_stage(dataset: str, backbone: str) -> dict:
-    """fetch + featurize at the default params in a scratch directory; featurize's own timing."""
-    with tempfile.TemporaryDirectory() as tmp:
-        for name in ("params.yaml", "stages"):
-            (shutil.copytree if (ROOT / name).is_dir() else shutil.copy)(ROOT / name, Path(tmp) / name)
-        subprocess.run([sys.executable, "stages/fetch.py", dataset], cwd=tmp, check=True, capture_output=True)
-        subprocess.run([sys.executable, "stages/featurize.py", dataset, backbone], cwd=tmp, check=True,
-                       capture_output=True)
-        timing = json.loads((Path(tmp) / "metrics" / "timing" / f"featurize@{dataset}-{backbone}.json").read_text())
-        params = yaml.safe_load((ROOT / "params.yaml").read_text())
+def whole_stage(dataset: str, backbones: list[str], episodes: int | None) -> list[dict]:
+    """fetch + featurize at the default params (optionally more episodes) in a scratch directory,
+    featurize run once per engine (Ray Data, then the single-process path) on the same data, with
+    one private Ray head as `make repro` has; featurize's own timing."""
+    from dmlram.cluster import private_head
+
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    if episodes:
+        params["data"][dataset]["episodes"] = episodes
     size = params["image"]["input_size"]
-    return {"backbone": backbone, "dataset": dataset, "frames": timing["frames"],
-            "input_size": size.get(backbone.removesuffix("_random")) if isinstance(size, dict) else size,
-            "total_s": timing["total_s"], "startup_s": timing["startup_s"], "embed_fps": timing["frames_per_s"],
-            "stage_fps": timing["frames"] / timing["total_s"], "compiled": timing.get("compiled")}
+    results = []
+    with tempfile.TemporaryDirectory() as tmp, private_head() as address:
+        shutil.copytree(ROOT / "stages", Path(tmp) / "stages")
+        (Path(tmp) / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+        env = {**os.environ, "RAY_ADDRESS": address}
+        subprocess.run([sys.executable, "stages/fetch.py", dataset], cwd=tmp, check=True, capture_output=True, env=env)
+        for backbone in backbones:
+            for engine in ("ray", "local"):
+                subprocess.run([sys.executable, "stages/featurize.py", dataset, backbone], cwd=tmp, check=True,
+                               capture_output=True, env={**env, "DMLRAM_ENGINE": engine})
+                timing = json.loads((Path(tmp) / "metrics" / "timing" / f"featurize@{dataset}-{backbone}.json").read_text())
+                results.append({
+                    "backbone": backbone, "dataset": dataset, "engine": engine, "frames": timing["frames"],
+                    "input_size": size.get(backbone.removesuffix("_random")) if isinstance(size, dict) else size,
+                    "total_s": timing["total_s"], "startup_s": timing["startup_s"], "embed_s": timing["embed_s"],
+                    "embed_fps": timing["frames_per_s"], "stage_fps": timing["frames"] / timing["total_s"],
+                    "compiled": timing.get("compiled")})
+    return results
 
 
 def main() -> None:
@@ -120,6 +135,7 @@ def main() -> None:
     parser.add_argument("--no-compile", dest="compile", action="store_false")
     parser.add_argument("--no-stage", dest="stage", action="store_false")
     parser.add_argument("--stage-dataset", default="sim_kuka")
+    parser.add_argument("--stage-episodes", type=int, help="episodes of the stage run (default: params.yaml's)")
     parser.add_argument("--json", help=f"default: bench/results/featurize-{isa()}.json")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
@@ -145,14 +161,15 @@ def main() -> None:
             print(f"{name:13s} {precision:4s} {row['gflop_per_frame']:7.2f} {naive:6.1f} {cell('plain')} {cell('eager')} "
                   f"{cell('compiled')} {row.get('compile_s', 0):9.1f} {row.get('compile_pays_after_frames') or '-':>10}",
                   flush=True)
-    stages = []
-    if args.stage:
-        for name in args.backbones:
-            s = whole_stage(args.stage_dataset, name)
-            stages.append(s)
-            print(f"stage featurize@{s['dataset']}-{name} at {s['input_size']} px: {s['frames']} frames in "
-                  f"{s['total_s']:.1f} s = {s['stage_fps']:.1f} frames/s whole stage (startup {s['startup_s']:.1f} s, "
-                  f"embedding {s['embed_fps']:.1f} frames/s, {'compiled' if s['compiled'] else 'eager'})", flush=True)
+    stages = whole_stage(args.stage_dataset, args.backbones, args.stage_episodes) if args.stage else []
+    for s in stages:
+        print(f"stage featurize@{s['dataset']}-{s['backbone']} at {s['input_size']} px via {s['engine']:5s}: "
+              f"{s['frames']} frames in {s['total_s']:.1f} s = {s['stage_fps']:.1f} frames/s whole stage (startup "
+              f"{s['startup_s']:.1f} s; featurize {s['embed_s']:.1f} s = {s['embed_fps']:.1f} frames/s, "
+              f"{'compiled' if s['compiled'] else 'eager'})", flush=True)
+    for ray_row, local_row in zip(stages[::2], stages[1::2]):
+        print(f"ray / local, {ray_row['backbone']}: featurize frames/s x{ray_row['embed_fps'] / local_row['embed_fps']:.2f}, "
+              f"whole stage x{ray_row['stage_fps'] / local_row['stage_fps']:.2f} (target >= 0.9)")
     out = Path(args.json or ROOT / "bench" / "results" / f"featurize-{isa()}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"cpu": cpu_model(), "isa": isa(), "threads": torch.get_num_threads(),

@@ -1,7 +1,9 @@
 """How the pipeline's time and memory grow with the data: `dvc repro` of a scratch project at N
 and k*N simulated episodes (small images, one backbone and one regressor), with the peak
-memory of each stage's whole process tree (children included) measured as PSS, not RSS, so
-memory shared between processes (Ray's object store, shared libraries) counts once.
+memory of each stage's whole process tree measured as PSS, not RSS, so memory shared between
+processes (Ray's object store, shared libraries) counts once. As `make repro` does, each run has
+its own Ray head; the Ray processes (head, raylet, the stage's workers and actors) are counted
+with the stage that runs while they do (stages run one at a time, so that is their owner).
 
 Targets (issue 11): peak memory at 4N <= 1.25x that at N; time at 4N <= 4.5x.
 
@@ -44,8 +46,22 @@ def project_params(episodes: int, args) -> dict:
     return p
 
 
-def tree_pss(root: psutil.Process) -> dict[str, int]:
-    """PSS in bytes of every stage process under `root` (with its own children), by stage name."""
+def ray_pss(address: str) -> int:
+    """PSS in bytes of this run's Ray processes (its private head's)."""
+    from dmlram.cluster import head_processes
+
+    total = 0
+    for proc in head_processes(address):
+        try:
+            total += proc.memory_full_info().pss
+        except psutil.Error:
+            continue
+    return total
+
+
+def tree_pss(root: psutil.Process, address: str) -> dict[str, int]:
+    """PSS in bytes of every stage process under `root` (with its own children, and the Ray
+    processes alive meanwhile), by stage name."""
     by_stage: dict[str, int] = {}
     try:
         procs = root.children(recursive=True)
@@ -64,7 +80,7 @@ def tree_pss(root: psutil.Process) -> dict[str, int]:
                     total += child.memory_full_info().pss
                 except psutil.Error:
                     pass
-            by_stage[name] = max(by_stage.get(name, 0), total)
+            by_stage[name] = max(by_stage.get(name, 0), total + ray_pss(address))
         except (psutil.Error, ValueError):
             continue
     return by_stage
@@ -82,22 +98,27 @@ def repro(episodes: int, args) -> dict:
                  "dvc config core.analytics false && git add -A && git commit -qm init")
         subprocess.run(setup, shell=True, cwd=repo, check=True, capture_output=True, env=ENV)
         peaks: dict[str, int] = {}
+        from dmlram.cluster import private_head
+
         start = time.perf_counter()
-        proc = subprocess.Popen(["dvc", "repro"], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=ENV)
-        done = threading.Event()
+        with private_head() as address:
+            ray_start_s = time.perf_counter() - start
+            proc = subprocess.Popen(["dvc", "repro"], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    env={**ENV, "RAY_ADDRESS": address})
+            done = threading.Event()
 
-        def sample() -> None:
-            root = psutil.Process(proc.pid)
-            while not done.is_set():
-                for stage, pss in tree_pss(root).items():
-                    peaks[stage] = max(peaks.get(stage, 0), pss)
-                time.sleep(args.interval)
+            def sample() -> None:
+                root = psutil.Process(proc.pid)
+                while not done.is_set():
+                    for stage, pss in tree_pss(root, address).items():
+                        peaks[stage] = max(peaks.get(stage, 0), pss)
+                    time.sleep(args.interval)
 
-        sampler = threading.Thread(target=sample, daemon=True)
-        sampler.start()
-        err, _ = proc.communicate()
-        done.set()
-        sampler.join()
+            sampler = threading.Thread(target=sample, daemon=True)
+            sampler.start()
+            err, _ = proc.communicate()
+            done.set()
+            sampler.join()
         wall = time.perf_counter() - start
         if proc.returncode:
             errors = [line for line in err.decode().splitlines() if "error" in line.lower()]
@@ -107,7 +128,7 @@ def repro(episodes: int, args) -> dict:
         for path in sorted((repo / "metrics/timing").glob("*.json")):
             t = json.loads(path.read_text())
             stages[t["stage"]] = {"total_s": t["total_s"], "peak_pss_mib": round(peaks.get(t["stage"], 0) / 2**20, 1)}
-    return {"episodes": episodes, "steps": steps, "wall_s": round(wall, 1), "stages": stages,
+    return {"episodes": episodes, "steps": steps, "wall_s": round(wall, 1), "ray_start_s": round(ray_start_s, 1), "stages": stages,
             "peak_pss_mib": max(s["peak_pss_mib"] for s in stages.values())}
 
 

@@ -22,6 +22,8 @@ def main() -> None:
     emb, feat_info = read_aligned_features(layout.features_dir(d, b), windows)
     states = state_features(windows.state, windows.norm["state_history"])
     out = layout.strategies_dir(d, b)
+    # with fusion.compare: [late] there is nothing to fit, but DVC still expects both outputs
+    layout.strategy_curves_dir(d, b).mkdir(parents=True, exist_ok=True)
     with atomic_path(out, is_dir=True) as tmp:
         for strategy in [s for s in params.fusion.compare if s != "late"]:
             if strategy == "early":

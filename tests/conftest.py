@@ -1,8 +1,5 @@
 import copy
 import os
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -76,29 +73,19 @@ def tiny_steps(tmp_path_factory):
 
 @pytest.fixture(scope="session", autouse=True)
 def ray_head():
-    """One local Ray head for the whole session, as `make repro` does: the stages (run in
+    """One private Ray head for the whole session, as `make repro` has: the stages (run in
     subprocesses too) connect through RAY_ADDRESS in a second instead of each starting Ray."""
     if os.environ.get("RAY_ADDRESS"):
         yield os.environ["RAY_ADDRESS"]
         return
-    import socket
+    from dmlram.cluster import private_head
 
-    ray = shutil.which("ray", path=str(Path(sys.executable).parent)) or "ray"
-    with socket.socket() as s:  # a free port: never the default 6379 of a cluster the user runs
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    address = f"127.0.0.1:{port}"
-    proc = subprocess.run([ray, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
-                           "--num-cpus", str(os.cpu_count() or 1), "--include-dashboard=false", "--disable-usage-stats"],
-                          capture_output=True, text=True)
-    if proc.returncode:
-        raise RuntimeError(f"ray start failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
-    os.environ["RAY_ADDRESS"] = address
-    try:
-        yield address
-    finally:
-        import ray as ray_module
+    with private_head(cpus=os.cpu_count() or 1) as address:
+        os.environ["RAY_ADDRESS"] = address
+        try:
+            yield address
+        finally:
+            import ray
 
-        ray_module.shutdown()  # this process's own connection first, so the head stops quietly
-        os.environ.pop("RAY_ADDRESS", None)
-        subprocess.run([ray, "stop", "--force"], capture_output=True)
+            ray.shutdown()  # this process's own connection first, so the head stops quietly
+            os.environ.pop("RAY_ADDRESS", None)

@@ -302,17 +302,17 @@ def test_killed_mid_write_then_resumed_gives_identical_metrics(project):
                             stderr=subprocess.DEVNULL, start_new_session=True)
     folder = repo / "data/features/tiny"
     deadline = time.time() + 240
-    while not list(folder.glob("vit.parquet.tmp-*")) and time.time() < deadline and proc.poll() is None:
+    while not list(folder.glob("vit.tmp-*")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert list(folder.glob("vit.parquet.tmp-*")), "the kill came too late to test anything"
-    assert not (folder / "vit.parquet").exists()
+    assert list(folder.glob("vit.tmp-*")), "the kill came too late to test anything"
+    assert not (folder / "vit").exists()
     resumed = run(["dvc", "repro"], repo)
     redone = stages_run(resumed.stdout) | {line.split("'")[1] for line in resumed.stdout.splitlines()
                                            if "is cached - skipping run" in line}  # DVC's run-cache
     assert "featurize@tiny-vit" in redone
-    assert not list(folder.glob("vit.parquet.tmp-*"))  # swept by the next stage that ran
+    assert not list(folder.glob("vit.tmp-*"))  # swept by the next stage that ran
     assert (repo / "metrics/metrics.json").read_text() == before
 
 
@@ -325,7 +325,7 @@ def test_forced_refeaturize_with_identical_numbers_keeps_every_hash(project):
         return yaml.safe_load((repo / "dvc.lock").read_text())["stages"]
 
     def features_md5(stages):
-        return next(o["md5"] for o in stages["featurize@tiny-resnet"]["outs"] if o["path"].endswith(".parquet"))
+        return next(o["md5"] for o in stages["featurize@tiny-resnet"]["outs"] if o["path"] == "data/features/tiny/resnet")
 
     before = lock()
     ran = stages_run(run(["dvc", "repro", "--force", "--single-item", "featurize@tiny-resnet"], repo).stdout)
@@ -383,7 +383,7 @@ def test_a_fresh_clone_pulls_every_output_and_has_nothing_to_run(shared, tmp_pat
     run(["dvc", "pull"], clone)
     assert json.loads(run(["dvc", "status", "--json"], clone).stdout) == {}
     assert stages_run(run(["dvc", "repro"], clone).stdout) == set()
-    for path in ("data/features/tiny/vit.parquet", "data/preds/tiny/fusion-resnet+rf.parquet",
+    for path in ("data/features/tiny/vit/part-00000.parquet", "data/preds/tiny/fusion-resnet+rf.parquet",
                  "models/tiny/headline/fusion.pt"):
         assert (clone / path).read_bytes() == (repo / path).read_bytes(), path
 

@@ -4,15 +4,21 @@ By default `connect` starts a local Ray instance sized to this machine (Ray coun
 GPUs); with `RAY_ADDRESS` set (e.g. `RAY_ADDRESS=auto` after `ray start --head`, or
 `ray://head:10001`) the same stages run on that cluster with no other change. `make repro`
 starts one local head for the whole `dvc repro`, so each stage connects in about a second
-instead of starting Ray itself (~8 s on 2 cores). Tasks get absolute paths: a worker's working
-directory is not the project's.
+instead of starting Ray itself (~8 s on 2 cores): `python -m dmlram.cluster dvc repro` does
+that for any command. Tasks get absolute paths: a worker's working directory is not the project's.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
-from collections.abc import Iterable
+import shutil
+import socket
+import subprocess
+import sys
+from collections.abc import Iterable, Iterator
+from pathlib import Path
 
 from .errors import DmlramError
 from .progress import progress
@@ -89,3 +95,64 @@ def gather(refs: Iterable, desc: str, unit: str) -> list:
             done += 1
             bar.update(1)
     return ray.get(refs)
+
+
+@contextlib.contextmanager
+def private_head(cpus: int | None = None) -> Iterator[str]:
+    """Start a Ray head for this machine alone (a free port, its own temp dir) and yield its
+    address; on exit stop exactly its processes (`ray stop` would stop every Ray here, a user's
+    cluster included). `make repro`, the tests and bench/scale.py run the stages against one."""
+    import psutil
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    temp_dir = f"/tmp/ray-dmlram-{port}"  # short: Ray's socket paths must fit in 107 bytes
+    ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or "ray"
+    cmd = [ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--temp-dir", temp_dir,
+           "--include-dashboard=false", "--disable-usage-stats", *(["--num-cpus", str(cpus)] if cpus else [])]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    if proc.returncode:
+        raise RuntimeError(f"`{' '.join(cmd)}` failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+    address = f"127.0.0.1:{port}"
+    try:
+        yield address
+    finally:
+        mine = head_processes(address)
+        for p in mine:
+            p.terminate()
+        psutil.wait_procs(mine, timeout=10)
+        shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def head_processes(address: str) -> list:
+    """The processes of the private head at `address`: those naming its temp dir (GCS, raylet,
+    agents) and their descendants (workers and actors, whose command line Ray replaces)."""
+    import psutil
+
+    temp_dir = f"/tmp/ray-dmlram-{address.rsplit(':', 1)[-1]}"
+    roots = [p for p in psutil.process_iter(["cmdline"]) if any(temp_dir in c for c in p.info["cmdline"] or ())]
+    found = {p.pid: p for p in roots}
+    for root in roots:
+        try:
+            found.update((c.pid, c) for c in root.children(recursive=True))
+        except psutil.Error:
+            continue
+    return list(found.values())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m dmlram.cluster CMD...`: run CMD with RAY_ADDRESS set to a private head, or to
+    the cluster already named by RAY_ADDRESS."""
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv:
+        print("usage: python -m dmlram.cluster CMD [ARGS...]  (e.g. dvc repro)", file=sys.stderr)
+        return 2
+    if os.environ.get("RAY_ADDRESS"):
+        return subprocess.call(argv)
+    with private_head() as address:
+        return subprocess.call(argv, env={**os.environ, "RAY_ADDRESS": address})
+
+
+if __name__ == "__main__":
+    sys.exit(main())

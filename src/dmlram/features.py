@@ -44,8 +44,10 @@ def _missing(path: Path, what: str) -> ContractError:
     return ContractError(f"{path}: {what}; run `dvc repro` (the featurize stage writes it)")
 
 
-def read_features(folder) -> tuple[np.ndarray, dict, np.ndarray]:
-    """(embeddings (N, dim) float32, the featurize metadata, keys (N, 2) = episode, step)."""
+def read_features(folder, keep_dtype: bool = False) -> tuple[np.ndarray, dict, np.ndarray]:
+    """(embeddings (N, dim), the featurize metadata, keys (N, 2) = episode, step). Embeddings are
+    float32, or as stored with `keep_dtype` (float16 stays float16: half the memory; the models
+    cast each batch)."""
     folder = Path(folder)
     meta_path = folder / "meta.json"
     if not meta_path.is_file():
@@ -61,7 +63,8 @@ def read_features(folder) -> tuple[np.ndarray, dict, np.ndarray]:
         table = pq.read_table(path)
         if table.num_rows != part["rows"]:
             raise _missing(path, f"holds {table.num_rows} rows but meta.json says {part['rows']}")
-        embeddings.append(from_fixed_list(table["embedding"]).astype(np.float32, copy=False))
+        values = from_fixed_list(table["embedding"])
+        embeddings.append(values if keep_dtype else values.astype(np.float32, copy=False))
         keys.append(np.stack([table["episode"].to_numpy(), table["step"].to_numpy()], axis=1))
     if not embeddings:
         raise _missing(folder, "holds no parts")
@@ -69,9 +72,9 @@ def read_features(folder) -> tuple[np.ndarray, dict, np.ndarray]:
 
 
 def read_aligned_features(folder, windows) -> tuple[np.ndarray, dict]:
-    """Features whose row r is frame r of the steps table, checked against the windows: the
-    frame each window ends on must carry that window's (episode, step)."""
-    emb, info, keys = read_features(folder)
+    """Features (as stored: float32 or float16) whose row r is frame r of the steps table, checked
+    against the windows: the frame each window ends on must carry that window's (episode, step)."""
+    emb, info, keys = read_features(folder, keep_dtype=True)
     last = windows.frame_rows[:, -1]
     if last.max() >= len(keys):
         raise _missing(Path(folder), f"has {len(keys)} frames, the windows use {last.max() + 1}")

@@ -109,7 +109,7 @@ class EarlyFusionModel:
     """Fit/predict over window rows, from all frame embeddings of the dataset and the state features."""
 
     def __init__(self, embeddings: np.ndarray, state_features: np.ndarray, windows: Windows, hp):
-        self.emb = torch.from_numpy(np.array(embeddings, dtype=np.float32))
+        self.emb = torch.from_numpy(np.require(embeddings, requirements=["C", "W"]))  # no copy: float32 or float16 as stored
         self.state = torch.from_numpy(np.asarray(state_features, dtype=np.float32))
         self.rows = windows.frame_rows
         self.target = torch.from_numpy(np.array(windows.target))
@@ -138,7 +138,7 @@ class HybridFusionModel:
 
     def __init__(self, image_pred, state_pred, embeddings, state_features, windows: Windows, hp):
         self.preds = torch.from_numpy(stack_inputs(image_pred, state_pred))
-        self.frame = torch.from_numpy(np.asarray(embeddings, dtype=np.float32)[windows.frame_rows[:, -1]])
+        self.frame = torch.from_numpy(np.asarray(embeddings)[windows.frame_rows[:, -1]].astype(np.float32))
         self.state = torch.from_numpy(np.asarray(state_features, dtype=np.float32))
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp

@@ -35,7 +35,7 @@ class ImageModel:
     """Fit/predict over window rows, given all frame embeddings of the dataset."""
 
     def __init__(self, embeddings: np.ndarray, windows: Windows, hp):
-        self.emb = torch.from_numpy(np.array(embeddings, dtype=np.float32))  # writable copy
+        self.emb = torch.from_numpy(np.require(embeddings, requirements=["C", "W"]))  # no copy: float32 or float16 as stored
         self.rows = windows.frame_rows
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp

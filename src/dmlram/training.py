@@ -36,6 +36,7 @@ class SavedModule(nn.Module):
 def robust_standardiser(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean and std of the rows of x (embeddings of the frames a model is fitted on), with
     (nearly) constant columns, e.g. dead ReLUs, floored so they cannot blow up on other rows."""
+    x = x.float()
     std = x.std(0)
     return x.mean(0), std.clamp_min(0.1 * float(std.median().clamp_min(1e-8)))
 
@@ -45,7 +46,7 @@ def project_frames(project: nn.Module, mean: torch.Tensor, std: torch.Tensor, em
     """(B, FRAMES * width): `project` over the standardised embeddings of each window's frames,
     each distinct frame of the batch computed once (consecutive windows share two of three)."""
     uniq, inverse = torch.unique(torch.from_numpy(frame_rows), return_inverse=True)
-    return project((embeddings[uniq] - mean) / std)[inverse].flatten(1)
+    return project((embeddings[uniq].float() - mean) / std)[inverse].flatten(1)
 
 
 @dataclass
