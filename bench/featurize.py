@@ -13,7 +13,8 @@ at the default params (fetch + featurize of sim_kuka in a scratch directory), th
 single-process path, on the same data in the same run.
 
     python bench/featurize.py [--frames 64] [--backbones vgg16 resnet vit efficientnet]
-                              [--no-compile] [--no-stage] [--json bench/results/featurize-<isa>.json]
+                              [--no-compile] [--no-stage | --stage-only] [--stage-episodes N]
+                              [--json bench/results/featurize-<isa>.json]
 """
 
 import argparse
@@ -134,6 +135,7 @@ def main() -> None:
     parser.add_argument("--backbones", nargs="+", default=list(SPECS))
     parser.add_argument("--no-compile", dest="compile", action="store_false")
     parser.add_argument("--no-stage", dest="stage", action="store_false")
+    parser.add_argument("--stage-only", action="store_true", help="only the whole-stage runs (Ray vs single process)")
     parser.add_argument("--stage-dataset", default="sim_kuka")
     parser.add_argument("--stage-episodes", type=int, help="episodes of the stage run (default: params.yaml's)")
     parser.add_argument("--json", help=f"default: bench/results/featurize-{isa()}.json")
@@ -148,7 +150,7 @@ def main() -> None:
     print(f"{'backbone':13s} {'prec':4s} {'GFLOP/f':>7s} {'naive':>6s} {'plain':>13s} {'eager':>13s} "
           f"{'compiled':>13s} {'compile_s':>9s} {'pays after':>10s}")
     rows = []
-    for name in args.backbones:
+    for name in [] if args.stage_only else args.backbones:
         naive = naive_fps(name, images[: max(8, args.frames // 4)])
         for precision in precisions:
             row = {**measure(name, precision, images, args, peaks[precision]), "naive_fp32_fps": naive}
@@ -170,7 +172,8 @@ def main() -> None:
     for ray_row, local_row in zip(stages[::2], stages[1::2]):
         print(f"ray / local, {ray_row['backbone']}: featurize frames/s x{ray_row['embed_fps'] / local_row['embed_fps']:.2f}, "
               f"whole stage x{ray_row['stage_fps'] / local_row['stage_fps']:.2f} (target >= 0.9)")
-    out = Path(args.json or ROOT / "bench" / "results" / f"featurize-{isa()}.json")
+    name = f"featurize-engines-{isa()}.json" if args.stage_only else f"featurize-{isa()}.json"
+    out = Path(args.json or ROOT / "bench" / "results" / name)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"cpu": cpu_model(), "isa": isa(), "threads": torch.get_num_threads(),
                                "torch": torch.__version__, "size": SIZE, "batch": args.batch,
