@@ -250,7 +250,10 @@ def _embed_ray(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tu
     # metadata reads per run here; each decode task reads its part with pyarrow in row groups
     parts = [{"path": str(p.resolve()), "first_row": e["first_row"]} for p, e in zip(part_paths(raw_dir, meta), meta["parts"])]
     ds = ray.data.from_items(parts, override_num_blocks=len(parts))
-    ds = ds.map_batches(read_and_decode, batch_size=1, batch_format="numpy", num_cpus=0.5 if cpus > 1 else 0.25)
+    # the decode tasks ask for what the actors ask for, so Ray Data fuses them into the actors'
+    # processes: on 2 cores each extra worker process costs seconds of start-up (measured: 44 s
+    # -> 36 s for 1,174 frames); on a cluster, more decode tasks than actors run beside them
+    ds = ds.map_batches(read_and_decode, batch_size=1, batch_format="numpy", num_cpus=actor_cpus)
     ds = ds.map_batches(EmbedActor, fn_constructor_kwargs={"job": job, "frames": meta["steps"], "threads": cpus},
                         batch_size=job.batch_size, batch_format="numpy", compute=pool, num_cpus=actor_cpus,
                         num_gpus=1 if gpus else None, **({"runtime_env": {"env_vars": env}} if env else {}))
