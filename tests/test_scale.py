@@ -130,3 +130,12 @@ def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(ra
     a, _, keys_a = read_features(tmp_path / "faulty")
     b, _, keys_b = read_features(tmp_path / "clean")
     assert np.array_equal(a, b) and np.array_equal(keys_a, keys_b)
+
+
+def test_a_private_head_stops_all_of_its_processes_and_nothing_else(ray_head):
+    from dmlram.cluster import head_processes, private_head
+
+    with private_head(cpus=1) as address:
+        assert head_processes(address) and address != ray_head
+    assert head_processes(address) == []
+    assert head_processes(ray_head)  # the session's head is untouched

@@ -120,8 +120,13 @@ def private_head(cpus: int | None = None) -> Iterator[str]:
     finally:
         mine = head_processes(address)
         for p in mine:
-            p.terminate()
-        psutil.wait_procs(mine, timeout=10)
+            with contextlib.suppress(psutil.Error):
+                p.terminate()
+        _, alive = psutil.wait_procs(mine, timeout=10)
+        for p in alive:  # gcs_server can outlive its raylet on SIGTERM: it would leak, one per run
+            with contextlib.suppress(psutil.Error):
+                p.kill()
+        psutil.wait_procs(alive, timeout=10)
         shutil.rmtree(temp_dir, ignore_errors=True)
 
 
