@@ -73,12 +73,18 @@ class FeaturesWriter:
     """Collect embeddings in global row order and write each features part as it fills; the
     whole directory appears atomically when `close` completes."""
 
-    def __init__(self, out_dir, raw_meta: dict, feature_dtype: str):
+    def __init__(self, out_dir, raw_meta: dict, feature_dtype: str, extra: dict):
         self.parts = raw_meta["parts"]
         self.feature_dtype = feature_dtype
+        self.extra = extra  # facts of the run, added to the embedder's description
+        self.info: dict | None = None
         self._ctx = atomic_path(Path(out_dir), is_dir=True)
         self.tmp = self._ctx.__enter__()
         self.current, self.pending, self.rows = 0, [], 0
+
+    def describe(self, info: dict) -> None:
+        """The embedder's description, needed before the first part is written (each part carries it)."""
+        self.info = {**info, **self.extra}
 
     def add(self, episode: np.ndarray, step: np.ndarray, embedding: np.ndarray) -> None:
         if not np.isfinite(embedding).all():
@@ -95,18 +101,18 @@ class FeaturesWriter:
                 return
             cat = [np.concatenate(c) for c in zip(*self.pending)]
             n = part["rows"]
-            pq.write_table(features_table(cat[0][:n], cat[1][:n], cat[2][:n], self.feature_dtype), self.tmp / part["file"])
+            table = features_table(cat[0][:n], cat[1][:n], cat[2][:n], self.feature_dtype)
+            pq.write_table(table.replace_schema_metadata({META_KEY: json.dumps(self.info)}), self.tmp / part["file"])
             self.pending = [(cat[0][n:], cat[1][n:], cat[2][n:])] if held > n else []
             self.current += 1
 
     def close(self, info: dict) -> None:
+        """Write meta.json with the final description (on a mixed cluster it names every kind of
+        hardware that embedded a frame) and publish the folder."""
         if self.current != len(self.parts) or self.pending:
             raise ContractError(f"featurize produced {self.rows} embeddings for {sum(p['rows'] for p in self.parts)} frames")
-        for part in self.parts:  # the same facts on every part, and once for the folder
-            path = self.tmp / part["file"]
-            table = pq.read_table(path)
-            pq.write_table(table.replace_schema_metadata({META_KEY: json.dumps(info)}), path)
-        write_json(self.tmp / "meta.json", {"info": info, "parts": [{"file": p["file"], "rows": p["rows"]} for p in self.parts]})
+        write_json(self.tmp / "meta.json", {"info": {**info, **self.extra},
+                                            "parts": [{"file": p["file"], "rows": p["rows"]} for p in self.parts]})
         self._ctx.__exit__(None, None, None)
 
     def abort(self, exc: BaseException) -> None:
@@ -120,7 +126,8 @@ def featurize(raw_dir, out_dir, job: EmbedJob, engine: str = "ray") -> dict:
     """Embed every frame of raw_dir's parts into out_dir's parts; returns the metadata and speed."""
     meta = read_meta(raw_dir)
     n = meta["steps"]
-    writer = FeaturesWriter(out_dir, meta, job.feature_dtype)
+    writer = FeaturesWriter(out_dir, meta, job.feature_dtype, {"dataset": meta["dataset"], "frames": n,
+                                                              "batch_size": job.batch_size, "feature_dtype": job.feature_dtype})
     start = time.perf_counter()
     try:
         if engine == "local":
@@ -128,9 +135,8 @@ def featurize(raw_dir, out_dir, job: EmbedJob, engine: str = "ray") -> dict:
         else:
             info, peak_rss = _embed_ray(raw_dir, meta, job, writer)
         seconds = time.perf_counter() - start
-        info = {**info, "dataset": meta["dataset"], "frames": writer.rows, "batch_size": job.batch_size,
-                "feature_dtype": job.feature_dtype}
         writer.close(info)
+        info = {**info, **writer.extra}
     except BaseException as exc:
         writer.abort(exc)
         raise
@@ -153,6 +159,7 @@ def _embed_local(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> 
     from .embedder import decoded_batches
 
     embedder = job.embedder(meta["steps"])
+    writer.describe(embedder.describe())
     proc = psutil.Process()
     peak_rss = proc.memory_info().rss
     keys = _part_keys(raw_dir, meta)
@@ -262,6 +269,8 @@ def _embed_ray(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tu
         try:
             for batch in ds.iter_batches(batch_size=None, batch_format="numpy"):
                 descriptions.update(d for d in batch["described"] if d)
+                if writer.info is None:
+                    writer.describe(json.loads(next(iter(descriptions))))
                 writer.add(batch["episode"], batch["step"], batch["embedding"])
                 bar.update(len(batch["episode"]))
         except Exception as exc:
