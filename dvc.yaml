@@ -126,6 +126,7 @@ stages:
     params:
       - seed
       - image.head
+      - image.buffer_parts
     outs:
       - data/preds/${item.dataset}/image-${item.backbone}.parquet
       - data/models/${item.dataset}/image-${item.backbone}.pt
@@ -227,6 +228,7 @@ stages:
       - seed
       - fusion
       - state.regressor
+      - image.buffer_parts
     outs:
       - data/strategies/${item.dataset}/${item.backbone}
       - dvclive/${item.dataset}/strategies-${item.backbone}:

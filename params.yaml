@@ -73,6 +73,11 @@ image:
     efficientnet: 96            # the smallest size at which ImageNet photos are still classified right
   batch_size: 32
   feature_dtype: float32        # float32 | float16: how features are stored (float16 halves disk and memory; full datasets)
+  # the models that train on features (image head, early and hybrid fusion) read them part by part:
+  # each epoch visits the parts in a random order, this many at a time, shuffling their rows
+  # together (it holds at most twice this many parts in memory). With at most this many parts
+  # (the default run has 5) an epoch is one global shuffle.
+  buffer_parts: 16
   head:
     hidden: 128
     dropout: 0.1

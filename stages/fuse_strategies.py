@@ -7,7 +7,7 @@ from dmlram import layout
 from dmlram.atomic import atomic_path
 from dmlram.cli import stage_main, stage_setup
 from dmlram.crossfit import crossfit, read_preds, write_preds
-from dmlram.features import read_aligned_features
+from dmlram.features import FrameStore
 from dmlram.fusion import EarlyFusionModel, HybridFusionModel
 from dmlram.training import log_curves
 from dmlram.windows import read_windows, state_features
@@ -19,7 +19,8 @@ def main() -> None:
     d, b, r = args.dataset, args.backbone, params.state.regressor
     torch.set_num_threads(1)  # small models: one thread is as fast and bitwise reproducible
     windows = read_windows(layout.windows_dir(d))
-    emb, feat_info = read_aligned_features(layout.features_dir(d, b), windows)
+    buffer = params.image.buffer_parts
+    store = FrameStore(layout.features_dir(d, b), windows, cache_parts=2 * buffer)
     states = state_features(windows.state, windows.norm["state_history"])
     out = layout.strategies_dir(d, b)
     # with fusion.compare: [late] there is nothing to fit, but DVC still expects both outputs
@@ -27,16 +28,16 @@ def main() -> None:
     with atomic_path(out, is_dir=True) as tmp:
         for strategy in [s for s in params.fusion.compare if s != "late"]:
             if strategy == "early":
-                model = EarlyFusionModel(emb, states, windows, params.fusion)
+                model = EarlyFusionModel(store, states, windows, params.fusion, buffer)
                 inputs = [f"features {b}", "state window"]
             else:
                 image_pred, _ = read_preds(layout.preds_path(d, layout.image_model(b)), windows)
                 state_pred, _ = read_preds(layout.preds_path(d, layout.state_model(r)), windows)
-                model = HybridFusionModel(image_pred, state_pred, emb, states, windows, params.fusion)
+                model = HybridFusionModel(image_pred, state_pred, store, states, windows, params.fusion, buffer)
                 inputs = [layout.image_model(b), layout.state_model(r), f"features {b}", "state window"]
             name = f"{strategy}-{b}" if strategy == "early" else f"{strategy}-{b}+{r}"
             result = crossfit(windows, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
-            info = {"model": name, "strategy": strategy, "dataset": d, "inputs": inputs, "features": feat_info,
+            info = {"model": name, "strategy": strategy, "dataset": d, "inputs": inputs, "features": store.info,
                     "fusion": params.fusion.model_dump(), "refit": result.final.summary()}
             write_preds(tmp / f"{strategy}.parquet", windows, result, info)
             result.final.model.save(tmp / f"{strategy}.pt", info)

@@ -5,7 +5,7 @@ import torch
 from dmlram import layout
 from dmlram.cli import stage_main, stage_setup
 from dmlram.crossfit import crossfit, write_preds
-from dmlram.features import read_aligned_features
+from dmlram.features import FrameStore
 from dmlram.image_model import ImageModel
 from dmlram.training import log_curves
 from dmlram.windows import read_windows
@@ -20,10 +20,11 @@ def main() -> None:
     # bitwise reproducible and the head is small.
     torch.set_num_threads(1)
     windows = read_windows(layout.windows_dir(d))
-    emb, feat_info = read_aligned_features(layout.features_dir(d, args.backbone), windows)
-    model = ImageModel(emb, windows, params.image.head)
+    buffer = params.image.buffer_parts
+    store = FrameStore(layout.features_dir(d, args.backbone), windows, cache_parts=2 * buffer)
+    model = ImageModel(store, windows, params.image.head, buffer)
     result = crossfit(windows, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
-    info = {"model": name, "dataset": d, "features": feat_info, "head": params.image.head.model_dump(),
+    info = {"model": name, "dataset": d, "features": store.info, "head": params.image.head.model_dump(),
             "refit": result.final.summary()}
     write_preds(layout.preds_path(d, name), windows, result, info)
     result.final.model.save(layout.model_path(d, name), info)

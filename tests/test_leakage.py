@@ -6,7 +6,7 @@ import pytest
 
 from dmlram.contract import read_steps
 from dmlram.crossfit import crossfit
-from dmlram.features import read_features
+from dmlram.features import FrameStore
 from dmlram.featurize import EmbedJob, featurize
 from dmlram.fusion import FusionModel
 from dmlram.image_model import ImageModel
@@ -25,13 +25,13 @@ def data(tiny_steps, tmp_path_factory):
     windows = build_windows(steps, meta, section("window", folds=3), seed=0)
     out = tmp_path_factory.mktemp("f") / "resnet"
     featurize(tiny_steps[0], out, EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=32), engine="local")
-    return windows, read_features(out)[0]
+    return windows, FrameStore(out, windows, cache_parts=4)
 
 
 def test_training_is_deterministic_and_seeded(data):
     windows, emb = data
     runs = [crossfit(windows, m.fit, m.predict, seed=seed).preds for seed in (0, 0, 1)
-            for m in [ImageModel(emb, windows, HEAD)]]
+            for m in [ImageModel(emb, windows, HEAD, buffer_parts=2)]]
     assert np.array_equal(runs[0], runs[1])
     assert not np.allclose(runs[0], runs[2])
 
@@ -42,7 +42,7 @@ def test_with_targets_shuffled_across_episodes_nothing_beats_the_mean(data):
     windows.target = windows.target[rng.permutation(len(windows))]  # any link to the episode is gone
     test = windows.split == "test"
     draws = bootstrap_draws(len(np.unique(windows.episode[test])), 500, seed=0)
-    image = ImageModel(emb, windows, HEAD)
+    image = ImageModel(emb, windows, HEAD, buffer_parts=2)
     state = StateModel("rf", windows, section("state"))
     image_pred = crossfit(windows, image.fit, image.predict, seed=0).preds
     state_pred = crossfit(windows, state.fit, state.predict, seed=0).preds

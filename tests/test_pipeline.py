@@ -17,6 +17,7 @@ import pytest
 import yaml
 
 from dmlram.inference import cpu_model
+from dmlram.windows import read_window_columns
 
 from conftest import ROOT, SHARED_BRIDGE, tiny_params
 
@@ -107,7 +108,7 @@ def test_repro_writes_every_output(project):
 
     for model in ("image-resnet", "state-rf", "fusion-vit+rf"):
         preds = pq.read_table(repo / "data/preds/tiny" / f"{model}.parquet").to_pandas()
-        windows = pq.read_table(repo / "data/windows/tiny/windows.parquet", columns=["split", "fold"]).to_pandas()
+        windows = read_window_columns(repo / "data/windows/tiny", ["split", "fold"]).to_pandas()
         train = windows["split"] == "train"
         # every train prediction, the fusion's inputs included, is out of fold
         assert (preds.loc[train, "produced_by_fold"] == windows.loc[train, "fold"]).all()
@@ -215,10 +216,8 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
 
 def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(project):
     repo, _ = project
-    import pyarrow.parquet as pq
-
     out = json.loads((repo / "metrics/rollouts/tiny.json").read_text())["tiny"]
-    windows = pq.read_table(repo / "data/windows/tiny/windows.parquet", columns=["episode", "split"]).to_pandas()
+    windows = read_window_columns(repo / "data/windows/tiny", ["episode", "split"]).to_pandas()
     test_eps = sorted(windows.loc[windows["split"] == "test", "episode"].unique())
     meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
     recorded = {e["source_id"]: e["success"] for e in meta["episode_info"] if e["episode"] in test_eps}

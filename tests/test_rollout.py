@@ -114,7 +114,9 @@ def test_stale_data_are_refused(tmp_path, monkeypatch):
     Path("data/windows/d").mkdir(parents=True)
     Path("data/raw/d").mkdir(parents=True)
     pq.write_table(pa.table({"episode": [0, 0, 1, 2], "split": ["train", "train", "test", "test"]}),
-                   "data/windows/d/windows.parquet")
+                   "data/windows/d/part-00000.parquet")
+    Path("data/windows/d/parts.json").write_text('[{"file": "part-00000.parquet", "rows": 4}]')
+    Path("data/windows/d/norm.json").write_text("{}")
     # episode 1 of the dataset is fetch's index 3: index 1 was dropped
     info = [{"episode": 0, "source_id": "bridge-0-0", "success": True},
             {"episode": 1, "source_id": "bridge-0-3", "success": False},

@@ -4,7 +4,7 @@ import pytest
 
 from dmlram.contract import read_steps, vectors
 from dmlram.errors import ContractError
-from dmlram.windows import assign_splits, build_windows, history_index, read_windows, write_windows
+from dmlram.windows import Moments, assign_splits, build_windows, history_index, read_windows, window_dataset, write_windows
 
 from conftest import section
 
@@ -73,3 +73,42 @@ def _replace(column, values):
     import pyarrow as pa
 
     return pa.FixedSizeListArray.from_arrays(pa.array(values.astype(np.float32).reshape(-1)), values.shape[1])
+
+
+def test_moments_merged_over_parts_equal_the_whole():
+    x = np.random.default_rng(0).normal(5.0, [0.01, 1.0, 100.0], size=(1000, 3)).astype(np.float32)
+    m = Moments()
+    for chunk in np.array_split(x, [1, 7, 500, 999]):
+        m.add(chunk)
+    whole = x.astype(np.float64)
+    assert m.n == 1000
+    assert np.allclose(m.mean, whole.mean(0), rtol=1e-12) and np.allclose(m.std(), whole.std(0), rtol=1e-9)
+    assert m.scale()[1][0] == np.float32(whole.std(0)[0])  # a small std is kept, not floored
+
+
+def test_the_stage_streams_parts_and_gives_the_in_memory_windows(tiny_steps, tmp_path):
+    """window_dataset over 3-episode parts writes one windows part per raw part, and its windows
+    equal build_windows over the whole table (frame rows global, statistics reduced over parts)."""
+    from dmlram.contract import read_meta, write_episodes
+    from dmlram.params import validate_params
+    from dmlram.sources import open_source
+
+    from conftest import tiny_params
+
+    source = open_source("tiny", validate_params(tiny_params()).dataset("tiny"))
+    write_episodes(tmp_path / "raw", source.meta, source.episodes(), episodes_per_part=3)
+    meta = read_meta(tmp_path / "raw")
+    assert len(meta["parts"]) > 2
+    cfg = section("window", folds=3)
+    norm = window_dataset(tmp_path / "raw", tmp_path / "w", cfg, seed=0)
+    assert sorted(p.name for p in (tmp_path / "w").glob("part-*.parquet")) == [p["file"] for p in meta["parts"]]
+    streamed = read_windows(tmp_path / "w")
+    steps, _ = read_steps(tmp_path / "raw")
+    whole = build_windows(steps, meta, cfg, seed=0)
+    assert np.array_equal(streamed.frame_rows, whole.frame_rows) and (streamed.split == whole.split).all()
+    assert np.array_equal(streamed.fold, whole.fold) and np.array_equal(streamed.action, whole.action)
+    assert np.allclose(streamed.state, whole.state, atol=1e-5) and np.allclose(streamed.target, whole.target, atol=1e-5)
+    assert norm["rows_per_split"] == whole.norm["rows_per_split"] and norm["train_rows"] == int((whole.split == "train").sum())
+    # every window's last frame is its own step, in the parts' global row order
+    episode = steps["episode"].to_numpy()
+    assert (episode[streamed.frame_rows[:, -1]] == streamed.episode).all()

@@ -13,6 +13,7 @@ read without torch, so the stages that only read features do not pay for importi
 from __future__ import annotations
 
 import json
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -71,20 +72,79 @@ def read_features(folder, keep_dtype: bool = False) -> tuple[np.ndarray, dict, n
     return np.concatenate(embeddings), index["info"], np.concatenate(keys)
 
 
-def read_aligned_features(folder, windows) -> tuple[np.ndarray, dict]:
-    """Features (as stored: float32 or float16) whose row r is frame r of the steps table, checked
-    against the windows: the frame each window ends on must carry that window's (episode, step)."""
-    emb, info, keys = read_features(folder, keep_dtype=True)
+class FrameStore:
+    """The embeddings of a dataset's frames by global frame row, read from the features parts on
+    demand and held in a bounded cache of parts (least recently used out), so a model that
+    trains or predicts over windows holds at most `cache_parts` parts' embeddings, not the
+    dataset's. Checked against the windows on opening: the frame each window ends on must carry
+    that window's (episode, step). Embeddings come as stored (float32 or float16)."""
+
+    def __init__(self, folder, windows, cache_parts: int):
+        folder = Path(folder)
+        meta_path = folder / "meta.json"
+        if not meta_path.is_file():
+            raise _missing(meta_path, "not found")
+        index = json.loads(meta_path.read_text())
+        if not index["parts"]:
+            raise _missing(folder, "holds no parts")
+        self.info, self.paths, keys = index["info"], [], []
+        for part in index["parts"]:
+            path = folder / part["file"]
+            if not path.is_file():
+                raise _missing(path, "not found (listed in meta.json)")
+            if file_metadata(path, META_KEY) is None:
+                raise _missing(path, "has no featurize metadata")
+            table = pq.read_table(path, columns=["episode", "step"])
+            if table.num_rows != part["rows"]:
+                raise _missing(path, f"holds {table.num_rows} rows but meta.json says {part['rows']}")
+            self.paths.append(path)
+            keys.append(np.stack([table["episode"].to_numpy(), table["step"].to_numpy()], axis=1))
+        self.offsets = np.cumsum([0] + [len(k) for k in keys])
+        field = pq.read_schema(self.paths[0]).field("embedding").type
+        self.dim, self.dtype = field.list_size, np.dtype(field.value_type.to_pandas_dtype())
+        self.cache_parts = cache_parts
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self.reads = 0  # parts read from disk so far (a re-read means the cache was too small)
+        _check_aligned(folder, np.concatenate(keys), windows)
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def part_of(self, rows: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.offsets, rows, side="right") - 1
+
+    def _part(self, k: int) -> np.ndarray:
+        if k in self._cache:
+            self._cache.move_to_end(k)
+            return self._cache[k]
+        values = from_fixed_list(pq.read_table(self.paths[k], columns=["embedding"])["embedding"])
+        self.reads += 1
+        self._cache[k] = values
+        while len(self._cache) > self.cache_parts:
+            self._cache.popitem(last=False)
+        return values
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), dim) embeddings of global frame rows, in the stored dtype."""
+        rows = np.asarray(rows)
+        out = np.empty((len(rows), self.dim), self.dtype)
+        part = self.part_of(rows)
+        for k in np.unique(part):
+            chosen = part == k
+            out[chosen] = self._part(int(k))[rows[chosen] - self.offsets[k]]
+        return out
+
+
+def _check_aligned(folder: Path, keys: np.ndarray, windows) -> None:
     last = windows.frame_rows[:, -1]
     if last.max() >= len(keys):
-        raise _missing(Path(folder), f"has {len(keys)} frames, the windows use {last.max() + 1}")
+        raise _missing(folder, f"has {len(keys)} frames, the windows use {last.max() + 1}")
     bad = (keys[last, 0] != windows.episode) | (keys[last, 1] != windows.step)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise _missing(Path(folder), f"frame {last[i]} is (episode {keys[last[i], 0]}, step {keys[last[i], 1]}) but window {i} "
-                                     f"is (episode {windows.episode[i]}, step {windows.step[i]}): features and windows "
-                                     "come from different fetches")
-    return emb, info
+        raise _missing(folder, f"frame {last[i]} is (episode {keys[last[i], 0]}, step {keys[last[i], 1]}) but window {i} "
+                               f"is (episode {windows.episode[i]}, step {windows.step[i]}): features and windows "
+                               "come from different fetches")
 
 
 def embedded_with(info: dict) -> str:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import Fitted, SavedModule, fit, predict, project_frames, robust_standardiser
+from .training import Fitted, SavedModule, fit, part_buffered_order, predict, project_frames, robust_standardiser
 from .windows import FRAMES, Windows
 
 
@@ -106,27 +106,30 @@ class HybridFusionNet(SavedModule):
 
 
 class EarlyFusionModel:
-    """Fit/predict over window rows, from all frame embeddings of the dataset and the state features."""
+    """Fit/predict over window rows, from the frame embeddings of a FrameStore (read part by
+    part, as the image head does) and the state features."""
 
-    def __init__(self, embeddings: np.ndarray, state_features: np.ndarray, windows: Windows, hp):
-        self.emb = torch.from_numpy(np.require(embeddings, requirements=["C", "W"]))  # no copy: float32 or float16 as stored
+    def __init__(self, store, state_features: np.ndarray, windows: Windows, hp, buffer_parts: int):
+        self.store = store
         self.state = torch.from_numpy(np.asarray(state_features, dtype=np.float32))
         self.rows = windows.frame_rows
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp
+        part = store.part_of(self.rows[:, -1])
+        self.order = lambda rng, idx: part_buffered_order(rng, idx, part, buffer_parts)
 
     def _forward(self, model: EarlyFusionNet, idx: np.ndarray) -> torch.Tensor:
-        z = project_frames(model.project, model.mean, model.std, self.emb, self.rows[idx])
+        z = project_frames(model.project, model.mean, model.std, self.store, self.rows[idx])
         return model.mlp(torch.cat([z, model.state(self.state[torch.from_numpy(np.asarray(idx))])], dim=1))
 
     def fit(self, train_rows, val_rows, seed) -> Fitted:
         torch.manual_seed(seed)
-        model = EarlyFusionNet(dim=self.emb.shape[1], state_dim=self.state.shape[1], action_dim=self.target.shape[1],
+        model = EarlyFusionNet(dim=self.store.dim, state_dim=self.state.shape[1], action_dim=self.target.shape[1],
                                hidden=self.hp.hidden, dropout=self.hp.dropout)
-        mean, std = robust_standardiser(self.emb[np.unique(self.rows[train_rows])])
+        mean, std = robust_standardiser(self.store, np.unique(self.rows[train_rows]))
         model.mean.copy_(mean)
         model.std.copy_(std)
-        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed)
+        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed, order=self.order)
 
     def predict(self, fitted: Fitted, rows):
         return predict(fitted.model, self._forward, rows)
@@ -134,27 +137,31 @@ class EarlyFusionModel:
 
 class HybridFusionModel:
     """Fit/predict over window rows: the two models' (out-of-fold) predictions, frame t's
-    embedding and the state features."""
+    embedding (from a FrameStore, part by part) and the state features."""
 
-    def __init__(self, image_pred, state_pred, embeddings, state_features, windows: Windows, hp):
+    def __init__(self, image_pred, state_pred, store, state_features, windows: Windows, hp, buffer_parts: int):
         self.preds = torch.from_numpy(stack_inputs(image_pred, state_pred))
-        self.frame = torch.from_numpy(np.asarray(embeddings)[windows.frame_rows[:, -1]].astype(np.float32))
+        self.store = store
+        self.last = windows.frame_rows[:, -1]
         self.state = torch.from_numpy(np.asarray(state_features, dtype=np.float32))
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp
+        part = store.part_of(self.last)
+        self.order = lambda rng, idx: part_buffered_order(rng, idx, part, buffer_parts)
 
     def _forward(self, model: HybridFusionNet, idx):
         i = torch.from_numpy(np.asarray(idx))
-        return model(self.preds[i], self.frame[i], self.state[i])
+        frame = torch.from_numpy(self.store.take(self.last[idx])).float()
+        return model(self.preds[i], frame, self.state[i])
 
     def fit(self, train_rows, val_rows, seed) -> Fitted:
         torch.manual_seed(seed)
-        model = HybridFusionNet(dim=self.frame.shape[1], state_dim=self.state.shape[1], action_dim=self.target.shape[1],
+        model = HybridFusionNet(dim=self.store.dim, state_dim=self.state.shape[1], action_dim=self.target.shape[1],
                                 channels=self.hp.channels, kernel_size=self.hp.kernel_size, projection=self.hp.projection)
-        mean, std = robust_standardiser(self.frame[train_rows])
+        mean, std = robust_standardiser(self.store, self.last[train_rows])
         model.mean.copy_(mean)
         model.std.copy_(std)
-        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed)
+        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed, order=self.order)
 
     def predict(self, fitted: Fitted, rows):
         return predict(fitted.model, self._forward, rows)

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import Fitted, SavedModule, fit, predict, project_frames, robust_standardiser
+from .training import Fitted, SavedModule, fit, part_buffered_order, predict, project_frames, robust_standardiser
 from .windows import FRAMES, Windows
 
 
@@ -32,25 +32,28 @@ class ImageHead(SavedModule):
 
 
 class ImageModel:
-    """Fit/predict over window rows, given all frame embeddings of the dataset."""
+    """Fit/predict over window rows, reading frame embeddings from a FrameStore: each epoch
+    visits the feature parts `buffer_parts` at a time (training.part_buffered_order)."""
 
-    def __init__(self, embeddings: np.ndarray, windows: Windows, hp):
-        self.emb = torch.from_numpy(np.require(embeddings, requirements=["C", "W"]))  # no copy: float32 or float16 as stored
+    def __init__(self, store, windows: Windows, hp, buffer_parts: int):
+        self.store = store
         self.rows = windows.frame_rows
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp
+        part = store.part_of(self.rows[:, -1])
+        self.order = lambda rng, idx: part_buffered_order(rng, idx, part, buffer_parts)
 
     def _forward(self, model: ImageHead, idx: np.ndarray) -> torch.Tensor:
-        return model.mlp(project_frames(model.project, model.mean, model.std, self.emb, self.rows[idx]))
+        return model.mlp(project_frames(model.project, model.mean, model.std, self.store, self.rows[idx]))
 
     def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
         torch.manual_seed(seed)
-        model = ImageHead(dim=self.emb.shape[1], action_dim=self.target.shape[1], hidden=self.hp.hidden,
+        model = ImageHead(dim=self.store.dim, action_dim=self.target.shape[1], hidden=self.hp.hidden,
                           dropout=self.hp.dropout)
-        mean, std = robust_standardiser(self.emb[np.unique(self.rows[train_rows])])
+        mean, std = robust_standardiser(self.store, np.unique(self.rows[train_rows]))
         model.mean.copy_(mean)
         model.std.copy_(std)
-        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed)
+        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed, order=self.order)
 
     def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:
         return predict(fitted.model, self._forward, rows)

@@ -121,6 +121,7 @@ class ImageParams(_Strict):
     device: Literal["auto", "cpu", "cuda"]
     compile: Literal["auto", "always", "never"]  # torch.compile (dmlram.inference.should_compile)
     feature_dtype: Literal["float32", "float16"]  # how features are stored (float16 halves disk and memory)
+    buffer_parts: PosInt  # feature parts a model trained on features reads at a time (its shuffle buffer)
     # one size for every backbone, or per architecture (a `<arch>_random` ablation uses its arch's)
     input_size: Union[Optional[ImagePx], dict[Architecture, Optional[ImagePx]]]
     batch_size: PosInt

@@ -90,7 +90,7 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
 # --- which episodes ----------------------------------------------------------------------
 @dataclass(frozen=True)
 class HeldOutEpisode:
-    episode: int  # the id in steps.parquet / windows.parquet (renumbered past dropped episodes)
+    episode: int  # the id in the raw and window parts (renumbered past dropped episodes)
     source_id: str  # f"{scene}-{seed}-{index}"
     index: int  # fetch's episode index: what seeds its initial conditions
     seed: int
@@ -100,16 +100,13 @@ class HeldOutEpisode:
 def held_out_episodes(dataset: str, cfg) -> list[HeldOutEpisode]:
     """The dataset's held-out test episodes, mapped through meta.json's `source_id` to the sim
     episode index that seeded them; checks that the data were fetched with `cfg`'s scene and seed."""
-    import pyarrow.parquet as pq
-
     from .sources.sim import parse_source_id
+    from .windows import read_window_columns
 
-    windows = layout.windows_dir(dataset) / "windows.parquet"
     meta_path = layout.raw_dir(dataset) / "meta.json"
-    for path, stage in ((windows, "window"), (meta_path, "fetch")):
-        if not path.is_file():
-            raise ContractError(f"{path}: not found; run `dvc repro` (the {stage} stage writes it)")
-    table = pq.read_table(windows, columns=["episode", "split"])
+    if not meta_path.is_file():
+        raise ContractError(f"{meta_path}: not found; run `dvc repro` (the fetch stage writes it)")
+    table = read_window_columns(layout.windows_dir(dataset), ["episode", "split"])
     episode, split = table["episode"].to_numpy(), table["split"].to_numpy(zero_copy_only=False)
     test = sorted({int(e) for e in episode[split == "test"]})
     meta = json.loads(meta_path.read_text())
@@ -129,7 +126,7 @@ def held_out_episodes(dataset: str, cfg) -> list[HeldOutEpisode]:
                                 f"{cfg.scene!r} and seed {cfg.seed}; run `dvc repro`")
         out.append(HeldOutEpisode(e, info[e]["source_id"], index, seed, bool(info[e]["success"])))
     if not out:
-        raise ContractError(f"{windows}: no test episodes")
+        raise ContractError(f"{layout.windows_dir(dataset)}: no test episodes")
     return out
 
 

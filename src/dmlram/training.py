@@ -33,20 +33,41 @@ class SavedModule(nn.Module):
         return model.eval(), saved["info"]
 
 
-def robust_standardiser(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean and std of the rows of x (embeddings of the frames a model is fitted on), with
-    (nearly) constant columns, e.g. dead ReLUs, floored so they cannot blow up on other rows."""
-    x = x.float()
-    std = x.std(0)
-    return x.mean(0), std.clamp_min(0.1 * float(std.median().clamp_min(1e-8)))
+def robust_standardiser(store, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std of the embeddings of frame `rows` (the frames a model is fitted on), reduced
+    part by part in float64 (a FrameStore never holds them all), with (nearly) constant
+    columns, e.g. dead ReLUs, floored so they cannot blow up on other rows."""
+    from .windows import Moments
+
+    m = Moments()
+    part = store.part_of(rows)
+    for k in np.unique(part):
+        m.add(store.take(rows[part == k]))
+    std = m.std(ddof=1)
+    std = np.maximum(std, 0.1 * max(float(np.median(std)), 1e-8))
+    return torch.from_numpy(m.mean.astype(np.float32)), torch.from_numpy(std.astype(np.float32))
 
 
-def project_frames(project: nn.Module, mean: torch.Tensor, std: torch.Tensor, embeddings: torch.Tensor,
+def project_frames(project: nn.Module, mean: torch.Tensor, std: torch.Tensor, store,
                    frame_rows: np.ndarray) -> torch.Tensor:
     """(B, FRAMES * width): `project` over the standardised embeddings of each window's frames,
     each distinct frame of the batch computed once (consecutive windows share two of three)."""
-    uniq, inverse = torch.unique(torch.from_numpy(frame_rows), return_inverse=True)
-    return project((embeddings[uniq].float() - mean) / std)[inverse].flatten(1)
+    uniq, inverse = np.unique(frame_rows, return_inverse=True)
+    frames = torch.from_numpy(store.take(uniq)).float()
+    return project((frames - mean) / std)[torch.from_numpy(inverse.reshape(frame_rows.shape))].flatten(1)
+
+
+def part_buffered_order(rng: np.random.Generator, idx: np.ndarray, part: np.ndarray, buffer_parts: int) -> np.ndarray:
+    """One epoch's order of rows `idx` (`part[i]`: the part row i's data live in): the parts in a
+    random order, `buffer_parts` at a time, the rows of each group shuffled together - a shuffle
+    buffer over parts, as tf.data and WebDataset do, so an epoch holds a group's parts at a time.
+    With at most `buffer_parts` parts it is one permutation of all rows: a global shuffle."""
+    groups = np.unique(part[idx])
+    if len(groups) <= buffer_parts:
+        return rng.permutation(idx)
+    visit = rng.permutation(groups)
+    return np.concatenate([rng.permutation(idx[np.isin(part[idx], visit[g:g + buffer_parts])])
+                           for g in range(0, len(visit), buffer_parts)])
 
 
 @dataclass
@@ -69,9 +90,12 @@ def fit(
     *,
     hp,
     seed: int,
+    order: Callable[[np.random.Generator, np.ndarray], np.ndarray] | None = None,
 ) -> Fitted:
     """Train `model` on rows `train_idx` (MSE on `target`), keep the weights of the epoch with
-    the lowest validation loss, stop after `hp.patience` epochs without improvement."""
+    the lowest validation loss, stop after `hp.patience` epochs without improvement. `order`
+    gives each epoch's row order (default: a permutation; part_buffered_order for data read
+    part by part)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     opt = torch.optim.AdamW(model.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
@@ -79,17 +103,17 @@ def fit(
     best, best_epoch, best_state, history, waited = float("inf"), 0, None, [], 0
     for epoch in range(hp.epochs):
         model.train()
-        order = rng.permutation(train_idx)
+        epoch_rows = order(rng, train_idx) if order else rng.permutation(train_idx)
         total = 0.0
-        for start in range(0, len(order), hp.batch_size):
-            idx = order[start:start + hp.batch_size]
+        for start in range(0, len(epoch_rows), hp.batch_size):
+            idx = epoch_rows[start:start + hp.batch_size]
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(forward(model, idx), target[idx])
             loss.backward()
             opt.step()
             total += loss.item() * len(idx)
         val = evaluate_loss(model, forward, target, val_idx)
-        history.append({"epoch": epoch, "train_loss": total / len(order), "val_loss": val})
+        history.append({"epoch": epoch, "train_loss": total / len(epoch_rows), "val_loss": val})
         if val < best - 1e-6:
             best, best_epoch, best_state, waited = val, epoch, copy.deepcopy(model.state_dict()), 0
         else:
@@ -103,8 +127,8 @@ def fit(
 
 @torch.no_grad()
 def evaluate_loss(model, forward, target, idx) -> float:
-    model.eval()
-    return float(nn.functional.mse_loss(forward(model, idx), target[idx]))
+    """MSE over rows idx, predicted in batches (so a FrameStore never needs them all at once)."""
+    return float(nn.functional.mse_loss(torch.from_numpy(predict(model, forward, idx)), target[idx]))
 
 
 @torch.no_grad()

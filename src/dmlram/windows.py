@@ -1,11 +1,16 @@
 """Episode-level splits, cross-fitting folds and the per-step windows every model reads.
 
-`data/windows/<D>/windows.parquet` has one row per (episode, t) with:
-  split (train/val/test), fold (0..K-1 on train, -1 elsewhere), frame_rows (row numbers in
-  steps.parquet of frames t-2, t-1, t, padded by repeating the episode's first frame),
-  state (the last `state_history` states, standardised, oldest first), target (a_t standardised),
-  prev_action (a_{t-1} standardised; a zero raw action at t=0), action (a_t raw).
+`data/windows/<D>/` holds one Parquet part per raw part, with the raw part's file name
+(`part-00000.parquet`, ...), and `parts.json` listing them. One row per (episode, t) with:
+  split (train/val/test), fold (0..K-1 on train, -1 elsewhere), frame_rows (global row numbers,
+  in the raw parts read in order, of frames t-2, t-1, t, padded by repeating the episode's first
+  frame), state (the last `state_history` states, standardised, oldest first), target (a_t
+  standardised), prev_action (a_{t-1} standardised; a zero raw action at t=0), action (a_t raw).
 `norm.json` holds the train-only statistics used.
+
+The stage streams: splits come from the raw index alone, the statistics are a reduce over the
+parts (`Moments`), then each part's windows are built and written on their own (an episode never
+spans two parts), so it holds one part's states and actions at a time, never the dataset's.
 """
 
 from __future__ import annotations
@@ -65,10 +70,36 @@ def assign_splits(episodes: pd.DataFrame, window, seed: int, dataset: str) -> pd
     return eps
 
 
-def _stats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    mean = x.mean(axis=0)
-    std = x.std(axis=0)
-    return mean, np.where(std < MIN_STD, 1.0, std)
+class Moments:
+    """Per-column mean and (population) std of rows added batch by batch: float64 means and
+    sums of squared deviations merged with Chan et al.'s parallel update, so the statistics of
+    the train rows are a reduce over parts, in any grouping, never all rows at once."""
+
+    def __init__(self):
+        self.n, self.mean, self.m2 = 0, None, None
+
+    def add(self, x: np.ndarray) -> None:
+        if not len(x):
+            return
+        x = x.astype(np.float64)
+        n, mean = len(x), x.mean(axis=0)
+        m2 = ((x - mean) ** 2).sum(axis=0)
+        if self.n == 0:
+            self.n, self.mean, self.m2 = n, mean, m2
+            return
+        total = self.n + n
+        delta = mean - self.mean
+        self.mean = self.mean + delta * n / total
+        self.m2 = self.m2 + m2 + delta**2 * self.n * n / total
+        self.n = total
+
+    def std(self, ddof: int = 0) -> np.ndarray:
+        return np.sqrt(self.m2 / (self.n - ddof))
+
+    def scale(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, std) as float32, a (nearly) constant column's std set to 1."""
+        std = self.std()
+        return self.mean.astype(np.float32), np.where(std < MIN_STD, 1.0, std).astype(np.float32)
 
 
 def history_index(episode: np.ndarray, length: int) -> np.ndarray:
@@ -82,66 +113,113 @@ def history_index(episode: np.ndarray, length: int) -> np.ndarray:
     return np.maximum(rows[:, None] + offsets[None, :], first[:, None])
 
 
-def build_windows(steps: pa.Table, meta: dict, window, seed: int) -> Windows:
+def dataset_splits(meta: dict, window, seed: int) -> pd.DataFrame:
+    """Split and fold of every episode, from the raw index alone (episode ids, source splits,
+    lengths): no step is read."""
     dataset = meta["dataset"]
-    episode = steps["episode"].to_numpy()
-    step = steps["step"].to_numpy()
-    lengths = np.bincount(episode)
-    if window.state_history > lengths.max():
+    eps = pd.DataFrame(meta["episode_info"])[["episode", "source_split", "steps"]]
+    if window.state_history > eps["steps"].max():
         raise ContractError(
             f"window.state_history={window.state_history} is longer than every episode of {dataset} "
-            f"(the longest has {lengths.max()} steps); lower window.state_history"
+            f"(the longest has {eps['steps'].max()} steps); lower window.state_history"
         )
-    state = vectors(steps, "state")
-    action = vectors(steps, "action")
-    eps = pd.DataFrame({"episode": episode, "source_split": steps["source_split"].to_numpy(zero_copy_only=False)})
-    eps = assign_splits(eps.drop_duplicates("episode"), window, seed, dataset)
-    split = eps.set_index("episode").loc[episode, "split"].to_numpy()
-    fold = eps.set_index("episode").loc[episode, "fold"].to_numpy()
+    return assign_splits(eps, window, seed, dataset).set_index("episode")
 
-    train = split == "train"
-    a_mean, a_std = _stats(action[train])
-    constant = [name for name, s in zip(meta["action_names"], action[train].std(axis=0)) if s < MIN_STD]
-    s_mean, s_std = _stats(state[train])
-    state_z = (state - s_mean) / s_std
-    target = (action - a_mean) / a_std
-    prev = np.vstack([np.zeros((1, action.shape[1]), np.float32), action[:-1]])
-    prev[step == 0] = 0.0  # no previous action at an episode's start: "no motion"
-    prev_z = (prev - a_mean) / a_std
 
-    hist = history_index(episode, window.state_history)
-    windows = Windows(
-        episode=episode.astype(np.int32),
-        step=step.astype(np.int32),
-        split=split.astype(str),
-        fold=fold.astype(np.int32),
-        frame_rows=history_index(episode, FRAMES).astype(np.int64),
-        state=state_z[hist].reshape(len(episode), -1).astype(np.float32),
-        target=target.astype(np.float32),
-        prev_action=prev_z.astype(np.float32),
-        action=action.astype(np.float32),
-    )
-    norm = {
-        "dataset": dataset,
+def norm_statistics(parts, splits: pd.DataFrame, meta: dict, window) -> dict:
+    """The train rows' action and state statistics, reduced over `parts` (tables with episode,
+    state and action), and what norm.json says of the splits."""
+    action, state = Moments(), Moments()
+    for table in parts:
+        train = splits.loc[table["episode"].to_numpy(), "split"].to_numpy() == "train"
+        action.add(vectors(table, "action")[train])
+        state.add(vectors(table, "state")[train])
+    a_mean, a_std = action.scale()
+    s_mean, s_std = state.scale()
+    rows = splits.groupby("split")["steps"].sum()
+    return {
+        "dataset": meta["dataset"],
         "computed_on": "train split only",
-        "train_episodes": sorted(int(e) for e in eps.loc[eps["split"] == "train", "episode"]),
-        "train_rows": int(train.sum()),
+        "train_episodes": sorted(int(e) for e in splits.index[splits["split"] == "train"]),
+        "train_rows": int(action.n),
         "action_names": meta["action_names"],
         "action_mean": a_mean.tolist(),
         "action_std": a_std.tolist(),
         # dimensions with no variance on train: left unscaled; every model predicts them trivially
-        "constant_action_dims": constant,
+        "constant_action_dims": [n for n, s in zip(meta["action_names"], action.std()) if s < MIN_STD],
         "state_names": meta["state_names"],
         "state_mean": s_mean.tolist(),
         "state_std": s_std.tolist(),
         "state_history": window.state_history,
         "frames": FRAMES,
-        "episodes_per_split": {s: int((eps["split"] == s).sum()) for s in ("train", "val", "test")},
-        "rows_per_split": {s: int((split == s).sum()) for s in ("train", "val", "test")},
+        "episodes_per_split": {s: int((splits["split"] == s).sum()) for s in ("train", "val", "test")},
+        "rows_per_split": {s: int(rows.get(s, 0)) for s in ("train", "val", "test")},
         "folds": window.folds,
     }
-    windows.norm = norm
-    return windows
+
+
+def part_windows(steps: pa.Table, first_row: int, splits: pd.DataFrame, norm: dict) -> Windows:
+    """The windows of one part's steps (whole episodes, sorted by (episode, step)); `first_row`
+    is the part's first global row, which frame_rows count from."""
+    episode = steps["episode"].to_numpy()
+    step = steps["step"].to_numpy()
+    state = vectors(steps, "state")
+    action = vectors(steps, "action")
+    a_mean, a_std = np.asarray(norm["action_mean"], np.float32), np.asarray(norm["action_std"], np.float32)
+    state_z = (state - np.asarray(norm["state_mean"], np.float32)) / np.asarray(norm["state_std"], np.float32)
+    prev = np.vstack([np.zeros((1, action.shape[1]), np.float32), action[:-1]])
+    prev[step == 0] = 0.0  # no previous action at an episode's start: "no motion"
+    hist = history_index(episode, norm["state_history"])
+    of = splits.loc[episode]
+    return Windows(
+        episode=episode.astype(np.int32),
+        step=step.astype(np.int32),
+        split=of["split"].to_numpy().astype(str),
+        fold=of["fold"].to_numpy().astype(np.int32),
+        frame_rows=(first_row + history_index(episode, FRAMES)).astype(np.int64),
+        state=state_z[hist].reshape(len(episode), -1).astype(np.float32),
+        target=((action - a_mean) / a_std).astype(np.float32),
+        prev_action=((prev - a_mean) / a_std).astype(np.float32),
+        action=action.astype(np.float32),
+        norm=norm,
+    )
+
+
+def build_windows(steps: pa.Table, meta: dict, window, seed: int) -> Windows:
+    """All windows of a steps table in memory (one part): what the stage streams part by part."""
+    splits = dataset_splits(meta, window, seed)
+    norm = norm_statistics([steps], splits, meta, window)
+    return part_windows(steps, 0, splits, norm)
+
+
+def window_dataset(raw_dir, out_dir, window, seed: int) -> dict:
+    """The window stage: splits from the index, statistics as a reduce over the raw parts, then
+    each part's windows written under the raw part's name; returns the norm."""
+    from .contract import part_paths, read_meta
+
+    meta = read_meta(raw_dir)
+    splits = dataset_splits(meta, window, seed)
+    paths = part_paths(raw_dir, meta)
+    columns = ["episode", "step", "state", "action"]
+
+    def parts():
+        for path in paths:
+            table = pq.read_table(path, columns=columns)
+            for name in ("state", "action"):
+                if not np.isfinite(vectors(table, name)).all():
+                    raise ContractError(f"{path}: column {name!r} holds NaN or inf; re-create it with `dvc repro --force fetch`")
+            yield table
+
+    norm = norm_statistics(parts(), splits, meta, window)
+    with atomic_path(Path(out_dir), is_dir=True) as tmp:
+        listed = []
+        for entry, steps in zip(meta["parts"], parts()):
+            w = part_windows(steps, entry["first_row"], splits, norm)
+            pq.write_table(_windows_table(w), tmp / entry["file"])
+            listed.append({"file": entry["file"], "rows": len(w)})
+        (tmp / PARTS_FILE).write_text(json.dumps(listed, indent=2) + "\n")
+        (tmp / "norm.json").write_text(json.dumps(norm, indent=2) + "\n")
+    return norm
 
 
 VECTOR_COLUMNS = ("frame_rows", "state", "target", "prev_action", "action")
@@ -182,13 +260,21 @@ def state_features(state_window: np.ndarray, history: int) -> np.ndarray:
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
-def write_windows(folder, windows: Windows) -> None:
-    folder = Path(folder)
+PARTS_FILE = "parts.json"
+
+
+def _windows_table(windows: Windows) -> pa.Table:
     cols = {c: pa.array(getattr(windows, c)) for c in SCALAR_COLUMNS}
     for c in VECTOR_COLUMNS:
         cols[c] = to_fixed_list(getattr(windows, c))
-    with atomic_path(folder, is_dir=True) as tmp:
-        pq.write_table(pa.table(cols), tmp / "windows.parquet")
+    return pa.table(cols)
+
+
+def write_windows(folder, windows: Windows) -> None:
+    """Windows held in memory, as one part (the stage writes one per raw part: window_dataset)."""
+    with atomic_path(Path(folder), is_dir=True) as tmp:
+        pq.write_table(_windows_table(windows), tmp / "part-00000.parquet")
+        (tmp / PARTS_FILE).write_text(json.dumps([{"file": "part-00000.parquet", "rows": len(windows)}]) + "\n")
         (tmp / "norm.json").write_text(json.dumps(windows.norm, indent=2) + "\n")
 
 
@@ -199,13 +285,27 @@ def read_norm(folder) -> dict:
     return json.loads(path.read_text())
 
 
-def read_windows(folder) -> Windows:
+def read_window_columns(folder, columns: list[str]) -> pa.Table:
+    """Some columns of every window part, in row order."""
     folder = Path(folder)
-    file = folder / "windows.parquet"
-    if not file.is_file() or not (folder / "norm.json").is_file():
-        raise ContractError(f"{folder}: windows.parquet or norm.json not found; run `dvc repro` (the window stage writes them)")
-    table = pq.read_table(file)
+    listed = folder / PARTS_FILE
+    if not listed.is_file() or not (folder / "norm.json").is_file():
+        raise ContractError(f"{folder}: {PARTS_FILE} or norm.json not found; run `dvc repro` (the window stage writes them)")
+    tables = []
+    for entry in json.loads(listed.read_text()):
+        path = folder / entry["file"]
+        if not path.is_file():
+            raise ContractError(f"{path}: not found (listed in {PARTS_FILE}); run `dvc repro` (the window stage writes it)")
+        table = pq.read_table(path, columns=columns)
+        if table.num_rows != entry["rows"]:
+            raise ContractError(f"{path}: holds {table.num_rows} rows but {PARTS_FILE} says {entry['rows']}; run `dvc repro`")
+        tables.append(table)
+    return pa.concat_tables(tables)
+
+
+def read_windows(folder) -> Windows:
+    table = read_window_columns(folder, list(SCALAR_COLUMNS + VECTOR_COLUMNS))
     values = {c: table[c].to_numpy(zero_copy_only=False) for c in SCALAR_COLUMNS}
     for c in VECTOR_COLUMNS:
         values[c] = from_fixed_list(table[c])
-    return Windows(**values, norm=json.loads((folder / "norm.json").read_text()))
+    return Windows(**values, norm=read_norm(folder))
