@@ -312,17 +312,20 @@ def _check_schema(path: Path, schema: pa.Schema, expected: pa.Schema) -> None:
             raise _missing(path, f"column {name!r} has type {got}, expected {want}")
 
 
+def read_part(path: Path, columns: list[str]) -> pa.Table:
+    """`columns` of one steps part, its state and action (if read) checked finite."""
+    table = pq.read_table(path, columns=columns)
+    for name in ("state", "action"):
+        if name in columns and not np.isfinite(vectors(table, name)).all():
+            raise _missing(path, f"column {name!r} holds NaN or inf")
+    return table
+
+
 def read_steps(raw_dir: str | Path, columns: list[str] | None = None) -> tuple[pa.Table, dict]:
     """Read validated columns of every part (all but images by default) and the meta."""
     meta = read_meta(raw_dir)
     cols = columns if columns is not None else [c for c in COLUMNS if c != "image"]
-    table = pa.concat_tables([pq.read_table(p, columns=cols) for p in part_paths(raw_dir, meta)])
-    for name in ("state", "action"):
-        if name in cols:
-            arr = vectors(table, name)
-            if not np.isfinite(arr).all():
-                raise _missing(Path(raw_dir), f"column {name!r} holds NaN or inf")
-    return table, meta
+    return pa.concat_tables([read_part(p, cols) for p in part_paths(raw_dir, meta)]), meta
 
 
 def vectors(table: pa.Table, column: str) -> np.ndarray:

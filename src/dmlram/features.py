@@ -45,31 +45,42 @@ def _missing(path: Path, what: str) -> ContractError:
     return ContractError(f"{path}: {what}; run `dvc repro` (the featurize stage writes it)")
 
 
-def read_features(folder, keep_dtype: bool = False) -> tuple[np.ndarray, dict, np.ndarray]:
-    """(embeddings (N, dim), the featurize metadata, keys (N, 2) = episode, step). Embeddings are
-    float32, or as stored with `keep_dtype` (float16 stays float16: half the memory; the models
-    cast each batch)."""
-    folder = Path(folder)
+def _read_parts(folder: Path, columns: list[str] | None) -> tuple[dict, list[tuple[Path, pa.Table]]]:
+    """meta.json and `columns` of every part it lists, each checked: present, written by
+    featurize, as many rows as the index says."""
     meta_path = folder / "meta.json"
     if not meta_path.is_file():
         raise _missing(meta_path, "not found")
     index = json.loads(meta_path.read_text())
-    embeddings, keys = [], []
+    if not index["parts"]:
+        raise _missing(folder, "holds no parts")
+    parts = []
     for part in index["parts"]:
         path = folder / part["file"]
         if not path.is_file():
             raise _missing(path, "not found (listed in meta.json)")
         if file_metadata(path, META_KEY) is None:
             raise _missing(path, "has no featurize metadata")
-        table = pq.read_table(path)
+        table = pq.read_table(path, columns=columns)
         if table.num_rows != part["rows"]:
             raise _missing(path, f"holds {table.num_rows} rows but meta.json says {part['rows']}")
-        values = from_fixed_list(table["embedding"])
-        embeddings.append(values if keep_dtype else values.astype(np.float32, copy=False))
-        keys.append(np.stack([table["episode"].to_numpy(), table["step"].to_numpy()], axis=1))
-    if not embeddings:
-        raise _missing(folder, "holds no parts")
-    return np.concatenate(embeddings), index["info"], np.concatenate(keys)
+        parts.append((path, table))
+    return index, parts
+
+
+def _keys(table: pa.Table) -> np.ndarray:
+    return np.stack([table["episode"].to_numpy(), table["step"].to_numpy()], axis=1)
+
+
+def read_features(folder, keep_dtype: bool = False) -> tuple[np.ndarray, dict, np.ndarray]:
+    """(embeddings (N, dim), the featurize metadata, keys (N, 2) = episode, step). Embeddings are
+    float32, or as stored with `keep_dtype` (float16 stays float16: half the memory; the models
+    cast each batch)."""
+    index, parts = _read_parts(Path(folder), None)
+    embeddings = [from_fixed_list(table["embedding"]) for _, table in parts]
+    if not keep_dtype:
+        embeddings = [values.astype(np.float32, copy=False) for values in embeddings]
+    return np.concatenate(embeddings), index["info"], np.concatenate([_keys(table) for _, table in parts])
 
 
 class FrameStore:
@@ -81,24 +92,9 @@ class FrameStore:
 
     def __init__(self, folder, windows, cache_parts: int):
         folder = Path(folder)
-        meta_path = folder / "meta.json"
-        if not meta_path.is_file():
-            raise _missing(meta_path, "not found")
-        index = json.loads(meta_path.read_text())
-        if not index["parts"]:
-            raise _missing(folder, "holds no parts")
-        self.info, self.paths, keys = index["info"], [], []
-        for part in index["parts"]:
-            path = folder / part["file"]
-            if not path.is_file():
-                raise _missing(path, "not found (listed in meta.json)")
-            if file_metadata(path, META_KEY) is None:
-                raise _missing(path, "has no featurize metadata")
-            table = pq.read_table(path, columns=["episode", "step"])
-            if table.num_rows != part["rows"]:
-                raise _missing(path, f"holds {table.num_rows} rows but meta.json says {part['rows']}")
-            self.paths.append(path)
-            keys.append(np.stack([table["episode"].to_numpy(), table["step"].to_numpy()], axis=1))
+        index, parts = _read_parts(folder, ["episode", "step"])  # the keys only: the join is checked here
+        self.info, self.paths = index["info"], [path for path, _ in parts]
+        keys = [_keys(table) for _, table in parts]
         self.offsets = np.cumsum([0] + [len(k) for k in keys])
         field = pq.read_schema(self.paths[0]).field("embedding").type
         self.dim, self.dtype = field.list_size, np.dtype(field.value_type.to_pandas_dtype())

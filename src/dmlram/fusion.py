@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import Fitted, SavedModule, fit, part_buffered_order, predict, project_frames, robust_standardiser
+from .training import Fitted, SavedModule, buffered_order, fit, predict, project_frames, robust_standardiser
 from .windows import FRAMES, Windows
 
 
@@ -115,8 +115,7 @@ class EarlyFusionModel:
         self.rows = windows.frame_rows
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp
-        part = store.part_of(self.rows[:, -1])
-        self.order = lambda rng, idx: part_buffered_order(rng, idx, part, buffer_parts)
+        self.order = buffered_order(store.part_of(self.rows[:, -1]), buffer_parts)
 
     def _forward(self, model: EarlyFusionNet, idx: np.ndarray) -> torch.Tensor:
         z = project_frames(model.project, model.mean, model.std, self.store, self.rows[idx])
@@ -146,8 +145,7 @@ class HybridFusionModel:
         self.state = torch.from_numpy(np.asarray(state_features, dtype=np.float32))
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp
-        part = store.part_of(self.last)
-        self.order = lambda rng, idx: part_buffered_order(rng, idx, part, buffer_parts)
+        self.order = buffered_order(store.part_of(self.last), buffer_parts)
 
     def _forward(self, model: HybridFusionNet, idx):
         i = torch.from_numpy(np.asarray(idx))

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import Fitted, SavedModule, fit, part_buffered_order, predict, project_frames, robust_standardiser
+from .training import Fitted, SavedModule, buffered_order, fit, predict, project_frames, robust_standardiser
 from .windows import FRAMES, Windows
 
 
@@ -40,8 +40,7 @@ class ImageModel:
         self.rows = windows.frame_rows
         self.target = torch.from_numpy(np.array(windows.target))
         self.hp = hp
-        part = store.part_of(self.rows[:, -1])
-        self.order = lambda rng, idx: part_buffered_order(rng, idx, part, buffer_parts)
+        self.order = buffered_order(store.part_of(self.rows[:, -1]), buffer_parts)
 
     def _forward(self, model: ImageHead, idx: np.ndarray) -> torch.Tensor:
         return model.mlp(project_frames(model.project, model.mean, model.std, self.store, self.rows[idx]))

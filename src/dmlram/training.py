@@ -70,6 +70,11 @@ def part_buffered_order(rng: np.random.Generator, idx: np.ndarray, part: np.ndar
                            for g in range(0, len(visit), buffer_parts)])
 
 
+def buffered_order(part: np.ndarray, buffer_parts: int) -> Callable[[np.random.Generator, np.ndarray], np.ndarray]:
+    """fit's `order` for rows whose data live in parts `part[row]` (part_buffered_order)."""
+    return lambda rng, idx: part_buffered_order(rng, idx, part, buffer_parts)
+
+
 @dataclass
 class Fitted:
     model: nn.Module

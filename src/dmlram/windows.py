@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 
 from .arrow import from_fixed_list, to_fixed_list
 from .atomic import atomic_path
-from .contract import vectors
+from .contract import part_paths, read_meta, read_part, vectors
 from .errors import ContractError
 
 FRAMES = 3  # the paper's image history: t-2, t-1, t
@@ -195,20 +195,12 @@ def build_windows(steps: pa.Table, meta: dict, window, seed: int) -> Windows:
 def window_dataset(raw_dir, out_dir, window, seed: int) -> dict:
     """The window stage: splits from the index, statistics as a reduce over the raw parts, then
     each part's windows written under the raw part's name; returns the norm."""
-    from .contract import part_paths, read_meta
-
     meta = read_meta(raw_dir)
     splits = dataset_splits(meta, window, seed)
     paths = part_paths(raw_dir, meta)
-    columns = ["episode", "step", "state", "action"]
 
-    def parts():
-        for path in paths:
-            table = pq.read_table(path, columns=columns)
-            for name in ("state", "action"):
-                if not np.isfinite(vectors(table, name)).all():
-                    raise ContractError(f"{path}: column {name!r} holds NaN or inf; re-create it with `dvc repro --force fetch`")
-            yield table
+    def parts():  # read twice: the statistics first, then the windows they standardise
+        return (read_part(path, ["episode", "step", "state", "action"]) for path in paths)
 
     norm = norm_statistics(parts(), splits, meta, window)
     with atomic_path(Path(out_dir), is_dir=True) as tmp:
