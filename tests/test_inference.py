@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from dmlram.backbones import build_embedder, resolve_weights
-from dmlram.embedder import Embedder, decoded_batches
+from dmlram.embedder import Embedder
 from dmlram.inference import COMPILE_BREAK_EVEN_GFLOP, compile_available, fold_batchnorm, forward_gflop, should_compile
 from dmlram.params import ARCHITECTURES
 
@@ -115,11 +115,24 @@ def test_compiled_path_matches_the_plain_model_with_a_padded_last_batch(frames):
     assert min_cosine(out, plain_fp32("vgg16", frames)) >= FP32_COSINE
 
 
-def test_decode_thread_stops_when_the_reader_stops(tiny_steps):
+def test_the_read_ahead_thread_stops_when_the_reader_stops_and_hands_over_errors(tiny_steps):
+    from dmlram.contract import part_paths, read_meta
+    from dmlram.featurize import decoded_parts, read_ahead
+
+    meta = read_meta(tiny_steps[0])
+    parts = [{"path": str(p), "first_row": e["first_row"]} for p, e in zip(part_paths(tiny_steps[0], meta), meta["parts"])]
     before = threading.active_count()
-    batches = decoded_batches(tiny_steps[0], batch_size=4)
-    row, first = next(batches)
-    assert row == 0
-    assert first.dtype == torch.uint8 and first.shape[0] == 4
+    batches = read_ahead(decoded_parts(parts, batch_size=4))
+    first = next(batches)
+    assert first["frames"].dtype == np.uint8 and first["frames"].shape[0] == 4
+    assert first["episode"].tolist() == [0] * 4 and first["step"].tolist() == [0, 1, 2, 3]
     batches.close()  # the consumer gives up early: the producer must not stay blocked
+    assert threading.active_count() == before
+
+    def failing():
+        yield 1
+        raise ValueError("in the thread")
+
+    with pytest.raises(ValueError, match="in the thread"):
+        list(read_ahead(failing()))
     assert threading.active_count() == before

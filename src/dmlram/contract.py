@@ -17,7 +17,7 @@ from __future__ import annotations
 import io
 import itertools
 import json
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -331,18 +331,6 @@ def read_steps(raw_dir: str | Path, columns: list[str] | None = None) -> tuple[p
 def vectors(table: pa.Table, column: str) -> np.ndarray:
     """A fixed-size-list column as an (N, dim) float32 array."""
     return from_fixed_list(table[column]).astype(np.float32)
-
-
-def iter_images(raw_dir: str | Path, batch_size: int, meta: dict | None = None) -> Iterator[tuple[int, list[bytes]]]:
-    """Stream the image column as (first global row, batch), part by part in row order; a batch
-    never spans two parts, so each part's frames are batched the same way in one process or many."""
-    meta = meta if meta is not None else read_index(raw_dir)
-    for entry, path in zip(meta["parts"], part_paths(raw_dir, meta)):
-        first = entry["first_row"]
-        for batch in pq.ParquetFile(path).iter_batches(batch_size=batch_size, columns=["image"]):
-            images = batch.column(0).to_pylist()
-            yield first, images
-            first += len(images)
 
 
 def take_images(raw_dir: str | Path, rows) -> dict[int, bytes]:

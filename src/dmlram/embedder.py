@@ -1,18 +1,12 @@
-"""A frozen backbone ready for batched inference (`Embedder`), and the local decode thread that
-feeds it; dmlram.featurize runs it over a dataset, in this process or in Ray actors."""
+"""A frozen backbone ready for batched inference (`Embedder`); dmlram.featurize runs it over a
+dataset, in this process or in Ray actors."""
 
 from __future__ import annotations
-
-import threading
-from collections.abc import Iterator
-from queue import Full, Queue
 
 import numpy as np
 import torch
 
 from .backbones import architecture, build_embedder, preprocess_for, resolve_device, resolve_precision, resolve_weights, spec
-from .contract import decode_image, iter_images
-from .errors import ContractError
 from .features import PRECISIONS
 from .inference import BatchRunner, compile_frozen, fold_batchnorm, forward_gflop, hardware, should_compile
 
@@ -83,54 +77,3 @@ class Embedder:
         weights = desc["weights_detail"] if desc["weights_used"] == "file" else desc["weights_used"]
         precision = PRECISIONS[desc["precision"]]
         return cls(desc["backbone"], weights, desc["input_size"], precision, device, desc["seed"])
-
-
-def decode_batch(images: list[bytes], first_row: int = 0, source: str = "") -> torch.Tensor:
-    """Encoded frames to a uint8 NCHW batch."""
-    arrays = []
-    for i, data in enumerate(images):
-        try:
-            arrays.append(decode_image(data))
-        except Exception as exc:
-            raise ContractError(f"{source}: the image of row {first_row + i} cannot be decoded ({type(exc).__name__}); "
-                                "re-create the file with `dvc repro --force fetch`") from None
-    return torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2)
-
-
-def decoded_batches(raw_dir, batch_size: int, depth: int = 2, meta: dict | None = None) -> Iterator[tuple[int, torch.Tensor]]:
-    """(first global row, uint8 NCHW batch) of the steps parts, in row order, no batch spanning
-    two parts. A thread reads and decodes up to `depth` batches ahead (PIL and Parquet release
-    the GIL), so the model does not wait for JPEG decoding; an error in that thread is raised here."""
-    queue: Queue = Queue(maxsize=depth)
-    stop = threading.Event()
-    end = object()
-
-    def offer(item) -> bool:
-        """Put unless the consumer has gone (then False)."""
-        while not stop.is_set():
-            try:
-                queue.put(item, timeout=0.1)
-                return True
-            except Full:
-                continue
-        return False
-
-    def produce() -> None:
-        try:
-            for first, images in iter_images(raw_dir, batch_size, meta):
-                if not offer((first, decode_batch(images, first, str(raw_dir)))):
-                    return
-            offer(end)
-        except BaseException as exc:  # handed to the consumer
-            offer(exc)
-
-    thread = threading.Thread(target=produce, name="decode", daemon=True)
-    thread.start()
-    try:
-        while (item := queue.get()) is not end:
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
-        thread.join()

@@ -1,10 +1,11 @@
 """featurize: embed every frame of a dataset once with a frozen backbone (the files it writes are
 described in dmlram.features).
 
-Two engines give the same features. `ray` (the default) reads the steps parts with Ray Data,
-decodes in `map_batches` tasks and embeds in an actor pool (one actor per GPU, or per node on
-CPUs), so the same stage runs on every node of a cluster. `local` does it in this process with
-a decode thread (`DMLRAM_ENGINE=local`; also the reference the Ray path is measured against).
+Two engines give the same features, through the same reader: a thread reads and decodes the
+steps parts a few batches ahead of the model (`decoded_parts` under `read_ahead`). `ray` (the
+default) hands the parts to an actor pool with Ray Data (one actor per GPU, or per node on
+CPUs), so the same stage runs on every node of a cluster; `local` runs it in this process
+(`DMLRAM_ENGINE=local`; also the reference the Ray path is measured against).
 Every batch has exactly `batch_size` rows (the last one padded), so a frame's embedding does
 not depend on which frames share its batch, and the engines agree bit for bit. This module does
 not import torch: with the ray engine only the actors do.
@@ -15,10 +16,12 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from queue import Full, Queue
 
 import numpy as np
 import psutil
@@ -149,42 +152,37 @@ def featurize(raw_dir, out_dir, job: EmbedJob, engine: str = "ray") -> dict:
     return {**info, **speed}
 
 
-def _part_keys(raw_dir, meta: dict) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    for path in part_paths(raw_dir, meta):
-        table = pq.read_table(path, columns=["episode", "step"])
-        yield table["episode"].to_numpy(), table["step"].to_numpy()
-
-
 def _embed_local(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tuple[dict, int]:
-    from .embedder import decoded_batches
-
     embedder = job.embedder(meta["steps"])
     writer.describe(embedder.describe())
     proc = psutil.Process()
     peak_rss = proc.memory_info().rss
-    keys = _part_keys(raw_dir, meta)
-    episode, step, used = np.zeros(0, np.int32), np.zeros(0, np.int32), 0
     with progress(total=meta["steps"], desc=f"featurize {meta['dataset']}/{job.backbone}", unit="frame") as bar:
-        for _, frames in decoded_batches(raw_dir, job.batch_size, meta=meta):
-            if used == len(episode):
-                episode, step = next(keys)
-                used = 0
-            emb = embedder.embed(frames)
-            writer.add(episode[used:used + len(emb)], step[used:used + len(emb)], emb)
-            used += len(emb)
+        for batch in read_ahead(decoded_parts(_part_list(raw_dir, meta), job.batch_size)):
+            emb = embedder.embed(_nchw(batch["frames"]))
+            writer.add(batch["episode"], batch["step"], emb)
             bar.update(len(emb))
             peak_rss = max(peak_rss, proc.memory_info().rss)
     return embedder.describe(), peak_rss
 
 
-DECODE_ROWS = 256  # frames per block between the decode tasks and the actors (bounded object-store use)
+def _part_list(raw_dir, meta: dict) -> list[dict]:
+    return [{"path": str(p.resolve()), "first_row": e["first_row"]} for p, e in zip(part_paths(raw_dir, meta), meta["parts"])]
 
 
-def read_and_decode(batch: dict) -> Iterator[dict]:
-    """Ray Data map_batches over parts: read a part's image column in row groups and decode it,
-    yielding uint8 NHWC frames with their (episode, step) keys, DECODE_ROWS at a time."""
-    for path, row in zip(batch["path"], batch["first_row"]):
-        for rows in pq.ParquetFile(path).iter_batches(batch_size=DECODE_ROWS, columns=["episode", "step", "image"]):
+def _nchw(frames: np.ndarray):
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
+
+
+def decoded_parts(parts: Iterable[dict], batch_size: int) -> Iterator[dict]:
+    """Decoded frames of steps parts ({path, first_row} each, in row order): uint8 NHWC `frames`
+    with their `episode` and `step` keys, `batch_size` rows at a time, no batch spanning two parts
+    (so each part is batched the same way in one process or many)."""
+    for part in parts:
+        path, row = part["path"], int(part["first_row"])
+        for rows in pq.ParquetFile(path).iter_batches(batch_size=batch_size, columns=["episode", "step", "image"]):
             images = rows.column("image").to_pylist()
             try:
                 frames = np.stack([decode_image(b) for b in images])
@@ -205,14 +203,59 @@ def _undecodable(data: bytes) -> bool:
         return True
 
 
+def read_ahead(items: Iterator, depth: int = 2) -> Iterator:
+    """`items`, produced by a thread up to `depth` ahead of the consumer (Parquet reads and PIL
+    decodes release the GIL, so the model does not wait for them); an error in the thread is
+    raised here, and the thread stops when the consumer does."""
+    queue: Queue = Queue(maxsize=depth)
+    stop = threading.Event()
+    end = object()
+
+    def offer(item) -> bool:
+        """Put unless the consumer has gone (then False)."""
+        while not stop.is_set():
+            try:
+                queue.put(item, timeout=0.1)
+                return True
+            except Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in items:
+                if not offer(item):
+                    return
+            offer(end)
+        except BaseException as exc:  # handed to the consumer
+            offer(exc)
+
+    thread = threading.Thread(target=produce, name="read-ahead", daemon=True)
+    thread.start()
+    try:
+        while (item := queue.get()) is not end:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
+OUTPUT_ROWS = 256  # embeddings per block from an actor to the driver (bounded object-store use)
+
+
 class EmbedActor:
-    """A Ray Data actor: builds the embedder once, embeds batches of decoded frames. The first
-    row of each output batch carries the embedder's description (the driver records it). A
-    user error while building (e.g. weights of another architecture) is raised on the first
-    batch: Ray reports a failed actor constructor only as text, a failed batch as the error."""
+    """A Ray Data actor: builds the embedder once, then for each steps part it is given reads and
+    decodes it in a thread ahead of the model, as the local engine does, and yields its
+    embeddings OUTPUT_ROWS at a time. The first row of each output block carries the embedder's
+    description (the driver records it). A user error while building (e.g. weights of another
+    architecture) is raised on the first part: Ray reports a failed actor constructor only as
+    text, a failed batch as the error."""
 
     def __init__(self, job: EmbedJob, frames: int, threads: int):
         self.error = None
+        self.batch_size = job.batch_size
         try:
             self.embedder = job.embedder(frames, threads)
             self.description = json.dumps(self.embedder.describe())
@@ -220,19 +263,27 @@ class EmbedActor:
             self.error = exc
         self.fault = os.environ.get("DMLRAM_FAULT_ONCE")  # tests: die once, mid-run, to check the retry
 
-    def __call__(self, batch: dict) -> dict:
+    def __call__(self, parts: dict) -> Iterator[dict]:
         if self.error is not None:
             raise self.error
         if self.fault and not os.path.exists(self.fault):
             Path(self.fault).write_text(str(os.getpid()))
             os._exit(1)
-        import torch
+        items = [{"path": p, "first_row": r} for p, r in zip(parts["path"], parts["first_row"])]
+        held: list[tuple] = []
+        for batch in read_ahead(decoded_parts(items, self.batch_size)):
+            held.append((batch["episode"], batch["step"], self.embedder.embed(_nchw(batch["frames"]))))
+            if sum(len(h[0]) for h in held) >= OUTPUT_ROWS:
+                yield self._block(held)
+                held = []
+        if held:
+            yield self._block(held)
 
-        frames = torch.from_numpy(np.ascontiguousarray(batch["frames"])).permute(0, 3, 1, 2)
-        emb = self.embedder.embed(frames)
+    def _block(self, held: list[tuple]) -> dict:
+        episode, step, emb = (np.concatenate(c) for c in zip(*held))
         described = np.full(len(emb), "", dtype=object)
         described[0] = self.description
-        return {"episode": batch["episode"], "step": batch["step"], "embedding": emb, "described": described}
+        return {"episode": episode, "step": step, "embedding": emb, "described": described}
 
 
 def _embed_ray(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tuple[dict, int]:
@@ -246,23 +297,20 @@ def _embed_ray(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tu
     cpus = node_cpus()
     gpus = int(ray.cluster_resources().get("GPU", 0)) if job.device != "cpu" else 0
     nodes = max(1, sum(1 for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) > 0))
-    # ray#44687: actors holding every CPU starve the read and decode tasks and the run hangs. So an
-    # actor reserves all but one CPU of its node and leaves that one to reading and decoding, while
-    # its torch uses every core (Ray would set its threads to the reservation; decoding is ~7% of
-    # the work, so the model is worth the whole node)
+    # ray#44687: actors holding every CPU starve the other tasks of a pipeline and it hangs. So an
+    # actor reserves all but one CPU of its node, while its torch uses every core (Ray would set
+    # its threads to the reservation; the actor's own read-ahead thread decodes, ~7% of the work)
     actor_cpus = max(1, cpus - 1) if cpus > 1 else 0.5
     pool = ray.data.ActorPoolStrategy(size=gpus or nodes)
     env = {k: os.environ[k] for k in ("DMLRAM_FAULT_ONCE",) if k in os.environ}
     # the parts are listed, not globbed: ray.data.read_parquet costs seconds of file listing and
-    # metadata reads per run here; each decode task reads its part with pyarrow in row groups
-    parts = [{"path": str(p.resolve()), "first_row": e["first_row"]} for p, e in zip(part_paths(raw_dir, meta), meta["parts"])]
+    # metadata reads per run here. An actor reads and decodes the parts it is given itself, in a
+    # thread overlapping its model, as the local engine does: a separate decode task would either
+    # run serially in the actor's process (Ray Data fuses it there) or cost a worker process
+    parts = _part_list(raw_dir, meta)
     ds = ray.data.from_items(parts, override_num_blocks=len(parts))
-    # the decode tasks ask for what the actors ask for, so Ray Data fuses them into the actors'
-    # processes: on 2 cores each extra worker process costs seconds of start-up (measured: 44 s
-    # -> 36 s for 1,174 frames); on a cluster, more decode tasks than actors run beside them
-    ds = ds.map_batches(read_and_decode, batch_size=1, batch_format="numpy", num_cpus=actor_cpus)
     ds = ds.map_batches(EmbedActor, fn_constructor_kwargs={"job": job, "frames": meta["steps"], "threads": cpus},
-                        batch_size=job.batch_size, batch_format="numpy", compute=pool, num_cpus=actor_cpus,
+                        batch_size=1, batch_format="numpy", compute=pool, num_cpus=actor_cpus,
                         num_gpus=1 if gpus else None, **({"runtime_env": {"env_vars": env}} if env else {}))
     descriptions = set()
     with progress(total=meta["steps"], desc=f"featurize {meta['dataset']}/{job.backbone} (ray)", unit="frame") as bar:
