@@ -1,11 +1,12 @@
 """featurize: embed every frame of a dataset once with a frozen backbone (the files it writes are
 described in dmlram.features).
 
-Two engines give the same features, through the same reader: a thread reads and decodes the
-steps parts a few batches ahead of the model (`decoded_parts` under `read_ahead`). `ray` (the
-default) hands the parts to an actor pool with Ray Data (one actor per GPU, or per node on
-CPUs), so the same stage runs on every node of a cluster; `local` runs it in this process
-(`DMLRAM_ENGINE=local`; also the reference the Ray path is measured against).
+Two engines give the same features, through the same reader of the steps parts
+(`decoded_parts`). `ray` (the default) hands the parts to an actor pool with Ray Data (one
+actor per GPU; on CPUs up to MAX_CPU_ACTORS_PER_NODE per node, sharing its cores), each actor
+reading and decoding the parts it is given, so the same stage runs on every node of a cluster.
+`local` runs it in this process, a thread decoding ahead of the model (`read_ahead`;
+`DMLRAM_ENGINE=local`; also the reference the Ray path is measured against).
 Every batch has exactly `batch_size` rows (the last one padded), so a frame's embedding does
 not depend on which frames share its batch, and the engines agree bit for bit. This module does
 not import torch: with the ray engine only the actors do.
@@ -245,11 +246,14 @@ def read_ahead(items: Iterator, depth: int = 2) -> Iterator:
 OUTPUT_ROWS = 256  # embeddings per block from an actor to the driver (bounded object-store use)
 
 
+MAX_CPU_ACTORS_PER_NODE = 4  # model copies per CPU node (memory: VGG16 is ~0.5 GB each)
+
+
 class EmbedActor:
-    """A Ray Data actor: builds the embedder once, then for each steps part it is given reads and
-    decodes it in a thread ahead of the model, as the local engine does, and yields its
-    embeddings OUTPUT_ROWS at a time. The first row of each output block carries the embedder's
-    description (the driver records it). A user error while building (e.g. weights of another
+    """A Ray Data actor: builds the embedder once, then reads and decodes each steps part it is
+    given (decoded_parts, as the local engine does) and yields its embeddings OUTPUT_ROWS at a
+    time. The first row of each output block carries the embedder's description (the driver
+    records it). A user error while building (e.g. weights of another
     architecture) is raised on the first part: Ray reports a failed actor constructor only as
     text, a failed batch as the error."""
 
@@ -259,6 +263,7 @@ class EmbedActor:
         try:
             self.embedder = job.embedder(frames, threads)
             self.description = json.dumps(self.embedder.describe())
+            self.on_gpu = self.embedder.device.type == "cuda"
         except DmlramError as exc:
             self.error = exc
         self.fault = os.environ.get("DMLRAM_FAULT_ONCE")  # tests: die once, mid-run, to check the retry
@@ -271,7 +276,10 @@ class EmbedActor:
             os._exit(1)
         items = [{"path": p, "first_row": r} for p, r in zip(parts["path"], parts["first_row"])]
         held: list[tuple] = []
-        for batch in read_ahead(decoded_parts(items, self.batch_size)):
+        batches = decoded_parts(items, self.batch_size)
+        # on a GPU the decode thread overlaps the device's work; on CPUs the actors fill the cores
+        # (a thread beside a single-threaded model measured slower, as did one beside two threads)
+        for batch in read_ahead(batches) if self.on_gpu else batches:
             held.append((batch["episode"], batch["step"], self.embedder.embed(_nchw(batch["frames"]))))
             if sum(len(h[0]) for h in held) >= OUTPUT_ROWS:
                 yield self._block(held)
@@ -297,20 +305,21 @@ def _embed_ray(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tu
     cpus = node_cpus()
     gpus = int(ray.cluster_resources().get("GPU", 0)) if job.device != "cpu" else 0
     nodes = max(1, sum(1 for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) > 0))
-    # ray#44687: actors holding every CPU starve the other tasks of a pipeline and it hangs. So an
-    # actor reserves all but one CPU of its node, while its torch uses every core (Ray would set
-    # its threads to the reservation; the actor's own read-ahead thread decodes, ~7% of the work)
-    actor_cpus = max(1, cpus - 1) if cpus > 1 else 0.5
-    pool = ray.data.ActorPoolStrategy(size=gpus or nodes)
+    # On CPUs: a few actors per node, each with its share of the cores (one per core on a small
+    # node), rather than one actor whose torch spreads over every core: at 64 px on 2 cores two
+    # single-threaded actors embed ~20% faster than one with 2 threads (measured, README). They
+    # may reserve every CPU (ray#44687 is read tasks starved by actors; here there are none: an
+    # actor reads its own parts), and Ray's threads-per-reservation is then what torch gets.
+    per_node = min(cpus, MAX_CPU_ACTORS_PER_NODE)
+    threads = cpus // per_node
+    pool = ray.data.ActorPoolStrategy(size=gpus or nodes * per_node)
     env = {k: os.environ[k] for k in ("DMLRAM_FAULT_ONCE",) if k in os.environ}
     # the parts are listed, not globbed: ray.data.read_parquet costs seconds of file listing and
-    # metadata reads per run here. An actor reads and decodes the parts it is given itself, in a
-    # thread overlapping its model, as the local engine does: a separate decode task would either
-    # run serially in the actor's process (Ray Data fuses it there) or cost a worker process
+    # metadata reads per run here
     parts = _part_list(raw_dir, meta)
     ds = ray.data.from_items(parts, override_num_blocks=len(parts))
-    ds = ds.map_batches(EmbedActor, fn_constructor_kwargs={"job": job, "frames": meta["steps"], "threads": cpus},
-                        batch_size=1, batch_format="numpy", compute=pool, num_cpus=actor_cpus,
+    ds = ds.map_batches(EmbedActor, fn_constructor_kwargs={"job": job, "frames": meta["steps"], "threads": threads},
+                        batch_size=1, batch_format="numpy", compute=pool, num_cpus=1 if gpus else threads,
                         num_gpus=1 if gpus else None, **({"runtime_env": {"env_vars": env}} if env else {}))
     descriptions = set()
     with progress(total=meta["steps"], desc=f"featurize {meta['dataset']}/{job.backbone} (ray)", unit="frame") as bar:
