@@ -51,6 +51,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/windows.py
       - data/raw/${item.dataset}
@@ -77,6 +78,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/backbones.py
       - src/dmlram/embedder.py
@@ -115,6 +117,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/crossfit.py
       - src/dmlram/features.py
@@ -150,6 +153,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/crossfit.py
       - src/dmlram/state_models.py
@@ -180,6 +184,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/crossfit.py
       - src/dmlram/fusion.py
@@ -214,6 +219,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/crossfit.py
       - src/dmlram/features.py
@@ -248,6 +254,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/features.py
       - src/dmlram/crossfit.py
@@ -295,6 +302,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/crossfit.py
       - src/dmlram/export.py
@@ -327,6 +335,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/crossfit.py
       - src/dmlram/plots.py
@@ -371,6 +380,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/backbones.py
       - src/dmlram/crossfit.py
@@ -416,6 +426,7 @@ stages:
       - src/dmlram/errors.py
       - src/dmlram/layout.py
       - src/dmlram/params.py
+      - src/dmlram/parts.py
       - src/dmlram/timing.py
       - src/dmlram/backbones.py
       - src/dmlram/crossfit.py

@@ -101,6 +101,7 @@ state:
     max_iter: 1000
     tol: 0.0001
     eta0: 0.01
+    buffer_parts: 16            # streamed: window parts an epoch shuffles together (<= this many parts: one global shuffle)
 
 fusion:
   compare: [late, early, hybrid] # late = the paper's; early and hybrid: see src/dmlram/fusion.py

@@ -1,5 +1,5 @@
 """The models that train on features read them part by part (features.FrameStore and
-training.part_buffered_order): the same embeddings as reading them whole, a bounded number of
+parts.part_buffered_order): the same embeddings as reading them whole, a bounded number of
 parts at a time, and the cache size never changes the numbers."""
 
 import numpy as np
@@ -12,8 +12,8 @@ from dmlram.features import FrameStore, read_features
 from dmlram.featurize import EmbedJob, featurize
 from dmlram.image_model import ImageModel
 from dmlram.params import validate_params
+from dmlram.parts import part_buffered_order
 from dmlram.sources import open_source
-from dmlram.training import part_buffered_order
 from dmlram.windows import read_windows, window_dataset
 
 from conftest import section, tiny_params
@@ -37,10 +37,10 @@ def test_take_gives_the_stored_rows_holding_at_most_the_cache(parted):
     windows, folder = parted
     whole = read_features(folder)[0]
     store = FrameStore(folder, windows, cache_parts=1)
-    assert len(store.offsets) - 1 == 4 and len(store) == len(whole)
+    assert len(store.parts.offsets) - 1 == 4 and len(store) == len(whole)
     rows = np.random.default_rng(0).permutation(len(whole))[:50]
     assert np.array_equal(store.take(rows), whole[rows])
-    assert len(store._cache) == 1 and store.reads >= 4  # it had to read every part, and kept one
+    assert store.parts.held == 1 and store.reads >= 4  # it had to read every part, and kept one
 
 
 def test_part_buffered_order_is_a_permutation_that_visits_a_few_parts_at_a_time():

@@ -22,7 +22,7 @@ from .arrow import from_fixed_list, to_fixed_list
 from .atomic import atomic_path
 from .contract import file_metadata
 from .errors import ContractError
-from .windows import Windows
+from .windows import WindowIndex, Windows
 
 log = logging.getLogger(__name__)
 META_KEY = b"dmlram.preds"
@@ -41,9 +41,9 @@ class CrossFitResult:
     per_fold: dict[int, Any]  # what `fit` returned for each fold
 
 
-def crossfit(windows: Windows, fit: FitFn, predict: PredictFn, *, seed: int, label: str = "") -> CrossFitResult:
+def crossfit(windows: Windows | WindowIndex, fit: FitFn, predict: PredictFn, *, seed: int, label: str = "") -> CrossFitResult:
     """Fit once per fold (predicting its held-out train rows) and once on all of train."""
-    n, dim = windows.target.shape
+    n, dim = len(windows), len(windows.norm["action_mean"])
     preds = np.full((n, dim), np.nan, np.float32)
     source = np.full(n, -1, np.int32)
     train = windows.mask("train")
@@ -64,7 +64,7 @@ def crossfit(windows: Windows, fit: FitFn, predict: PredictFn, *, seed: int, lab
     return CrossFitResult(preds, source, final, per_fold)
 
 
-def write_preds(path, windows: Windows, result: CrossFitResult, info: dict) -> None:
+def write_preds(path, windows: Windows | WindowIndex, result: CrossFitResult, info: dict) -> None:
     """`info` describes the model (deterministic facts only: no timings, which would change the
     file's hash on every run)."""
     table = pa.table({

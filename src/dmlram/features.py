@@ -13,7 +13,6 @@ read without torch, so the stages that only read features do not pay for importi
 from __future__ import annotations
 
 import json
-from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import pyarrow.parquet as pq
 from .arrow import from_fixed_list, to_fixed_list
 from .contract import file_metadata
 from .errors import ContractError
+from .parts import PartCache
 
 META_KEY = b"dmlram.features"
 # the features metadata names torch dtypes; params and labels name precisions
@@ -85,50 +85,35 @@ def read_features(folder, keep_dtype: bool = False) -> tuple[np.ndarray, dict, n
 
 class FrameStore:
     """The embeddings of a dataset's frames by global frame row, read from the features parts on
-    demand and held in a bounded cache of parts (least recently used out), so a model that
-    trains or predicts over windows holds at most `cache_parts` parts' embeddings, not the
-    dataset's. Checked against the windows on opening: the frame each window ends on must carry
-    that window's (episode, step). Embeddings come as stored (float32 or float16)."""
+    demand and held in a bounded cache of parts (parts.PartCache), so a model that trains or
+    predicts over windows holds at most `cache_parts` parts' embeddings, not the dataset's.
+    Checked against the windows on opening: the frame each window ends on must carry that
+    window's (episode, step). Embeddings come as stored (float32 or float16)."""
 
     def __init__(self, folder, windows, cache_parts: int):
         folder = Path(folder)
         index, parts = _read_parts(folder, ["episode", "step"])  # the keys only: the join is checked here
-        self.info, self.paths = index["info"], [path for path, _ in parts]
+        self.info, paths = index["info"], [path for path, _ in parts]
         keys = [_keys(table) for _, table in parts]
-        self.offsets = np.cumsum([0] + [len(k) for k in keys])
-        field = pq.read_schema(self.paths[0]).field("embedding").type
+        field = pq.read_schema(paths[0]).field("embedding").type
         self.dim, self.dtype = field.list_size, np.dtype(field.value_type.to_pandas_dtype())
-        self.cache_parts = cache_parts
-        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
-        self.reads = 0  # parts read from disk so far (a re-read means the cache was too small)
+        self.parts = PartCache([len(k) for k in keys], lambda k: {"embedding": from_fixed_list(
+            pq.read_table(paths[k], columns=["embedding"])["embedding"])}, cache_parts)
         _check_aligned(folder, np.concatenate(keys), windows)
 
     def __len__(self) -> int:
-        return int(self.offsets[-1])
+        return len(self.parts)
+
+    @property
+    def reads(self) -> int:
+        return self.parts.reads
 
     def part_of(self, rows: np.ndarray) -> np.ndarray:
-        return np.searchsorted(self.offsets, rows, side="right") - 1
-
-    def _part(self, k: int) -> np.ndarray:
-        if k in self._cache:
-            self._cache.move_to_end(k)
-            return self._cache[k]
-        values = from_fixed_list(pq.read_table(self.paths[k], columns=["embedding"])["embedding"])
-        self.reads += 1
-        self._cache[k] = values
-        while len(self._cache) > self.cache_parts:
-            self._cache.popitem(last=False)
-        return values
+        return self.parts.part_of(rows)
 
     def take(self, rows: np.ndarray) -> np.ndarray:
         """(len(rows), dim) embeddings of global frame rows, in the stored dtype."""
-        rows = np.asarray(rows)
-        out = np.empty((len(rows), self.dim), self.dtype)
-        part = self.part_of(rows)
-        for k in np.unique(part):
-            chosen = part == k
-            out[chosen] = self._part(int(k))[rows[chosen] - self.offsets[k]]
-        return out
+        return self.parts.take(rows)["embedding"]
 
 
 def _check_aligned(folder: Path, keys: np.ndarray, windows) -> None:

@@ -164,6 +164,7 @@ class SgdParams(_Strict):
     max_iter: PosInt
     tol: Annotated[float, Field(gt=0)]
     eta0: Annotated[float, Field(gt=0)]
+    buffer_parts: PosInt  # window parts an epoch shuffles together (its shuffle buffer; it holds twice this many)
 
 
 class StateParams(_Strict):

@@ -11,6 +11,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .parts import buffered_order, part_buffered_order  # noqa: F401 (the models' epoch order)
+
 
 class SavedModule(nn.Module):
     """A module that saves beside itself what rebuilds it: `self.config` (its constructor's
@@ -55,24 +57,6 @@ def project_frames(project: nn.Module, mean: torch.Tensor, std: torch.Tensor, st
     uniq, inverse = np.unique(frame_rows, return_inverse=True)
     frames = torch.from_numpy(store.take(uniq)).float()
     return project((frames - mean) / std)[torch.from_numpy(inverse.reshape(frame_rows.shape))].flatten(1)
-
-
-def part_buffered_order(rng: np.random.Generator, idx: np.ndarray, part: np.ndarray, buffer_parts: int) -> np.ndarray:
-    """One epoch's order of rows `idx` (`part[i]`: the part row i's data live in): the parts in a
-    random order, `buffer_parts` at a time, the rows of each group shuffled together - a shuffle
-    buffer over parts, as tf.data and WebDataset do, so an epoch holds a group's parts at a time.
-    With at most `buffer_parts` parts it is one permutation of all rows: a global shuffle."""
-    groups = np.unique(part[idx])
-    if len(groups) <= buffer_parts:
-        return rng.permutation(idx)
-    visit = rng.permutation(groups)
-    return np.concatenate([rng.permutation(idx[np.isin(part[idx], visit[g:g + buffer_parts])])
-                           for g in range(0, len(visit), buffer_parts)])
-
-
-def buffered_order(part: np.ndarray, buffer_parts: int) -> Callable[[np.random.Generator, np.ndarray], np.ndarray]:
-    """fit's `order` for rows whose data live in parts `part[row]` (part_buffered_order)."""
-    return lambda rng, idx: part_buffered_order(rng, idx, part, buffer_parts)
 
 
 @dataclass

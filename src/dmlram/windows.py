@@ -28,6 +28,7 @@ from .arrow import from_fixed_list, to_fixed_list
 from .atomic import atomic_path
 from .contract import part_paths, read_meta, read_part, vectors
 from .errors import ContractError
+from .parts import PartCache
 
 FRAMES = 3  # the paper's image history: t-2, t-1, t
 SOURCE_TEST_SPLITS = ("test",)  # a source's own held-out split stays held out
@@ -242,6 +243,13 @@ class Windows:
     def to_raw(self, standardised: np.ndarray) -> np.ndarray:
         return standardised * np.asarray(self.norm["action_std"]) + np.asarray(self.norm["action_mean"])
 
+    # the row source of a WindowStore, for windows held in memory (one part)
+    def take(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        return {c: getattr(self, c)[rows] for c in VECTOR_COLUMNS}
+
+    def part_of(self, rows: np.ndarray) -> np.ndarray:
+        return np.zeros(len(rows), np.int64)
+
 
 def state_features(state_window: np.ndarray, history: int) -> np.ndarray:
     """state_window: (N, history * S) standardised states, oldest first."""
@@ -277,27 +285,85 @@ def read_norm(folder) -> dict:
     return json.loads(path.read_text())
 
 
-def read_window_columns(folder, columns: list[str]) -> pa.Table:
-    """Some columns of every window part, in row order."""
-    folder = Path(folder)
+def _listed_parts(folder: Path) -> list[dict]:
     listed = folder / PARTS_FILE
     if not listed.is_file() or not (folder / "norm.json").is_file():
         raise ContractError(f"{folder}: {PARTS_FILE} or norm.json not found; run `dvc repro` (the window stage writes them)")
-    tables = []
-    for entry in json.loads(listed.read_text()):
-        path = folder / entry["file"]
-        if not path.is_file():
-            raise ContractError(f"{path}: not found (listed in {PARTS_FILE}); run `dvc repro` (the window stage writes it)")
-        table = pq.read_table(path, columns=columns)
-        if table.num_rows != entry["rows"]:
-            raise ContractError(f"{path}: holds {table.num_rows} rows but {PARTS_FILE} says {entry['rows']}; run `dvc repro`")
-        tables.append(table)
-    return pa.concat_tables(tables)
+    entries = json.loads(listed.read_text())
+    for entry in entries:
+        if not (folder / entry["file"]).is_file():
+            raise ContractError(f"{folder / entry['file']}: not found (listed in {PARTS_FILE}); run `dvc repro` "
+                                "(the window stage writes it)")
+    return entries
+
+
+def _read_window_part(folder: Path, entry: dict, columns: list[str]) -> pa.Table:
+    path = folder / entry["file"]
+    table = pq.read_table(path, columns=columns)
+    if table.num_rows != entry["rows"]:
+        raise ContractError(f"{path}: holds {table.num_rows} rows but {PARTS_FILE} says {entry['rows']}; run `dvc repro`")
+    return table
+
+
+def read_window_columns(folder, columns: list[str]) -> pa.Table:
+    """Some columns of every window part, in row order."""
+    folder = Path(folder)
+    return pa.concat_tables([_read_window_part(folder, e, columns) for e in _listed_parts(folder)])
+
+
+def _column(table: pa.Table, name: str) -> np.ndarray:
+    return from_fixed_list(table[name]) if name in VECTOR_COLUMNS else table[name].to_numpy(zero_copy_only=False)
+
+
+class WindowStore:
+    """Some columns of a dataset's windows by global window row, read from the window parts on
+    demand into a bounded cache of parts (parts.PartCache): a model that streams over the
+    windows holds `cache_parts` parts of them, never the dataset's. `norm` is the stage's."""
+
+    def __init__(self, folder, columns: list[str], cache_parts: int):
+        folder = Path(folder)
+        entries = _listed_parts(folder)
+        self.norm = read_norm(folder)
+
+        def load(k: int) -> dict[str, np.ndarray]:
+            table = _read_window_part(folder, entries[k], columns)
+            return {c: _column(table, c) for c in columns}
+
+        self.parts = PartCache([e["rows"] for e in entries], load, cache_parts)
+
+    def __len__(self) -> int:
+        return len(self.parts)
+
+    def take(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        return self.parts.take(rows)
+
+    def part_of(self, rows: np.ndarray) -> np.ndarray:
+        return self.parts.part_of(rows)
+
+
+@dataclass
+class WindowIndex:
+    """Which episode, split and fold each window row belongs to, without its data (what
+    cross-fitting and the predictions files need; a few bytes per row)."""
+
+    episode: np.ndarray
+    step: np.ndarray
+    split: np.ndarray
+    fold: np.ndarray
+    norm: dict
+
+    def __len__(self) -> int:
+        return len(self.episode)
+
+    def mask(self, split: str) -> np.ndarray:
+        return self.split == split
+
+
+def read_window_index(folder) -> WindowIndex:
+    table = read_window_columns(folder, list(SCALAR_COLUMNS))
+    return WindowIndex(**{c: _column(table, c) for c in SCALAR_COLUMNS}, norm=read_norm(folder))
 
 
 def read_windows(folder) -> Windows:
     table = read_window_columns(folder, list(SCALAR_COLUMNS + VECTOR_COLUMNS))
-    values = {c: table[c].to_numpy(zero_copy_only=False) for c in SCALAR_COLUMNS}
-    for c in VECTOR_COLUMNS:
-        values[c] = from_fixed_list(table[c])
-    return Windows(**values, norm=read_norm(folder))
+    return Windows(**{c: _column(table, c) for c in SCALAR_COLUMNS + VECTOR_COLUMNS}, norm=read_norm(folder))
