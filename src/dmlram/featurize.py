@@ -8,8 +8,10 @@ reading and decoding the parts it is given, so the same stage runs on every node
 `local` runs it in this process, a thread decoding ahead of the model (`read_ahead`;
 `DMLRAM_ENGINE=local`; also the reference the Ray path is measured against).
 Every batch has exactly `batch_size` rows (the last one padded), so a frame's embedding does
-not depend on which frames share its batch, and the engines agree bit for bit. This module does
-not import torch: with the ray engine only the actors do.
+not depend on which frames share its batch, and the engines agree bit for bit at the same torch
+thread count (across thread counts a backbone whose reductions torch splits over threads, e.g.
+VGG16's fully connected layers, moves in the last bits: <= 3e-7 measured). This module does not
+import torch: with the ray engine only the actors do.
 """
 
 from __future__ import annotations
