@@ -103,9 +103,26 @@ def raw_two_parts(tmp_path_factory):
 JOB = EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=16)
 
 
+def featurize_local_as_an_actor(raw, out, job):
+    """The local engine at the torch thread count of the Ray actors (bit for bit holds at the same
+    thread count; a reduction split over threads may differ in the last bits on some CPUs)."""
+    import torch
+
+    from dmlram.cluster import node_cpus
+    from dmlram.featurize import MAX_CPU_ACTORS_PER_NODE
+
+    cpus = node_cpus()
+    before = torch.get_num_threads()
+    torch.set_num_threads(cpus // min(cpus, MAX_CPU_ACTORS_PER_NODE))
+    try:
+        return featurize(raw, out, job, engine="local")
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_ray_and_local_featurize_agree_bit_for_bit_and_float16_halves_the_files(raw_two_parts, tmp_path):
     ray_info = featurize(raw_two_parts, tmp_path / "ray", JOB, engine="ray")
-    featurize(raw_two_parts, tmp_path / "local", JOB, engine="local")
+    featurize_local_as_an_actor(raw_two_parts, tmp_path / "local", JOB)
     a, info_a, keys_a = read_features(tmp_path / "ray")
     b, info_b, keys_b = read_features(tmp_path / "local")
     assert np.array_equal(a, b) and np.array_equal(keys_a, keys_b) and info_a == info_b
@@ -122,7 +139,7 @@ def test_ray_and_local_featurize_agree_bit_for_bit_and_float16_halves_the_files(
 
 
 def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(raw_two_parts, tmp_path, monkeypatch):
-    featurize(raw_two_parts, tmp_path / "clean", JOB, engine="local")
+    featurize_local_as_an_actor(raw_two_parts, tmp_path / "clean", JOB)
     marker = tmp_path / "died"
     monkeypatch.setenv("DMLRAM_FAULT_ONCE", str(marker))  # the actor exits on its first batch, once
     featurize(raw_two_parts, tmp_path / "faulty", JOB, engine="ray")
