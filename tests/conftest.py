@@ -58,6 +58,22 @@ def params():
 
 
 @pytest.fixture(scope="session")
+def tiny_in_parts(tmp_path_factory):
+    """The tiny dataset in parts of 2 episodes (4 parts) and its windows (one part per raw part):
+    (raw folder, windows folder), shared by the tests of the part-by-part readers."""
+    from dmlram.contract import write_episodes
+    from dmlram.params import validate_params
+    from dmlram.sources import open_source
+    from dmlram.windows import window_dataset
+
+    root = tmp_path_factory.mktemp("parted")
+    source = open_source("tiny", validate_params(tiny_params()).dataset("tiny"))
+    write_episodes(root / "raw", source.meta, source.episodes(), episodes_per_part=2)
+    window_dataset(root / "raw", root / "windows", section("window", folds=3), seed=0)
+    return root / "raw", root / "windows"
+
+
+@pytest.fixture(scope="session")
 def tiny_steps(tmp_path_factory):
     """A tiny simulated dataset written through the contract, shared by the tests that read one."""
     from dmlram.contract import write_episodes

@@ -5,32 +5,26 @@ parts at a time, and the cache size never changes the numbers."""
 import numpy as np
 import pytest
 
-from dmlram.contract import write_episodes
 from dmlram.crossfit import crossfit
 from dmlram.errors import ContractError
 from dmlram.features import FrameStore, read_features
 from dmlram.featurize import EmbedJob, featurize
 from dmlram.image_model import ImageModel
-from dmlram.params import validate_params
 from dmlram.parts import part_buffered_order
-from dmlram.sources import open_source
-from dmlram.windows import read_windows, window_dataset
+from dmlram.windows import read_windows
 
-from conftest import section, tiny_params
+from conftest import section
 
 HEAD = section("image.head", hidden=16, epochs=4, patience=2, batch_size=16)
 
 
 @pytest.fixture(scope="module")
-def parted(tmp_path_factory):
-    """The tiny dataset in parts of 2 episodes (4 parts), its windows and resnet features."""
-    root = tmp_path_factory.mktemp("parted")
-    source = open_source("tiny", validate_params(tiny_params()).dataset("tiny"))
-    write_episodes(root / "raw", source.meta, source.episodes(), episodes_per_part=2)
-    window_dataset(root / "raw", root / "windows", section("window", folds=3), seed=0)
-    featurize(root / "raw", root / "features", EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=16),
-              engine="local")
-    return read_windows(root / "windows"), root / "features"
+def parted(tiny_in_parts, tmp_path_factory):
+    """The tiny dataset in 4 parts: its windows and resnet features."""
+    raw, windows = tiny_in_parts
+    features = tmp_path_factory.mktemp("parted-features") / "features"
+    featurize(raw, features, EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=16), engine="local")
+    return read_windows(windows), features
 
 
 def test_take_gives_the_stored_rows_holding_at_most_the_cache(parted):

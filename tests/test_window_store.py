@@ -10,24 +10,17 @@ from sklearn.multioutput import MultiOutputRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from dmlram.contract import write_episodes
 from dmlram.crossfit import crossfit
-from dmlram.params import validate_params
-from dmlram.sources import open_source
 from dmlram.state_models import STATE_COLUMNS, StateModel
-from dmlram.windows import WindowStore, read_window_index, read_windows, state_features, window_dataset
+from dmlram.windows import WindowStore, read_window_index, read_windows, state_features
 
-from conftest import section, tiny_params
+from conftest import section
 
 
 @pytest.fixture(scope="module")
-def parted(tmp_path_factory):
-    """The tiny dataset's windows in parts of 2 episodes (4 parts)."""
-    root = tmp_path_factory.mktemp("parted-windows")
-    source = open_source("tiny", validate_params(tiny_params()).dataset("tiny"))
-    write_episodes(root / "raw", source.meta, source.episodes(), episodes_per_part=2)
-    window_dataset(root / "raw", root / "windows", section("window", folds=3), seed=0)
-    return root / "windows"
+def parted(tiny_in_parts):
+    """The tiny dataset's windows in 4 parts."""
+    return tiny_in_parts[1]
 
 
 def test_take_gives_the_stored_rows_in_any_order_holding_at_most_the_cache(parted):
