@@ -4,8 +4,9 @@
     python bench/repro.py --startup-only [--project PATH]
 
 Clones `--rev` of this repository into a scratch folder (no DVC cache: everything runs), runs
-`dvc repro`, and reports the wall time and, from metrics/timing/<stage>.json, every stage's
-fixed cost (process start to the end of its imports and params validation) and total time.
+`dvc repro` (as `make repro` does: against a private Ray head, for revisions that have one), and
+reports the wall time and, from metrics/timing/<stage>.json, every stage's fixed cost (process
+start to the end of its imports and params validation) and total time.
 `--startup-only` instead times `python stages/<s>.py --help` (imports, then exit) for each
 stage script of a project folder: a fixed-cost measure that also works for code that predates
 the timing files. The CPU is named in the output: numbers differ from CPU to CPU.
@@ -14,7 +15,6 @@ the timing files. The CPU is named in the output: numbers differ from CPU to CPU
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -26,14 +26,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        model = next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
-        flags = next(line for line in out.splitlines() if line.startswith("Flags"))
-        kind = "AMX" if "amx_tile" in flags else ("AVX512-BF16" if "avx512_bf16" in flags else "AVX2 only")
-        return f"{model} ({kind}, {os.cpu_count()} cores)"
-    except Exception:
-        return platform.processor() or "unknown"
+    from dmlram.inference import cpu_model, isa
+
+    return f"{cpu_model()} ({isa()}, {os.cpu_count()} cores)"
 
 
 def env(project: Path) -> dict:
@@ -62,8 +57,10 @@ def cold_repro(rev: str) -> dict:
         shared = ROOT.parent / "shared"
         if shared.exists():
             os.symlink(shared, Path(tmp) / "shared")
+        # as `make repro` runs it: against one private Ray head, where the revision has one
+        ray_head = [sys.executable, "-m", "dmlram.cluster"] if (clone / "src/dmlram/cluster.py").is_file() else []
         start = time.perf_counter()
-        subprocess.run(["dvc", "repro"], cwd=clone, env=env(clone), check=True, capture_output=True)
+        subprocess.run([*ray_head, "dvc", "repro"], cwd=clone, env=env(clone), check=True, capture_output=True)
         wall = time.perf_counter() - start
         stages = {}
         for path in sorted((clone / "metrics" / "timing").glob("*.json")):

@@ -5,7 +5,7 @@ from dmlram import layout
 from dmlram.atomic import write_json, write_text
 from dmlram.cli import stage_main, stage_setup
 from dmlram.contract import read_meta
-from dmlram.crossfit import read_preds
+from dmlram.crossfit import read_preds, read_preds_info
 from dmlram.features import embedded_with
 from dmlram.report import compact_summary, evaluate_dataset, load_paper_tables, paper_counterpart, tables_markdown
 from dmlram.windows import read_windows
@@ -15,6 +15,13 @@ def weights_label(features: dict) -> str:
     return features["weights_used"] if features["weights_used"] != "file" else f"file {features['weights_detail']}"
 
 
+def preds_on_test(path, windows):
+    """The test rows' predictions of a predictions file, read when called (the file and its
+    metadata are checked now, before any work)."""
+    read_preds_info(path)
+    return lambda: read_preds(path, windows, split="test")[0]
+
+
 @stage_main
 def main() -> None:
     _, params = stage_setup(__doc__)
@@ -22,22 +29,25 @@ def main() -> None:
     headline = (params.image.backbone, params.state.regressor)
     metrics, summary, twins = {}, {"headline": layout.pair(*headline)}, {}
     for d in params.datasets:
-        windows = read_windows(layout.windows_dir(d))
+        # the test rows only; each model's test predictions are read when it is scored, then
+        # reduced to its scores and per-episode sums (report.evaluate_dataset)
+        windows = read_windows(layout.windows_dir(d), split="test")
         preds, weights, precision = {"image": {}, "state": {}, "fusion": {}}, {}, {}
         for b in params.image.compare:
-            preds["image"][b], info = read_preds(layout.preds_path(d, layout.image_model(b)), windows)
+            path = layout.preds_path(d, layout.image_model(b))
+            preds["image"][b], info = preds_on_test(path, windows), read_preds_info(path)
             weights[b] = weights_label(info["features"])
             precision[b] = embedded_with(info["features"])
         fit_rows = {}
         for r in params.state.compare:
-            preds["state"][r], info = read_preds(layout.preds_path(d, layout.state_model(r)), windows)
-            fit_rows[r] = info.get("fit_rows")
+            path = layout.preds_path(d, layout.state_model(r))
+            preds["state"][r] = preds_on_test(path, windows)
+            fit_rows[r] = read_preds_info(path).get("fit_rows")
         for b in params.image.compare:
             for r in params.state.compare:
-                preds["fusion"][layout.pair(b, r)], _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows)
+                preds["fusion"][layout.pair(b, r)] = preds_on_test(layout.preds_path(d, layout.fusion_model(b, r)), windows)
         preds["strategies"] = {
-            b: {s: read_preds(layout.strategies_dir(d, b) / f"{s}.parquet", windows)[0]
-                for s in params.fusion.compare if s != "late"}
+            b: {s: preds_on_test(layout.strategies_dir(d, b) / f"{s}.parquet", windows) for s in params.fusion.compare if s != "late"}
             for b in params.image.compare}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, embedded_with=precision, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed)

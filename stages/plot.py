@@ -29,15 +29,14 @@ def main() -> None:
     for group, (name, _) in FIGURES.items():
         if group in metrics[d]:
             metric_bars(metrics[d], group, d, out / name, headlines[group])
-    windows = read_windows(layout.windows_dir(d))
-    preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows)
-    test = windows.mask("test")
-    actual, predicted = windows.action[test], windows.to_raw(preds[test])
+    windows = read_windows(layout.windows_dir(d), split="test")  # the test rows only
+    preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows, split="test")
+    actual, predicted = windows.action, windows.to_raw(preds)
     names = windows.norm["action_names"]
     title = f"{d}: headline {b}+{r}, test episodes\n{embedded_with_line({b: metrics[d]['precision'][b]})}"
     pred_vs_actual(actual, predicted, names, title, out / "headline_pred_vs_actual.png")
     rows = pd.DataFrame({
-        "dimension": np.repeat(np.array(names)[None], test.sum(), 0).ravel(),
+        "dimension": np.repeat(np.array(names)[None], len(windows), 0).ravel(),
         "actual": actual.ravel(), "predicted": predicted.ravel()})
     with atomic_path(out / "headline_pred_vs_actual.csv") as tmp:
         rows.to_csv(tmp, index=False, float_format="%.6g")

@@ -8,7 +8,7 @@ from dmlram.crossfit import crossfit, write_preds
 from dmlram.features import FrameStore
 from dmlram.image_model import ImageModel
 from dmlram.training import log_curves
-from dmlram.windows import read_windows
+from dmlram.windows import WindowStore, read_window_index
 
 
 @stage_main
@@ -19,14 +19,16 @@ def main() -> None:
     # the default run: other image-head predictions, other early-stopping epochs); one thread is
     # bitwise reproducible and the head is small.
     torch.set_num_threads(1)
-    windows = read_windows(layout.windows_dir(d))
+    # the rows' episode/split/fold in memory; frame rows, targets and embeddings streamed from the parts
+    index = read_window_index(layout.windows_dir(d))
     buffer = params.image.buffer_parts
-    store = FrameStore(layout.features_dir(d, args.backbone), windows, cache_parts=2 * buffer)
-    model = ImageModel(store, windows, params.image.head, buffer)
-    result = crossfit(windows, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
-    info = {"model": name, "dataset": d, "features": store.info, "head": params.image.head.model_dump(),
+    windows = WindowStore(layout.windows_dir(d), ["frame_rows", "target"], cache_parts=2 * buffer)
+    frames = FrameStore(layout.features_dir(d, args.backbone), windows, cache_parts=2 * buffer)
+    model = ImageModel(frames, windows, params.image.head, buffer)
+    result = crossfit(index, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
+    info = {"model": name, "dataset": d, "features": frames.info, "head": params.image.head.model_dump(),
             "refit": result.final.summary()}
-    write_preds(layout.preds_path(d, name), windows, result, info)
+    write_preds(layout.preds_path(d, name), index, result, info)
     result.final.model.save(layout.model_path(d, name), info)
     log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
 

@@ -65,7 +65,7 @@ def test_occluding_both_inputs_gives_the_prediction_for_the_mean_inputs():
 def test_occluding_the_modality_the_fusion_relies_on_raises_its_mse():
     image, state, target, train, test = fusion_data()
     hp = section("fusion", epochs=60, patience=60, channels=8, lr=0.01)
-    model = FusionModel(image, state, SimpleNamespace(target=target), hp)
+    model = FusionModel(image, state, target, hp)
     fitted = model.fit(np.flatnonzero(train), np.flatnonzero(test), seed=0)
     result = modality_occlusion(fitted.model, image, state, target, train, test, ["a", "b", "c"])
     mse = {k: v["mean"] for k, v in result["mse"].items()}

@@ -12,7 +12,7 @@ from dmlram.featurize import EmbedJob, featurize
 from dmlram.fusion import EarlyFusionModel, EarlyFusionNet, HybridFusionModel, HybridFusionNet
 from dmlram.image_model import ImageModel
 from dmlram.state_models import StateModel
-from dmlram.windows import build_windows, state_features
+from dmlram.windows import build_windows
 
 from conftest import section
 
@@ -26,17 +26,16 @@ def data(tiny_steps, tmp_path_factory):
     out = tmp_path_factory.mktemp("f") / "resnet"
     featurize(tiny_steps[0], out, EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=32), engine="local")
     emb = FrameStore(out, windows, cache_parts=4)
-    states = state_features(windows.state, windows.norm["state_history"])
     image = ImageModel(emb, windows, section("image.head", hidden=16, epochs=5, patience=2), 2)
     state = StateModel("rf", windows, section("state"))
     image_pred = crossfit(windows, image.fit, image.predict, seed=0).preds
     state_pred = crossfit(windows, state.fit, state.predict, seed=0).preds
-    return windows, emb, states, image_pred, state_pred
+    return windows, emb, image_pred, state_pred
 
 
 def test_early_fusion_is_seeded_and_predicts_every_row(data):
-    windows, emb, states, _, _ = data
-    model = EarlyFusionModel(emb, states, windows, FUSION, 2)
+    windows, emb, _, _ = data
+    model = EarlyFusionModel(emb, windows, FUSION, 2)
     a, b, c = (crossfit(windows, model.fit, model.predict, seed=s) for s in (0, 0, 1))
     assert a.preds.shape == windows.target.shape and np.isfinite(a.preds).all()
     assert np.array_equal(a.preds, b.preds) and not np.allclose(a.preds, c.preds)
@@ -45,15 +44,15 @@ def test_early_fusion_is_seeded_and_predicts_every_row(data):
 
 
 def test_hybrid_sees_the_predictions_and_the_projections(data):
-    windows, emb, states, image_pred, state_pred = data
-    model = HybridFusionModel(image_pred, state_pred, emb, states, windows, FUSION, 2)
+    windows, emb, image_pred, state_pred = data
+    model = HybridFusionModel(image_pred, state_pred, emb, windows, FUSION, 2)
     result = crossfit(windows, model.fit, model.predict, seed=0)
     net = result.final.model
     assert isinstance(net, HybridFusionNet) and net.image_projection.out_features == 4
     rows = np.flatnonzero(windows.split == "test")[:5]
     base = model.predict(result.final, rows)
-    model.preds = model.preds.clone()
-    model.preds[torch.from_numpy(rows)] += 1.0  # the inputs' predictions matter
+    model.preds = model.preds.copy()
+    model.preds[rows] += 1.0  # the inputs' predictions matter
     assert not np.allclose(model.predict(result.final, rows), base)
 
 

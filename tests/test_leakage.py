@@ -46,7 +46,7 @@ def test_with_targets_shuffled_across_episodes_nothing_beats_the_mean(data):
     state = StateModel("rf", windows, section("state"))
     image_pred = crossfit(windows, image.fit, image.predict, seed=0).preds
     state_pred = crossfit(windows, state.fit, state.predict, seed=0).preds
-    fusion = FusionModel(image_pred, state_pred, windows, section("fusion", epochs=30, patience=5))
+    fusion = FusionModel(image_pred, state_pred, windows.target, section("fusion", epochs=30, patience=5))
     fused = crossfit(windows, fusion.fit, fusion.predict, seed=0).preds
     mean = np.zeros_like(windows.target)  # the train-mean baseline on the standardised scale
     for name, pred in (("image", image_pred), ("state", state_pred), ("fusion", fused)):

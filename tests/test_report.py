@@ -62,3 +62,30 @@ def test_compact_summary_names_best_models_and_stays_small():
     assert summary["headline_vs_input"]["vs"] == "state-rf"  # the better of the headline's own two inputs
     leaves = [v for group in summary.values() for v in group.values()]
     assert len(leaves) <= 25 and all(isinstance(v, (str, float)) for v in leaves)
+
+
+def test_scoring_the_test_rows_one_model_at_a_time_gives_the_same_numbers():
+    """evaluate reads the test rows only and each model's predictions when it scores it (a
+    function per model); the numbers equal those of every row held at once."""
+    w = synthetic_windows()
+    t = w.target
+    preds = {"image": {"vgg16": noisy(t, 0.5, 1), "vgg16_random": noisy(t, 0.9, 6)}, "state": {"rf": noisy(t, 0.4, 3)},
+             "fusion": {"vgg16+rf": noisy(t, 0.35, 4), "vgg16_random+rf": noisy(t, 0.5, 5)},
+             "strategies": {"vgg16": {"early": noisy(t, 0.45, 8)}}}
+    kwargs = {"weights": {"vgg16": "imagenet", "vgg16_random": "random"}, "headline": ("vgg16", "rf"), "n_boot": 200,
+              "ci": 0.95, "seed": 0}
+    held = evaluate_dataset(w, preds, **kwargs)
+    test = w.mask("test")
+    only = Windows(**{f: getattr(w, f)[test] for f in ("episode", "step", "split", "fold", "frame_rows", "state",
+                                                        "target", "prev_action", "action")}, norm=w.norm)
+    loaded = []
+
+    def lazy(name, p):
+        return lambda: (loaded.append(name), p[test])[1]
+
+    lazies = {g: {m: lazy(m, p) for m, p in by.items()} for g, by in preds.items() if g != "strategies"}
+    lazies["strategies"] = {"vgg16": {"early": lazy("early", preds["strategies"]["vgg16"]["early"])}}
+    streamed = evaluate_dataset(only, lazies, **kwargs)
+    assert streamed == held
+    assert sorted(loaded) == sorted(["vgg16", "vgg16_random", "rf", "vgg16+rf", "vgg16_random+rf", "early"])
+    assert held["pretraining"]["vgg16"]["image"]["pretraining_helps"]  # the comparison was really made

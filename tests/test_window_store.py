@@ -10,7 +10,8 @@ from sklearn.multioutput import MultiOutputRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from dmlram.crossfit import crossfit
+from dmlram.crossfit import CrossFitResult, crossfit, read_preds, write_preds
+from dmlram.errors import ContractError
 from dmlram.state_models import STATE_COLUMNS, StateModel
 from dmlram.windows import WindowStore, read_window_index, read_windows, state_features
 
@@ -37,6 +38,22 @@ def test_take_gives_the_stored_rows_in_any_order_holding_at_most_the_cache(parte
         store.take(np.array([len(whole)]))
     index = read_window_index(parted)  # what cross-fitting needs, without the data
     assert np.array_equal(index.split, whole.split) and np.array_equal(index.fold, whole.fold)
+
+
+def test_one_split_is_read_alone_from_windows_and_predictions(parted, tmp_path):
+    whole = read_windows(parted)
+    test = whole.mask("test")
+    only = read_windows(parted, split="test")
+    for name in ("episode", "step", "frame_rows", "state", "target", "prev_action", "action"):
+        assert np.array_equal(getattr(only, name), getattr(whole, name)[test]), name
+    assert set(only.split) == {"test"} and only.norm == whole.norm
+    index = read_window_index(parted)
+    preds = np.random.default_rng(0).normal(size=(len(whole), 7)).astype(np.float32)
+    write_preds(tmp_path / "p.parquet", index, CrossFitResult(preds, np.full(len(whole), -1, np.int32), None, {}), {})
+    assert np.array_equal(read_preds(tmp_path / "p.parquet", only, split="test")[0], preds[test])
+    # the val rows are not the test rows: refused, naming the file
+    with pytest.raises(ContractError, match="p.parquet: .* do not match the .* window val rows"):
+        read_preds(tmp_path / "p.parquet", only, split="val")
 
 
 def test_the_forest_gives_the_same_predictions_from_the_store_as_from_memory(parted):

@@ -79,14 +79,27 @@ def write_preds(path, windows: Windows | WindowIndex, result: CrossFitResult, in
         pq.write_table(table, tmp)
 
 
-def read_preds(path, windows: Windows | None = None) -> tuple[np.ndarray, dict]:
+def read_preds_info(path) -> dict:
+    """The model's info a predictions file carries (no predictions read)."""
     path = Path(path)
     if not path.is_file():
         raise ContractError(f"{path}: not found; run `dvc repro` (a train stage writes it)")
     info = file_metadata(path, META_KEY)
     if info is None:
         raise ContractError(f"{path}: has no prediction metadata (not written by a train stage); re-run `dvc repro`")
-    preds = from_fixed_list(pq.read_table(path, columns=["pred"])["pred"])
-    if windows is not None and len(preds) != len(windows):
-        raise ContractError(f"{path}: {len(preds)} predictions for {len(windows)} windows; re-run its stage (`dvc repro`)")
+    return info
+
+
+def read_preds(path, windows: Windows | WindowIndex | None = None, split: str | None = None) -> tuple[np.ndarray, dict]:
+    """(predictions, the model's info). With `split`, only that split's rows (in row order; then
+    `windows` holds that split's rows, as read_windows(..., split) gives them), read without
+    the others."""
+    info = read_preds_info(path)
+    table = pq.read_table(path, columns=["pred", "episode"], filters=[("split", "==", split)] if split else None)
+    preds = from_fixed_list(table["pred"])
+    if windows is not None and (len(preds) != len(windows) or
+                                not np.array_equal(table["episode"].to_numpy(), windows.episode)):
+        what = f"{split} rows" if split else "rows"
+        raise ContractError(f"{path}: {len(preds)} predictions do not match the {len(windows)} window {what} "
+                            "(other episodes or another count); re-run its stage (`dvc repro`)")
     return preds, info

@@ -87,8 +87,9 @@ class FrameStore:
     """The embeddings of a dataset's frames by global frame row, read from the features parts on
     demand and held in a bounded cache of parts (parts.PartCache), so a model that trains or
     predicts over windows holds at most `cache_parts` parts' embeddings, not the dataset's.
-    Checked against the windows on opening: the frame each window ends on must carry that
-    window's (episode, step). Embeddings come as stored (float32 or float16)."""
+    Checked against the windows (a windows.WindowStore, or windows held in memory) on opening,
+    a part at a time: the frame each window ends on must carry that window's (episode, step).
+    Embeddings come as stored (float32 or float16)."""
 
     def __init__(self, folder, windows, cache_parts: int):
         folder = Path(folder)
@@ -117,15 +118,20 @@ class FrameStore:
 
 
 def _check_aligned(folder: Path, keys: np.ndarray, windows) -> None:
-    last = windows.frame_rows[:, -1]
-    if last.max() >= len(keys):
-        raise _missing(folder, f"has {len(keys)} frames, the windows use {last.max() + 1}")
-    bad = (keys[last, 0] != windows.episode) | (keys[last, 1] != windows.step)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise _missing(folder, f"frame {last[i]} is (episode {keys[last[i], 0]}, step {keys[last[i], 1]}) but window {i} "
-                               f"is (episode {windows.episode[i]}, step {windows.step[i]}): features and windows "
-                               "come from different fetches")
+    """The frame each window ends on carries that window's (episode, step), checked a window
+    part at a time (`windows.chunks`: a WindowStore, or windows held in memory)."""
+    first = 0
+    for chunk in windows.chunks(["episode", "step", "frame_rows"]):
+        last = chunk["frame_rows"][:, -1]
+        if len(last) and last.max() >= len(keys):
+            raise _missing(folder, f"has {len(keys)} frames, the windows use {last.max() + 1}")
+        bad = (keys[last, 0] != chunk["episode"]) | (keys[last, 1] != chunk["step"])
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise _missing(folder, f"frame {last[i]} is (episode {keys[last[i], 0]}, step {keys[last[i], 1]}) but "
+                                   f"window {first + i} is (episode {chunk['episode'][i]}, step {chunk['step'][i]}): "
+                                   "features and windows come from different fetches")
+        first += len(last)
 
 
 def embedded_with(info: dict) -> str:

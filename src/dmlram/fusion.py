@@ -22,8 +22,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import Fitted, SavedModule, buffered_order, fit, predict, project_frames, robust_standardiser
-from .windows import FRAMES, Windows
+from .parts import buffered_order
+from .training import Fitted, SavedModule, fit, predict, project_frames, robust_standardiser
+from .windows import FRAMES, last_frames, state_features
 
 
 class FusionCNN(SavedModule):
@@ -47,21 +48,28 @@ def stack_inputs(image_pred: np.ndarray, state_pred: np.ndarray) -> np.ndarray:
 
 
 class FusionModel:
-    def __init__(self, image_pred: np.ndarray, state_pred: np.ndarray, windows: Windows, hp):
-        self.x = torch.from_numpy(stack_inputs(image_pred, state_pred))
-        self.target = torch.from_numpy(np.array(windows.target))
+    """The late CNN over the two models' predictions: it holds them and the targets (like the
+    predictions files, a few floats per row), nothing of the windows or the features."""
+
+    def __init__(self, image_pred: np.ndarray, state_pred: np.ndarray, target: np.ndarray, hp):
+        self.x = stack_inputs(image_pred, state_pred)
+        self.target = np.asarray(target, np.float32)
         self.hp = hp
 
-    def _forward(self, model, idx):
-        return model(self.x[torch.from_numpy(np.asarray(idx))])
+    def _take(self, idx) -> dict:
+        return {"x": self.x[idx], "target": self.target[idx]}
+
+    @staticmethod
+    def _forward(model, batch):
+        return model(torch.from_numpy(batch["x"]))
 
     def fit(self, train_rows, val_rows, seed) -> Fitted:
         torch.manual_seed(seed)
         model = FusionCNN(action_dim=self.target.shape[1], channels=self.hp.channels, kernel_size=self.hp.kernel_size)
-        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed)
+        return fit(model, self._forward, self._take, train_rows, val_rows, hp=self.hp, seed=seed)
 
     def predict(self, fitted: Fitted, rows):
-        return predict(fitted.model, self._forward, rows)
+        return predict(fitted.model, self._forward, self._take, rows)
 
 
 class EarlyFusionNet(SavedModule):
@@ -105,61 +113,73 @@ class HybridFusionNet(SavedModule):
         return self.out(torch.cat(parts, dim=1))
 
 
+def state_dim(windows) -> int:
+    """Width of the state features (windows.state_features) of a window store's rows."""
+    return state_features(windows.take(np.zeros(1, np.int64))["state"], windows.norm["state_history"]).shape[1]
+
+
 class EarlyFusionModel:
-    """Fit/predict over window rows, from the frame embeddings of a FrameStore (read part by
-    part, as the image head does) and the state features."""
+    """Fit/predict over window rows, a batch at a time: frame rows, states and targets from a
+    window store, the frame embeddings from a FrameStore (read part by part, as the image head
+    does)."""
 
-    def __init__(self, store, state_features: np.ndarray, windows: Windows, hp, buffer_parts: int):
-        self.store = store
-        self.state = torch.from_numpy(np.asarray(state_features, dtype=np.float32))
-        self.rows = windows.frame_rows
-        self.target = torch.from_numpy(np.array(windows.target))
+    def __init__(self, frames, windows, hp, buffer_parts: int):
+        self.frames = frames
+        self.windows = windows
+        self.history = windows.norm["state_history"]
         self.hp = hp
-        self.order = buffered_order(store.part_of(self.rows[:, -1]), buffer_parts)
+        self.order = buffered_order(frames.part_of(last_frames(windows)), buffer_parts)
 
-    def _forward(self, model: EarlyFusionNet, idx: np.ndarray) -> torch.Tensor:
-        z = project_frames(model.project, model.mean, model.std, self.store, self.rows[idx])
-        return model.mlp(torch.cat([z, model.state(self.state[torch.from_numpy(np.asarray(idx))])], dim=1))
+    def _forward(self, model: EarlyFusionNet, batch: dict) -> torch.Tensor:
+        z = project_frames(model.project, model.mean, model.std, self.frames, batch["frame_rows"])
+        state = torch.from_numpy(state_features(batch["state"], self.history))
+        return model.mlp(torch.cat([z, model.state(state)], dim=1))
 
     def fit(self, train_rows, val_rows, seed) -> Fitted:
         torch.manual_seed(seed)
-        model = EarlyFusionNet(dim=self.store.dim, state_dim=self.state.shape[1], action_dim=self.target.shape[1],
-                               hidden=self.hp.hidden, dropout=self.hp.dropout)
-        mean, std = robust_standardiser(self.store, np.unique(self.rows[train_rows]))
+        model = EarlyFusionNet(dim=self.frames.dim, state_dim=state_dim(self.windows),
+                               action_dim=len(self.windows.norm["action_mean"]), hidden=self.hp.hidden,
+                               dropout=self.hp.dropout)
+        mean, std = robust_standardiser(self.frames, self.windows, train_rows)
         model.mean.copy_(mean)
         model.std.copy_(std)
-        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed, order=self.order)
+        return fit(model, self._forward, self.windows.take, train_rows, val_rows, hp=self.hp, seed=seed,
+                   order=self.order)
 
     def predict(self, fitted: Fitted, rows):
-        return predict(fitted.model, self._forward, rows)
+        return predict(fitted.model, self._forward, self.windows.take, rows)
 
 
 class HybridFusionModel:
-    """Fit/predict over window rows: the two models' (out-of-fold) predictions, frame t's
-    embedding (from a FrameStore, part by part) and the state features."""
+    """Fit/predict over window rows: the two models' (out-of-fold) predictions (held, a few
+    floats per row), and a batch at a time frame t's embedding (FrameStore) and the state
+    features and targets (window store)."""
 
-    def __init__(self, image_pred, state_pred, store, state_features, windows: Windows, hp, buffer_parts: int):
-        self.preds = torch.from_numpy(stack_inputs(image_pred, state_pred))
-        self.store = store
-        self.last = windows.frame_rows[:, -1]
-        self.state = torch.from_numpy(np.asarray(state_features, dtype=np.float32))
-        self.target = torch.from_numpy(np.array(windows.target))
+    def __init__(self, image_pred, state_pred, frames, windows, hp, buffer_parts: int):
+        self.preds = stack_inputs(image_pred, state_pred)
+        self.frames = frames
+        self.windows = windows
+        self.history = windows.norm["state_history"]
         self.hp = hp
-        self.order = buffered_order(store.part_of(self.last), buffer_parts)
+        self.order = buffered_order(frames.part_of(last_frames(windows)), buffer_parts)
 
-    def _forward(self, model: HybridFusionNet, idx):
-        i = torch.from_numpy(np.asarray(idx))
-        frame = torch.from_numpy(self.store.take(self.last[idx])).float()
-        return model(self.preds[i], frame, self.state[i])
+    def _take(self, idx) -> dict:
+        return {**self.windows.take(idx), "preds": self.preds[idx]}
+
+    def _forward(self, model: HybridFusionNet, batch: dict):
+        frame = torch.from_numpy(self.frames.take(batch["frame_rows"][:, -1])).float()
+        state = torch.from_numpy(state_features(batch["state"], self.history))
+        return model(torch.from_numpy(batch["preds"]), frame, state)
 
     def fit(self, train_rows, val_rows, seed) -> Fitted:
         torch.manual_seed(seed)
-        model = HybridFusionNet(dim=self.store.dim, state_dim=self.state.shape[1], action_dim=self.target.shape[1],
-                                channels=self.hp.channels, kernel_size=self.hp.kernel_size, projection=self.hp.projection)
-        mean, std = robust_standardiser(self.store, self.last[train_rows])
+        model = HybridFusionNet(dim=self.frames.dim, state_dim=state_dim(self.windows),
+                                action_dim=len(self.windows.norm["action_mean"]), channels=self.hp.channels,
+                                kernel_size=self.hp.kernel_size, projection=self.hp.projection)
+        mean, std = robust_standardiser(self.frames, self.windows, train_rows, last_only=True)
         model.mean.copy_(mean)
         model.std.copy_(std)
-        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed, order=self.order)
+        return fit(model, self._forward, self._take, train_rows, val_rows, hp=self.hp, seed=seed, order=self.order)
 
     def predict(self, fitted: Fitted, rows):
-        return predict(fitted.model, self._forward, rows)
+        return predict(fitted.model, self._forward, self._take, rows)

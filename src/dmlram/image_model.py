@@ -11,8 +11,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .training import Fitted, SavedModule, buffered_order, fit, predict, project_frames, robust_standardiser
-from .windows import FRAMES, Windows
+from .parts import buffered_order
+from .training import Fitted, SavedModule, fit, predict, project_frames, robust_standardiser
+from .windows import FRAMES, last_frames
 
 
 class ImageHead(SavedModule):
@@ -32,27 +33,30 @@ class ImageHead(SavedModule):
 
 
 class ImageModel:
-    """Fit/predict over window rows, reading frame embeddings from a FrameStore: each epoch
-    visits the feature parts `buffer_parts` at a time (training.part_buffered_order)."""
+    """Fit/predict over window rows, a batch at a time: frame rows and targets from a window
+    store (windows.WindowStore; windows in memory serve rows the same way), embeddings from a
+    features.FrameStore. Each epoch visits the feature parts `buffer_parts` at a time
+    (parts.part_buffered_order), so both stores hold a bounded number of parts."""
 
-    def __init__(self, store, windows: Windows, hp, buffer_parts: int):
-        self.store = store
-        self.rows = windows.frame_rows
-        self.target = torch.from_numpy(np.array(windows.target))
+    def __init__(self, frames, windows, hp, buffer_parts: int):
+        self.frames = frames
+        self.windows = windows
+        self.action_dim = len(windows.norm["action_mean"])
         self.hp = hp
-        self.order = buffered_order(store.part_of(self.rows[:, -1]), buffer_parts)
+        self.order = buffered_order(frames.part_of(last_frames(windows)), buffer_parts)
 
-    def _forward(self, model: ImageHead, idx: np.ndarray) -> torch.Tensor:
-        return model.mlp(project_frames(model.project, model.mean, model.std, self.store, self.rows[idx]))
+    def _forward(self, model: ImageHead, batch: dict) -> torch.Tensor:
+        return model.mlp(project_frames(model.project, model.mean, model.std, self.frames, batch["frame_rows"]))
 
     def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
         torch.manual_seed(seed)
-        model = ImageHead(dim=self.store.dim, action_dim=self.target.shape[1], hidden=self.hp.hidden,
+        model = ImageHead(dim=self.frames.dim, action_dim=self.action_dim, hidden=self.hp.hidden,
                           dropout=self.hp.dropout)
-        mean, std = robust_standardiser(self.store, np.unique(self.rows[train_rows]))
+        mean, std = robust_standardiser(self.frames, self.windows, train_rows)
         model.mean.copy_(mean)
         model.std.copy_(std)
-        return fit(model, self._forward, self.target, train_rows, val_rows, hp=self.hp, seed=seed, order=self.order)
+        return fit(model, self._forward, self.windows.take, train_rows, val_rows, hp=self.hp, seed=seed,
+                   order=self.order)
 
     def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:
-        return predict(fitted.model, self._forward, rows)
+        return predict(fitted.model, self._forward, self.windows.take, rows)

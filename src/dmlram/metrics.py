@@ -3,6 +3,8 @@ episodes (rows of one episode are not independent, so episodes are the resamplin
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 
@@ -37,26 +39,48 @@ def _summary(err: np.ndarray) -> dict:
     return {"mse": mse, "mae": float(np.abs(err).mean()), "rmse": float(np.sqrt(mse))}
 
 
-def score(pred: np.ndarray, target: np.ndarray, episodes: np.ndarray, action_std: np.ndarray,
-          names: list[str], draws: np.ndarray, ci: float) -> dict:
+@dataclass
+class Scored:
+    """One model's test predictions reduced to its scores and to what pairing it with another
+    model needs (per-episode sums of squared errors and counts, its MSE): evaluate keeps these
+    and drops the predictions, so it holds one model's predictions at a time."""
+
+    scores: dict
+    se: np.ndarray  # per test episode (in np.unique order): sum of squared errors
+    n: np.ndarray  # per test episode: errors summed (rows x action dimensions)
+    mse: np.floating  # as computed (float32 for float32 predictions), so differences round as before
+
+
+def score_errors(pred: np.ndarray, target: np.ndarray, episodes: np.ndarray, action_std: np.ndarray,
+                 names: list[str], draws: np.ndarray, ci: float) -> Scored:
     """pred and target on the standardised scale; raw-unit errors are err * action_std."""
     err = pred - target
     raw = err * action_std
     out = _summary(err)
-    boot = _boot(*_per_episode(err, episodes), draws)
+    se, ae, n = _per_episode(err, episodes)
+    boot = _boot(se, ae, n, draws)
     out["ci95"] = {k: _interval(v, ci) for k, v in boot.items()}
     out["raw"] = _summary(raw)
     out["per_dimension"] = {
         name: {**_summary(err[:, i : i + 1]), "raw": _summary(raw[:, i : i + 1])} for i, name in enumerate(names)
     }
-    return out
+    return Scored(out, se, n, (err ** 2).mean())
+
+
+def paired(a: Scored, b: Scored, draws: np.ndarray, ci: float) -> dict:
+    """MSE(a) - MSE(b) on the standardised scale, with a paired bootstrap interval (the same
+    episode draws for both). Negative means a is better; `a_better` is True when the whole
+    interval is below 0."""
+    diff = float(a.mse - b.mse)
+    lo, hi = _interval(a.se[draws].sum(1) / a.n[draws].sum(1) - b.se[draws].sum(1) / b.n[draws].sum(1), ci)
+    return {"mse_difference": diff, "ci95": [lo, hi], "a_better": bool(hi < 0), "b_better": bool(lo > 0)}
 
 
 def paired_difference(pred_a, pred_b, target, episodes, draws, ci) -> dict:
-    """MSE(a) - MSE(b) on the standardised scale, with a paired bootstrap interval.
-    Negative means a is better; `a_better` is True when the whole interval is below 0."""
-    ba = _boot(*_per_episode(pred_a - target, episodes), draws)["mse"]
-    bb = _boot(*_per_episode(pred_b - target, episodes), draws)["mse"]
-    diff = float(((pred_a - target) ** 2).mean() - ((pred_b - target) ** 2).mean())
-    lo, hi = _interval(ba - bb, ci)
-    return {"mse_difference": diff, "ci95": [lo, hi], "a_better": bool(hi < 0), "b_better": bool(lo > 0)}
+    """`paired` of two models' predictions of the same rows."""
+    def reduce(pred):
+        err = pred - target
+        se, _, n = _per_episode(err, episodes)
+        return Scored({}, se, n, (err ** 2).mean())
+
+    return paired(reduce(pred_a), reduce(pred_b), draws, ci)

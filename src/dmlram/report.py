@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import bootstrap_draws, paired_difference, score
+from .metrics import Scored, bootstrap_draws, paired, score_errors
 from .params import RANDOM_SUFFIX, backbone_architecture
 
 PAPER_TABLES = Path("reference/paper_tables.json")
@@ -29,9 +29,12 @@ def baseline_predictions(windows) -> dict[str, np.ndarray]:
     }
 
 
-def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], *, weights: dict, headline: tuple[str, str],
+def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline: tuple[str, str],
                      n_boot: int, ci: float, seed: int, embedded_with: dict | None = None) -> dict:
-    """preds: {group: {model: (N, A) standardised predictions for every window row}}.
+    """preds: {group: {model: predictions}}, each (N, A) standardised for every row of `windows`
+    (which may hold the test rows only), or a function returning them: then each model's are
+    loaded when it is scored and dropped once reduced (metrics.Scored), so the predictions of
+    one model are held at a time.
     weights / embedded_with: per backbone, the weights used and the precision and hardware its
     frames were embedded with (hardware is an input: bf16 and fp32 differ slightly).
 
@@ -42,9 +45,16 @@ def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], *, weight
     std = np.asarray(windows.norm["action_std"])
     names = windows.norm["action_names"]
     draws = bootstrap_draws(len(np.unique(episodes)), n_boot, seed)
+
+    def reduce(pred) -> Scored:
+        pred = pred() if callable(pred) else pred
+        return score_errors(pred[test], target, episodes, std, names, draws, ci)
+
     preds = {**preds, "baseline": baseline_predictions(windows)}
-    result = {g: {m: score(p[test], target, episodes, std, names, draws, ci) for m, p in preds[g].items()}
-              for g in GROUPS if g in preds}
+    scored = {g: {m: reduce(p) for m, p in preds[g].items()} for g in GROUPS if g in preds}
+    if "strategies" in preds:  # {backbone: {strategy: predictions}}, late comes from the fusion group
+        scored["strategies"] = {b: {s: reduce(p) for s, p in by.items()} for b, by in preds["strategies"].items()}
+    result = {g: {m: s.scores for m, s in scored[g].items()} for g in GROUPS if g in scored}
     result["weights"] = weights
     if embedded_with:
         result["precision"] = embedded_with
@@ -59,66 +69,58 @@ def evaluate_dataset(windows, preds: dict[str, dict[str, np.ndarray]], *, weight
 
     b, r = headline
     pair = f"{b}+{r}"
-    head_pred = preds["fusion"][pair][test]
+    head = scored["fusion"][pair]
     best_base = min(BASELINES, key=lambda k: result["baseline"][k]["mse"])
-    inputs = {f"image-{b}": preds["image"][b], f"state-{r}": preds["state"][r]}
-    input_mse = {f"image-{b}": result["image"][b]["mse"], f"state-{r}": result["state"][r]["mse"]}
-    best_input = min(input_mse, key=input_mse.get)
+    inputs = {f"image-{b}": scored["image"][b], f"state-{r}": scored["state"][r]}
+    best_input = min(inputs, key=lambda m: inputs[m].scores["mse"])
     result["headline"] = {
         "pair": pair,
         "weights": weights.get(b),
         **({"embedded_with": embedded_with[b]} if embedded_with else {}),
-        "vs_best_baseline": {"baseline": best_base, **paired_difference(
-            head_pred, preds["baseline"][best_base][test], target, episodes, draws, ci)},
-        "vs_best_input": {"model": best_input, **paired_difference(
-            head_pred, inputs[best_input][test], target, episodes, draws, ci)},
+        "vs_best_baseline": {"baseline": best_base, **paired(head, scored["baseline"][best_base], draws, ci)},
+        "vs_best_input": {"model": best_input, **paired(head, inputs[best_input], draws, ci)},
     }
-    result["pretraining"] = pretraining_ablation(preds, test, target, episodes, draws, ci, regressor=r)
-    if "strategies" in preds:  # {backbone: {strategy: predictions}}, late comes from the fusion group
-        result["strategies"], result["strategy_comparison"] = compare_strategies(
-            preds, result, headline, test, target, episodes, draws, ci, std=std, names=names)
+    result["pretraining"] = pretraining_ablation(scored, draws, ci, regressor=r)
+    if "strategies" in scored:
+        result["strategies"], result["strategy_comparison"] = compare_strategies(scored, headline, draws, ci)
     return result
 
 
-def compare_strategies(preds, result, headline, test, target, episodes, draws, ci, *, std, names):
+def compare_strategies(scored: dict[str, dict[str, Scored]], headline, draws, ci):
     """The headline pair's fusion strategies: late (the paper's, `fusion` group), early (over
     the backbone's features and the state window) and hybrid, scored, and each paired against
     late and against the better of the pair's two single models."""
     b, r = headline
-    pair = f"{b}+{r}"
-    by_strategy = {"late": preds["fusion"][pair], **preds["strategies"].get(b, {})}
-    scores = {s: score(p[test], target, episodes, std, names, draws, ci) for s, p in by_strategy.items()}
-    singles = {f"image-{b}": preds["image"][b], f"state-{r}": preds["state"][r]}
-    best_single = min(singles, key=lambda m: result["image" if m.startswith("image-") else "state"][m.split("-", 1)[1]]["mse"])
+    by_strategy = {"late": scored["fusion"][f"{b}+{r}"], **scored["strategies"].get(b, {})}
+    singles = {f"image-{b}": scored["image"][b], f"state-{r}": scored["state"][r]}
+    best_single = min(singles, key=lambda m: singles[m].scores["mse"])
     comparison = {}
-    for s, p in by_strategy.items():
+    for s, x in by_strategy.items():
         comparison[s] = {
-            "vs_late": paired_difference(p[test], by_strategy["late"][test], target, episodes, draws, ci),
-            "vs_best_single": {"model": best_single,
-                               **paired_difference(p[test], singles[best_single][test], target, episodes, draws, ci)},
+            "vs_late": paired(x, by_strategy["late"], draws, ci),
+            "vs_best_single": {"model": best_single, **paired(x, singles[best_single], draws, ci)},
         }
-    return scores, comparison
+    return {s: x.scores for s, x in by_strategy.items()}, comparison
 
 
-def pretraining_ablation(preds, test, target, episodes, draws, ci, *, regressor: str) -> dict:
+def pretraining_ablation(scored: dict[str, dict[str, Scored]], draws, ci, *, regressor: str) -> dict:
     """For each architecture compared both pre-trained (`arch`) and with random weights
     (`arch_random`): the paired test-MSE difference pre-trained minus random (negative = the
     pre-training helps), for the image model alone and fused with the headline regressor."""
     out = {}
-    for name in preds["image"]:
+    for name in scored["image"]:
         arch, forced_random = backbone_architecture(name)
         random_name = arch + RANDOM_SUFFIX
-        if forced_random or random_name not in preds["image"]:
+        if forced_random or random_name not in scored["image"]:
             continue
-        rows = {"image": (preds["image"][name], preds["image"][random_name])}
-        if f"{name}+{regressor}" in preds["fusion"] and f"{random_name}+{regressor}" in preds["fusion"]:
-            rows[f"fusion with {regressor}"] = (preds["fusion"][f"{name}+{regressor}"],
-                                                preds["fusion"][f"{random_name}+{regressor}"])
+        rows = {"image": (scored["image"][name], scored["image"][random_name])}
+        if f"{name}+{regressor}" in scored["fusion"] and f"{random_name}+{regressor}" in scored["fusion"]:
+            rows[f"fusion with {regressor}"] = (scored["fusion"][f"{name}+{regressor}"],
+                                                scored["fusion"][f"{random_name}+{regressor}"])
         out[arch] = {}
         for label, (pre, rnd) in rows.items():
-            diff = paired_difference(pre[test], rnd[test], target, episodes, draws, ci)
-            out[arch][label] = {"mse_pretrained": float(((pre[test] - target) ** 2).mean()),
-                                "mse_random": float(((rnd[test] - target) ** 2).mean()),
+            diff = paired(pre, rnd, draws, ci)
+            out[arch][label] = {"mse_pretrained": float(pre.mse), "mse_random": float(rnd.mse),
                                 "pretrained_minus_random": diff["mse_difference"], "ci95": diff["ci95"],
                                 "pretraining_helps": diff["a_better"], "pretraining_hurts": diff["b_better"]}
     return out

@@ -11,8 +11,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from .parts import buffered_order, part_buffered_order  # noqa: F401 (the models' epoch order)
-
 
 class SavedModule(nn.Module):
     """A module that saves beside itself what rebuilds it: `self.config` (its constructor's
@@ -35,16 +33,22 @@ class SavedModule(nn.Module):
         return model.eval(), saved["info"]
 
 
-def robust_standardiser(store, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean and std of the embeddings of frame `rows` (the frames a model is fitted on), reduced
-    part by part in float64 (a FrameStore never holds them all), with (nearly) constant
+def robust_standardiser(store, windows, rows: np.ndarray, last_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std of the embeddings of the frames of window `rows` (each distinct frame once;
+    `last_only`: frame t of each window only), the frames a model is fitted on, reduced a part
+    at a time in float64 (neither the windows nor the embeddings are ever held whole; an episode
+    never spans two parts, so a frame is counted in one part only), with (nearly) constant
     columns, e.g. dead ReLUs, floored so they cannot blow up on other rows."""
     from .windows import Moments
 
     m = Moments()
-    part = store.part_of(rows)
+    part = windows.part_of(rows)
     for k in np.unique(part):
-        m.add(store.take(rows[part == k]))
+        frame_rows = windows.take(rows[part == k])["frame_rows"]
+        frames = np.unique(frame_rows[:, -1:] if last_only else frame_rows)
+        frame_part = store.part_of(frames)
+        for j in np.unique(frame_part):
+            m.add(store.take(frames[frame_part == j]))
     std = m.std(ddof=1)
     std = np.maximum(std, 0.1 * max(float(np.median(std)), 1e-8))
     return torch.from_numpy(m.mean.astype(np.float32)), torch.from_numpy(std.astype(np.float32))
@@ -70,10 +74,16 @@ class Fitted:
         return {"best_epoch": self.best_epoch, "best_val_loss": self.best_val, "epochs_run": len(self.history)}
 
 
+# take(rows) -> a batch: a dict of the rows' arrays, "target" (standardised actions) among them;
+# forward(model, batch) -> the model's (B, A) prediction for it
+Take = Callable[[np.ndarray], dict]
+Forward = Callable[[nn.Module, dict], torch.Tensor]
+
+
 def fit(
     model: nn.Module,
-    forward: Callable[[nn.Module, np.ndarray], torch.Tensor],
-    target: torch.Tensor,
+    forward: Forward,
+    take: Take,
     train_idx: np.ndarray,
     val_idx: np.ndarray,
     *,
@@ -81,10 +91,11 @@ def fit(
     seed: int,
     order: Callable[[np.random.Generator, np.ndarray], np.ndarray] | None = None,
 ) -> Fitted:
-    """Train `model` on rows `train_idx` (MSE on `target`), keep the weights of the epoch with
-    the lowest validation loss, stop after `hp.patience` epochs without improvement. `order`
-    gives each epoch's row order (default: a permutation; part_buffered_order for data read
-    part by part)."""
+    """Train `model` on rows `train_idx` (MSE on each batch's target), keep the weights of the
+    epoch with the lowest validation loss, stop after `hp.patience` epochs without improvement.
+    Rows are read a batch at a time through `take` (a WindowStore and a FrameStore behind it, or
+    arrays in memory). `order` gives each epoch's row order (default: a permutation;
+    parts.buffered_order for data read part by part)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     opt = torch.optim.AdamW(model.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
@@ -96,12 +107,13 @@ def fit(
         total = 0.0
         for start in range(0, len(epoch_rows), hp.batch_size):
             idx = epoch_rows[start:start + hp.batch_size]
+            batch = take(idx)
             opt.zero_grad(set_to_none=True)
-            loss = loss_fn(forward(model, idx), target[idx])
+            loss = loss_fn(forward(model, batch), torch.from_numpy(batch["target"]))
             loss.backward()
             opt.step()
             total += loss.item() * len(idx)
-        val = evaluate_loss(model, forward, target, val_idx)
+        val = evaluate_loss(model, forward, take, val_idx)
         history.append({"epoch": epoch, "train_loss": total / len(epoch_rows), "val_loss": val})
         if val < best - 1e-6:
             best, best_epoch, best_state, waited = val, epoch, copy.deepcopy(model.state_dict()), 0
@@ -114,16 +126,25 @@ def fit(
     return Fitted(model, best_epoch, best, history)
 
 
-@torch.no_grad()
-def evaluate_loss(model, forward, target, idx) -> float:
-    """MSE over rows idx, predicted in batches (so a FrameStore never needs them all at once)."""
-    return float(nn.functional.mse_loss(torch.from_numpy(predict(model, forward, idx)), target[idx]))
+PREDICT_ROWS = 4096  # rows per prediction batch: what evaluation holds of the data at a time
 
 
 @torch.no_grad()
-def predict(model, forward, idx: np.ndarray, batch: int = 4096) -> np.ndarray:
+def evaluate_loss(model, forward: Forward, take: Take, idx: np.ndarray) -> float:
+    """MSE over rows idx, predicted in batches."""
     model.eval()
-    return np.concatenate([forward(model, idx[s:s + batch]).numpy() for s in range(0, len(idx), batch)]) \
+    preds, targets = [], []
+    for s in range(0, len(idx), PREDICT_ROWS):
+        batch = take(idx[s:s + PREDICT_ROWS])
+        preds.append(forward(model, batch).numpy())
+        targets.append(batch["target"])
+    return float(nn.functional.mse_loss(torch.from_numpy(np.concatenate(preds)), torch.from_numpy(np.concatenate(targets))))
+
+
+@torch.no_grad()
+def predict(model, forward: Forward, take: Take, idx: np.ndarray) -> np.ndarray:
+    model.eval()
+    return np.concatenate([forward(model, take(idx[s:s + PREDICT_ROWS])).numpy() for s in range(0, len(idx), PREDICT_ROWS)]) \
         if len(idx) else np.zeros((0, 0), np.float32)
 
 

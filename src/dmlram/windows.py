@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .arrow import from_fixed_list, to_fixed_list
@@ -250,6 +251,9 @@ class Windows:
     def part_of(self, rows: np.ndarray) -> np.ndarray:
         return np.zeros(len(rows), np.int64)
 
+    def chunks(self, columns: list[str]):
+        yield {c: getattr(self, c) for c in columns}
+
 
 def state_features(state_window: np.ndarray, history: int) -> np.ndarray:
     """state_window: (N, history * S) standardised states, oldest first."""
@@ -321,15 +325,14 @@ class WindowStore:
     windows holds `cache_parts` parts of them, never the dataset's. `norm` is the stage's."""
 
     def __init__(self, folder, columns: list[str], cache_parts: int):
-        folder = Path(folder)
-        entries = _listed_parts(folder)
-        self.norm = read_norm(folder)
+        self.folder = Path(folder)
+        self._entries = _listed_parts(self.folder)
+        self.norm = read_norm(self.folder)
+        self.parts = PartCache([e["rows"] for e in self._entries], lambda k: self._read(k, columns), cache_parts)
 
-        def load(k: int) -> dict[str, np.ndarray]:
-            table = _read_window_part(folder, entries[k], columns)
-            return {c: _column(table, c) for c in columns}
-
-        self.parts = PartCache([e["rows"] for e in entries], load, cache_parts)
+    def _read(self, k: int, columns: list[str]) -> dict[str, np.ndarray]:
+        table = _read_window_part(self.folder, self._entries[k], columns)
+        return {c: _column(table, c) for c in columns}
 
     def __len__(self) -> int:
         return len(self.parts)
@@ -339,6 +342,18 @@ class WindowStore:
 
     def part_of(self, rows: np.ndarray) -> np.ndarray:
         return self.parts.part_of(rows)
+
+    def chunks(self, columns: list[str]):
+        """`columns` (any, not only the store's) of one part at a time, in row order, bypassing the
+        cache: for a pass over every row that keeps only a small result of each part."""
+        for k in range(len(self._entries)):
+            yield self._read(k, columns)
+
+
+def last_frames(windows) -> np.ndarray:
+    """(N,) the global frame row each window ends on (frame t), read a part at a time from a
+    WindowStore (or from windows held in memory): 8 bytes per row."""
+    return np.concatenate([c["frame_rows"][:, -1] for c in windows.chunks(["frame_rows"])])
 
 
 @dataclass
@@ -364,6 +379,11 @@ def read_window_index(folder) -> WindowIndex:
     return WindowIndex(**{c: _column(table, c) for c in SCALAR_COLUMNS}, norm=read_norm(folder))
 
 
-def read_windows(folder) -> Windows:
-    table = read_window_columns(folder, list(SCALAR_COLUMNS + VECTOR_COLUMNS))
-    return Windows(**{c: _column(table, c) for c in SCALAR_COLUMNS + VECTOR_COLUMNS}, norm=read_norm(folder))
+def read_windows(folder, split: str | None = None) -> Windows:
+    """Every window row in memory, or with `split` that split's rows only (read a part at a time:
+    evaluate holds the test rows, not the dataset)."""
+    folder = Path(folder)
+    columns = list(SCALAR_COLUMNS + VECTOR_COLUMNS)
+    parts = (_read_window_part(folder, e, columns) for e in _listed_parts(folder))
+    table = pa.concat_tables([t if split is None else t.filter(pc.equal(t["split"], split)) for t in parts])
+    return Windows(**{c: _column(table, c) for c in columns}, norm=read_norm(folder))
