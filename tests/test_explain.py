@@ -55,7 +55,7 @@ def test_occluding_both_inputs_gives_the_prediction_for_the_mean_inputs():
     with torch.no_grad():
         at_mean = fusion(torch.from_numpy(np.stack([means["image"], means["state"]])[None])).numpy()[0]
     np.testing.assert_allclose(preds["both_occluded"], np.broadcast_to(at_mean, preds["both_occluded"].shape), atol=1e-6)
-    result = modality_occlusion(fusion, image, state, target, train, test, ["a", "b", "c"])
+    result = modality_occlusion(fusion, means, image[test], state[test], target[test], ["a", "b", "c"])
     expected = ((at_mean - target[test]) ** 2).mean(0)
     got = [result["mse"]["both_occluded"]["per_dimension"][k] for k in "abc"]
     np.testing.assert_allclose(got, expected, rtol=1e-5)
@@ -67,7 +67,8 @@ def test_occluding_the_modality_the_fusion_relies_on_raises_its_mse():
     hp = section("fusion", epochs=60, patience=60, channels=8, lr=0.01)
     model = FusionModel(image, state, target, hp)
     fitted = model.fit(np.flatnonzero(train), np.flatnonzero(test), seed=0)
-    result = modality_occlusion(fitted.model, image, state, target, train, test, ["a", "b", "c"])
+    means = occlusion_means(image, state, train)
+    result = modality_occlusion(fitted.model, means, image[test], state[test], target[test], ["a", "b", "c"])
     mse = {k: v["mean"] for k, v in result["mse"].items()}
     assert mse["intact"] < 0.2
     assert mse["image_occluded"] > 0.8 > mse["state_occluded"]  # the target is the image channel
@@ -207,13 +208,20 @@ def test_frames_are_chosen_from_distinct_test_episodes_with_a_history():
     assert len(rows) == 4 and (split[rows] == "test").all()
     assert len(set(episode[rows])) == 3 and (step[rows] >= 2).all()
     np.testing.assert_array_equal(rows, choose_frames(windows, 4, seed=0))
+    # the stage reads the test rows only: the same rows, counted among them
+    test = np.flatnonzero(split == "test")
+    only = SimpleNamespace(episode=episode[test], step=step[test], mask=lambda s: np.full(len(test), s == "test"))
+    for n in (4, 12):  # fewer frames than test episodes, and more (then more steps of the same episodes)
+        np.testing.assert_array_equal(test[choose_frames(only, n, seed=1)], choose_frames(windows, n, seed=1))
 
 
 def test_the_plots_are_written(tmp_path, image_model):
     image, state, target, train, test = fusion_data()
     torch.manual_seed(0)
     fusion = FusionCNN(action_dim=3, channels=4, kernel_size=3).eval()
-    plot_modalities(modality_occlusion(fusion, image, state, target, train, test, list("abc")), "t", tmp_path / "m.png")
+    means = occlusion_means(image, state, train)
+    plot_modalities(modality_occlusion(fusion, means, image[test], state[test], target[test], list("abc")), "t",
+                    tmp_path / "m.png")
     groups = {"g1": {"states": ["a"], "mse_increase_mean": 0.3, "mse_increase_std": 0.1,
                      "headline_mse_increase_mean": 0.2, "headline_mse_increase_std": 0.05},
               "g2": {"states": ["b", "c"], "mse_increase_mean": 0.0, "mse_increase_std": 0.0,

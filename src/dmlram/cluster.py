@@ -100,8 +100,10 @@ def gather(refs: Iterable, desc: str, unit: str) -> list:
 @contextlib.contextmanager
 def private_head(cpus: int | None = None) -> Iterator[str]:
     """Start a Ray head for this machine alone (a free port, its own temp dir) and yield its
-    address; on exit stop exactly its processes (`ray stop` would stop every Ray here, a user's
-    cluster included). `make repro`, the tests and bench/scale.py run the stages against one."""
+    address (no dashboard, no log monitor: the stages do not forward workers' logs, and its
+    polling took ~1.5% of a core for the whole run); on exit stop exactly its processes (`ray
+    stop` would stop every Ray here, a user's cluster included). `make repro`, the tests and
+    bench/scale.py run the stages against one."""
     import psutil
 
     with socket.socket() as sock:
@@ -110,7 +112,8 @@ def private_head(cpus: int | None = None) -> Iterator[str]:
     temp_dir = f"/tmp/ray-dmlram-{port}"  # short: Ray's socket paths must fit in 107 bytes
     ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or "ray"
     cmd = [ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--temp-dir", temp_dir,
-           "--include-dashboard=false", "--disable-usage-stats", *(["--num-cpus", str(cpus)] if cpus else [])]
+           "--include-dashboard=false", "--include-log-monitor=false", "--disable-usage-stats",
+           *(["--num-cpus", str(cpus)] if cpus else [])]
     proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
     if proc.returncode:
         raise RuntimeError(f"`{' '.join(cmd)}` failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")

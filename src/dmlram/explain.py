@@ -126,17 +126,16 @@ def occluded_predictions(fusion, image_pred: np.ndarray, state_pred: np.ndarray,
     }
 
 
-def modality_occlusion(fusion, image_pred: np.ndarray, state_pred: np.ndarray, target: np.ndarray,
-                       train: np.ndarray, test: np.ndarray, action_names: list[str]) -> dict:
+def modality_occlusion(fusion, means: dict[str, np.ndarray], image_pred: np.ndarray, state_pred: np.ndarray,
+                       target: np.ndarray, action_names: list[str]) -> dict:
     """Test MSE per action dimension (and their mean) intact and with each input occluded.
 
-    `image_pred`, `state_pred`, `target`: (N, A) over all window rows (train rows out of fold);
-    `train`, `test`: boolean row masks."""
-    means = occlusion_means(image_pred, state_pred, train)
-    preds = occluded_predictions(fusion, image_pred[test], state_pred[test], means)
+    `means`: occlusion_means (of the train rows); `image_pred`, `state_pred`, `target`: (N, A)
+    over the test rows."""
+    preds = occluded_predictions(fusion, image_pred, state_pred, means)
     mse = {}
     for name, p in preds.items():
-        per_dim = ((p - target[test]) ** 2).mean(0)
+        per_dim = ((p - target) ** 2).mean(0)
         mse[name] = {"mean": _g(per_dim.mean()), "per_dimension": dict(zip(action_names, _gs(per_dim)))}
     return {
         "occlusion": "input replaced by its mean over the train rows' out-of-fold predictions",
@@ -215,7 +214,9 @@ def group_permutation_importance(predict: Callable, x: np.ndarray, y: np.ndarray
 
 def state_importance(state_model, fusion, windows, image_pred: np.ndarray, *, n_repeats: int = REPEATS,
                      seed: int = 0) -> dict:
-    """Group permutation importance of the state model on the test rows, and through the fusion."""
+    """Group permutation importance of the state model on the test rows, and through the fusion.
+    `image_pred`: the image model's predictions of every row of `windows` (which may hold the
+    test rows only, as the stage reads them)."""
     from .windows import state_features
 
     norm = windows.norm
@@ -500,7 +501,7 @@ def explain_headline(dataset: str, *, backbone: str, regressor: str, seed: int, 
     """Everything the explain stage computes and writes for one dataset; returns the JSON written."""
     from .crossfit import read_preds
     from .embedder import Embedder
-    from .windows import read_windows
+    from .windows import read_window_index, read_windows
 
     torch.manual_seed(seed)
     d = dataset
@@ -509,19 +510,22 @@ def explain_headline(dataset: str, *, backbone: str, regressor: str, seed: int, 
     if (m["backbone"], m["regressor"]) != (backbone, regressor):
         raise ContractError(f"{layout.headline_dir(d)}: holds {m['backbone']}+{m['regressor']}, params say "
                             f"{backbone}+{regressor}; run `dvc repro` (export writes it)")
-    windows = read_windows(layout.windows_dir(d))
-    image_pred, _ = read_preds(layout.preds_path(d, layout.image_model(backbone)), windows)
-    state_pred, _ = read_preds(layout.preds_path(d, layout.state_model(regressor)), windows)
-    fusion_pred, _ = read_preds(layout.preds_path(d, layout.fusion_model(backbone, regressor)), windows)
-    train, test = windows.mask("train"), windows.mask("test")
+    # the test rows (and the train rows' predictions for the occlusion means), not the dataset
+    test_rows = np.flatnonzero(read_window_index(layout.windows_dir(d)).mask("test"))  # their global row numbers
+    windows = read_windows(layout.windows_dir(d), split="test")
+    image_path, state_path = layout.preds_path(d, layout.image_model(backbone)), layout.preds_path(d, layout.state_model(regressor))
+    image_train, state_train = (read_preds(path, split="train")[0] for path in (image_path, state_path))
+    means = occlusion_means(image_train, state_train, np.ones(len(image_train), bool))
+    del image_train, state_train
+    image_pred, state_pred = (read_preds(path, windows, split="test")[0] for path in (image_path, state_path))
+    fusion_pred, _ = read_preds(layout.preds_path(d, layout.fusion_model(backbone, regressor)), windows, split="test")
     names = windows.norm["action_names"]
     pair = layout.pair(backbone, regressor)
     clock = time.perf_counter()
 
-    modalities = modality_occlusion(h["fusion"], image_pred, state_pred, windows.target, train, test, names)
-    intact = occluded_predictions(h["fusion"], image_pred[test], state_pred[test],
-                                  occlusion_means(image_pred, state_pred, train))["intact"]
-    modalities["max_abs_diff_vs_fusion_preds"] = _g(np.abs(intact - fusion_pred[test]).max())
+    modalities = modality_occlusion(h["fusion"], means, image_pred, state_pred, windows.target, names)
+    intact = occluded_predictions(h["fusion"], image_pred, state_pred, means)["intact"]
+    modalities["max_abs_diff_vs_fusion_preds"] = _g(np.abs(intact - fusion_pred).max())
     t_mod = time.perf_counter()
 
     state = state_importance(h["state_model"], h["fusion"], windows, image_pred, n_repeats=n_repeats, seed=seed)
@@ -535,14 +539,14 @@ def explain_headline(dataset: str, *, backbone: str, regressor: str, seed: int, 
     if maps.shape != frames.shape[:1] + frames.shape[2:4] or not np.isfinite(maps).all():
         raise ContractError(f"{d}: saliency maps of shape {maps.shape} are not finite frame-sized maps")  # a bug guard
     for r, info in zip(rows, per_frame):
-        info.update({"row": int(r), "episode": int(windows.episode[r]), "step": int(windows.step[r]),
+        info.update({"row": int(test_rows[r]), "episode": int(windows.episode[r]), "step": int(windows.step[r]),
                      "frame_rows": windows.frame_rows[r].tolist(), "target": _gs(windows.target[r])})
     t_sal = time.perf_counter()
 
     result = {
         "dataset": d, "headline": pair, "backbone": backbone, "regressor": regressor, "seed": seed,
         "units": "standardised action units (train statistics), test episodes",
-        "test": {"episodes": int(len(np.unique(windows.episode[test]))), "rows": int(test.sum())},
+        "test": {"episodes": int(len(np.unique(windows.episode))), "rows": len(windows)},
         "action_names": names,
         "modalities": modalities,
         "state_importance": state,
