@@ -16,10 +16,9 @@ def weights_label(features: dict) -> str:
 
 
 def preds_on_test(path, windows):
-    """The test rows' predictions of a predictions file, read when called (the file and its
-    metadata are checked now, before any work)."""
-    read_preds_info(path)
-    return lambda: read_preds(path, windows, split="test")[0]
+    """(a function reading the test rows' predictions of a predictions file, the model's info):
+    the file and its metadata are checked now, before any work; the predictions read when scored."""
+    return (lambda: read_preds(path, windows, split="test")[0]), read_preds_info(path)
 
 
 @stage_main
@@ -34,20 +33,19 @@ def main() -> None:
         windows = read_windows(layout.windows_dir(d), split="test")
         preds, weights, precision = {"image": {}, "state": {}, "fusion": {}}, {}, {}
         for b in params.image.compare:
-            path = layout.preds_path(d, layout.image_model(b))
-            preds["image"][b], info = preds_on_test(path, windows), read_preds_info(path)
+            preds["image"][b], info = preds_on_test(layout.preds_path(d, layout.image_model(b)), windows)
             weights[b] = weights_label(info["features"])
             precision[b] = embedded_with(info["features"])
         fit_rows = {}
         for r in params.state.compare:
-            path = layout.preds_path(d, layout.state_model(r))
-            preds["state"][r] = preds_on_test(path, windows)
-            fit_rows[r] = read_preds_info(path).get("fit_rows")
+            preds["state"][r], info = preds_on_test(layout.preds_path(d, layout.state_model(r)), windows)
+            fit_rows[r] = info.get("fit_rows")
         for b in params.image.compare:
             for r in params.state.compare:
-                preds["fusion"][layout.pair(b, r)] = preds_on_test(layout.preds_path(d, layout.fusion_model(b, r)), windows)
+                preds["fusion"][layout.pair(b, r)], _ = preds_on_test(layout.preds_path(d, layout.fusion_model(b, r)), windows)
         preds["strategies"] = {
-            b: {s: preds_on_test(layout.strategies_dir(d, b) / f"{s}.parquet", windows) for s in params.fusion.compare if s != "late"}
+            b: {s: preds_on_test(layout.strategies_dir(d, b) / f"{s}.parquet", windows)[0]
+                for s in params.fusion.compare if s != "late"}
             for b in params.image.compare}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, embedded_with=precision, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed)

@@ -510,14 +510,15 @@ def explain_headline(dataset: str, *, backbone: str, regressor: str, seed: int, 
     if (m["backbone"], m["regressor"]) != (backbone, regressor):
         raise ContractError(f"{layout.headline_dir(d)}: holds {m['backbone']}+{m['regressor']}, params say "
                             f"{backbone}+{regressor}; run `dvc repro` (export writes it)")
-    # the test rows (and the train rows' predictions for the occlusion means), not the dataset
-    test_rows = np.flatnonzero(read_window_index(layout.windows_dir(d)).mask("test"))  # their global row numbers
+    # the windows of the test rows only; the image and state predictions of every row are read
+    # once, for the occlusion means over the train rows, then cut to the test rows
+    index = read_window_index(layout.windows_dir(d))
+    test_rows = np.flatnonzero(index.mask("test"))  # their global row numbers
     windows = read_windows(layout.windows_dir(d), split="test")
-    image_path, state_path = layout.preds_path(d, layout.image_model(backbone)), layout.preds_path(d, layout.state_model(regressor))
-    image_train, state_train = (read_preds(path, split="train")[0] for path in (image_path, state_path))
-    means = occlusion_means(image_train, state_train, np.ones(len(image_train), bool))
-    del image_train, state_train
-    image_pred, state_pred = (read_preds(path, windows, split="test")[0] for path in (image_path, state_path))
+    image_pred, state_pred = (read_preds(layout.preds_path(d, model), index)[0]
+                              for model in (layout.image_model(backbone), layout.state_model(regressor)))
+    means = occlusion_means(image_pred, state_pred, index.mask("train"))
+    image_pred, state_pred = image_pred[test_rows], state_pred[test_rows]
     fusion_pred, _ = read_preds(layout.preds_path(d, layout.fusion_model(backbone, regressor)), windows, split="test")
     names = windows.norm["action_names"]
     pair = layout.pair(backbone, regressor)
