@@ -86,3 +86,16 @@ def test_every_stage_lists_the_modules_its_script_imports():
         if gaps:
             missing[name] = gaps
     assert not missing, f"dvc.yaml deps miss imported modules: {missing}"
+
+
+def test_dvc_reads_yaml_with_ruamels_c_parser():
+    """DVC loads dvc.yaml/dvc.lock with ruamel.yaml's safe loader several times per stage; since
+    ruamel.yaml 0.19 the C parser is a separate package (pyproject lists it), and without it each
+    stage of `dvc repro` paid ~1 s more here (README, "Speed on a small CPU")."""
+    from dvc.utils.serialize._yaml import parse_yaml
+    from ruamel.yaml import YAML
+    from ruamel.yaml.main import CParser
+
+    assert CParser is not None, "ruamel.yaml.clib is not installed: pip install -e . (pyproject.toml lists it)"
+    assert YAML(typ="safe").Parser is CParser  # the loader parse_yaml builds
+    assert parse_yaml((ROOT / "dvc.yaml").read_text(), "dvc.yaml")["stages"]["fetch"]["cmd"].startswith("python stages/fetch.py")
