@@ -6,20 +6,33 @@ STAMP := $(VENV)/.installed
 export PATH := $(abspath $(BIN)):$(PATH)
 export DVC_NO_ANALYTICS := 1
 
-.PHONY: install repro test lint bench bench-repro bench-scale check-plots clean
+.PHONY: install lock repro test lint bench bench-repro bench-scale check-plots clean
 
-$(STAMP): pyproject.toml
+# constraints.txt pins every package to the versions CI tested (pyproject.toml keeps ranges for
+# people who install the library into their own environment)
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
 	$(BIN)/python -c "import dmlram, torch, torchvision, timm, dvc, pybullet, tensorflow_datasets, ray.data"
 	touch $(STAMP)
 
 install: $(STAMP)
 
-# one private local Ray head for the whole run (each stage connects in ~1 s instead of starting
-# Ray); with RAY_ADDRESS already set, the stages use that cluster instead
+# refresh constraints.txt: resolve pyproject.toml's ranges afresh in a scratch venv and freeze
+# them; then `make test` (it reinstalls .venv from the new file) and commit it if that passes
+LOCK_VENV := .venv-lock
+lock:
+	rm -rf $(LOCK_VENV) && $(PYTHON) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/pip install --quiet -e '.[test]'
+	{ echo "# Every package at the version CI tested; refresh with \`make lock\` (see Makefile)."; \
+	  echo "# Python $$($(LOCK_VENV)/bin/python -c 'import platform; print(platform.python_version())'), $$(uname -m)"; \
+	  $(LOCK_VENV)/bin/pip freeze --exclude-editable; } > constraints.txt
+	rm -rf $(LOCK_VENV)
+
+# on one machine the stages run in-process; with RAY_ADDRESS set, fetch and featurize run on
+# that cluster (dmlram.cluster.engine_from_env)
 repro: $(STAMP)
-	$(BIN)/python -m dmlram.cluster $(BIN)/dvc repro
+	$(BIN)/dvc repro
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -19,7 +19,6 @@ single-process path, on the same data in the same run.
 
 import argparse
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -101,7 +100,7 @@ def measure(name: str, precision: str, images: list[np.ndarray], args, peak: flo
 def whole_stage(dataset: str, backbones: list[str], episodes: int | None) -> list[dict]:
     """fetch + featurize at the default params (optionally more episodes) in a scratch directory,
     featurize run once per engine (Ray Data, then the single-process path) on the same data, with
-    one private Ray head as `make repro` has; featurize's own timing."""
+    one private Ray head; featurize's own timing."""
     from dmlram.cluster import private_head
 
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
@@ -109,10 +108,10 @@ def whole_stage(dataset: str, backbones: list[str], episodes: int | None) -> lis
         params["data"][dataset]["episodes"] = episodes
     size = params["image"]["input_size"]
     results = []
-    with tempfile.TemporaryDirectory() as tmp, private_head() as address:
+    with tempfile.TemporaryDirectory() as tmp, private_head() as head:
         shutil.copytree(ROOT / "stages", Path(tmp) / "stages")
         (Path(tmp) / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-        env = {**os.environ, "RAY_ADDRESS": address}
+        env = head.environ()
         subprocess.run([sys.executable, "stages/fetch.py", dataset], cwd=tmp, check=True, capture_output=True, env=env)
         for backbone in backbones:
             for engine in ("ray", "local"):

@@ -4,7 +4,8 @@
     python bench/repro.py --startup-only [--project PATH]
 
 Clones `--rev` of this repository into a scratch folder (no DVC cache: everything runs), runs
-`dvc repro` (as `make repro` does: against a private Ray head, for revisions that have one), and
+`dvc repro` as that revision's `make repro` does (against a private Ray head where its Makefile
+starts one) with HOME a new empty directory, as on a fresh machine (`--keep-home` keeps yours), and
 reports the wall time and, from metrics/timing/<stage>.json, every stage's fixed cost (process
 start to the end of its imports and params validation) and total time.
 `--startup-only` instead times `python stages/<s>.py --help` (imports, then exit) for each
@@ -31,9 +32,21 @@ def cpu_name() -> str:
     return f"{cpu_model()} ({isa()}, {os.cpu_count()} cores)"
 
 
-def env(project: Path) -> dict:
-    return {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}", "DVC_NO_ANALYTICS": "1",
+def env(project: Path, home: Path | None = None) -> dict:
+    base = {k: v for k, v in os.environ.items() if not k.startswith("RAY_") and k != "DMLRAM_ENGINE"}
+    fresh = {"HOME": str(home), "XDG_CACHE_HOME": str(home / ".cache"), "XDG_CONFIG_HOME": str(home / ".config"),
+             "DVC_SITE_CACHE_DIR": str(home / ".cache" / "dvc-site"),
+             "TORCHINDUCTOR_CACHE_DIR": str(home / ".cache" / "inductor")} if home else {}
+    return {**base, **fresh, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}", "DVC_NO_ANALYTICS": "1",
             "PYTHONPATH": str(project / "src")}  # the clone's own code, not the editable install's
+
+
+def repro_command(clone: Path) -> list[str]:
+    """`dvc repro` as the revision's `make repro` runs it: through `python -m dmlram.cluster` (a
+    private Ray head) where its Makefile does that, plain otherwise."""
+    makefile = clone / "Makefile"
+    recipe = makefile.read_text().split("\nrepro:", 1)[-1].split("\n\n", 1)[0] if makefile.is_file() else ""
+    return [sys.executable, "-m", "dmlram.cluster", "dvc", "repro"] if "dmlram.cluster" in recipe else ["dvc", "repro"]
 
 
 def startup(project: Path, repeats: int = 3) -> dict:
@@ -49,7 +62,7 @@ def startup(project: Path, repeats: int = 3) -> dict:
     return out
 
 
-def cold_repro(rev: str) -> dict:
+def cold_repro(rev: str, keep_home: bool = False) -> dict:
     with tempfile.TemporaryDirectory(prefix="dmlram-bench-") as tmp:
         clone = Path(tmp) / "project"
         subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
@@ -57,22 +70,28 @@ def cold_repro(rev: str) -> dict:
         shared = ROOT.parent / "shared"
         if shared.exists():
             os.symlink(shared, Path(tmp) / "shared")
-        # as `make repro` runs it: against one private Ray head, where the revision has one
-        ray_head = [sys.executable, "-m", "dmlram.cluster"] if (clone / "src/dmlram/cluster.py").is_file() else []
+        home = None if keep_home else Path(tmp) / "home"
+        if home:
+            home.mkdir()
+        cmd = repro_command(clone)
         start = time.perf_counter()
-        subprocess.run([*ray_head, "dvc", "repro"], cwd=clone, env=env(clone), check=True, capture_output=True)
+        run = subprocess.run(cmd, cwd=clone, env=env(clone, home), capture_output=True, text=True)
+        if run.returncode:
+            raise SystemExit(f"`{' '.join(cmd)}` failed at {rev}:\n{run.stderr[-3000:]}")
         wall = time.perf_counter() - start
         stages = {}
         for path in sorted((clone / "metrics" / "timing").glob("*.json")):
             t = json.loads(path.read_text())
             stages[t["stage"]] = {k: t[k] for k in ("startup_s", "total_s") if k in t}
-        return {"wall_s": round(wall, 1), "stages": stages}
+        return {"wall_s": round(wall, 1), "command": " ".join(Path(c).name for c in cmd), "fresh_home": home is not None,
+                "stages": stages}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rev", default="HEAD")
     parser.add_argument("--startup-only", action="store_true")
+    parser.add_argument("--keep-home", action="store_true", help="run with your HOME (default: a new empty one)")
     parser.add_argument("--project", type=Path, default=ROOT)
     parser.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "repro.json")
     args = parser.parse_args()
@@ -83,8 +102,13 @@ def main() -> None:
         for stage, seconds in result["startup_s"].items():
             print(f"  {stage:12s} {seconds:5.2f} s  (python stages/{stage}.py --help)")
     else:
-        result.update(cold_repro(args.rev))
-        print(f"cold dvc repro: {result['wall_s']} s")
+        result.update(cold_repro(args.rev, args.keep_home))
+        total = sum(t.get("total_s", 0) for t in result["stages"].values())
+        result["stages_sum_s"] = round(total, 1)
+        print(f"cold dvc repro: {result['wall_s']} s wall, {total:.1f} s inside the stages ({result['command']}, "
+              f"{'empty' if result['fresh_home'] else 'your'} HOME)")
+        slowest = sorted(result["stages"].items(), key=lambda kv: -kv[1].get("total_s", 0))[:10]
+        print("  slowest: " + ", ".join(f"{k} {v.get('total_s', 0):.1f}s" for k, v in slowest))
         print(f"  {'stage':40s} {'fixed cost':>10s} {'total':>8s}")
         for stage, t in result["stages"].items():
             print(f"  {stage:40s} {t.get('startup_s', float('nan')):9.2f}s {t.get('total_s', float('nan')):7.1f}s")

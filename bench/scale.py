@@ -1,19 +1,21 @@
 """How the pipeline's time and memory grow with the data: `dvc repro` of a scratch project at N
 and k*N simulated episodes (small images, one backbone and one regressor), with the peak
 memory of each stage's whole process tree measured as PSS, not RSS, so memory shared between
-processes (Ray's object store, shared libraries) counts once. As `make repro` does, each run has
-its own Ray head; the Ray processes (head, raylet, the stage's workers and actors) are counted
-with the stage that runs while they do (stages run one at a time, so that is their owner).
+processes (shared libraries, Ray's object store) counts once. As `make repro` does, the stages
+run in-process by default; with `--engine ray` each run has its own private Ray head, whose
+processes (head, raylet, the stage's workers and actors) are counted with the stage that runs
+while they do (stages run one at a time, so that is their owner).
 
 Targets (issue 11): peak memory at 4N <= 1.25x that at N; time at 4N <= 4.5x.
 
-    python bench/scale.py [--episodes 24] [--factor 4] [--backbone resnet] [--regressor sgd]
+    python bench/scale.py [--episodes 24] [--factor 4] [--backbone resnet] [--regressor sgd] [--engine local|ray]
                           [--json bench/results/scale-<isa>.json] [--plot plots/scale.png]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -46,10 +48,12 @@ def project_params(episodes: int, args) -> dict:
     return p
 
 
-def ray_pss(address: str) -> int:
-    """PSS in bytes of this run's Ray processes (its private head's)."""
+def ray_pss(address: str | None) -> int:
+    """PSS in bytes of this run's Ray processes (its private head's; none without one)."""
     from dmlram.cluster import head_processes
 
+    if address is None:
+        return 0
     total = 0
     for proc in head_processes(address):
         try:
@@ -59,7 +63,7 @@ def ray_pss(address: str) -> int:
     return total
 
 
-def tree_pss(root: psutil.Process, address: str) -> dict[str, int]:
+def tree_pss(root: psutil.Process, address: str | None) -> dict[str, int]:
     """PSS in bytes of every stage process under `root` (with its own children, and the Ray
     processes alive meanwhile), by stage name."""
     by_stage: dict[str, int] = {}
@@ -101,10 +105,12 @@ def repro(episodes: int, args) -> dict:
         from dmlram.cluster import private_head
 
         start = time.perf_counter()
-        with private_head() as address:
+        with private_head() if args.engine == "ray" else contextlib.nullcontext() as head:
             ray_start_s = time.perf_counter() - start
+            address = head.address if head else None
+            env = head.environ(ENV) if head else {k: v for k, v in ENV.items() if k != "RAY_ADDRESS"}
             proc = subprocess.Popen(["dvc", "repro"], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                    env={**ENV, "RAY_ADDRESS": address})
+                                    env={**env, "DMLRAM_ENGINE": args.engine})
             done = threading.Event()
 
             def sample() -> None:
@@ -128,7 +134,8 @@ def repro(episodes: int, args) -> dict:
         for path in sorted((repo / "metrics/timing").glob("*.json")):
             t = json.loads(path.read_text())
             stages[t["stage"]] = {"total_s": t["total_s"], "peak_pss_mib": round(peaks.get(t["stage"], 0) / 2**20, 1)}
-    return {"episodes": episodes, "steps": steps, "wall_s": round(wall, 1), "ray_start_s": round(ray_start_s, 1), "stages": stages,
+    return {"episodes": episodes, "engine": args.engine, "steps": steps, "wall_s": round(wall, 1),
+            "ray_start_s": round(ray_start_s, 1), "stages": stages,
             "peak_pss_mib": max(s["peak_pss_mib"] for s in stages.values())}
 
 
@@ -165,6 +172,7 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=32)
     parser.add_argument("--backbone", default="resnet")
     parser.add_argument("--regressor", default="sgd")
+    parser.add_argument("--engine", choices=["local", "ray"], default="local", help="local: as `make repro` on one machine")
     parser.add_argument("--interval", type=float, default=0.2, help="seconds between memory samples")
     parser.add_argument("--json", help=f"default: bench/results/scale-{isa()}.json")
     parser.add_argument("--plot", default=str(ROOT / "plots" / "scale.png"))

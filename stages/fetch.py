@@ -1,9 +1,10 @@
-"""fetch@D: write data/raw/<D>/ (Parquet parts and meta.json) from the dataset's source, one Ray task per part."""
+"""fetch@D: write data/raw/<D>/ (Parquet parts and meta.json) from the dataset's source, one task per part (local or Ray)."""
 
 import logging
 
 from dmlram import layout
 from dmlram.cli import stage_main, stage_setup
+from dmlram.cluster import engine_from_env
 from dmlram.fetch import fetch_dataset
 from dmlram.plots import contact_sheet
 
@@ -14,7 +15,8 @@ log = logging.getLogger("fetch")
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
     out = layout.raw_dir(args.dataset)
-    meta = fetch_dataset(args.dataset, params.dataset(args.dataset), out, params.data.on_bad_episode)
+    meta = fetch_dataset(args.dataset, params.dataset(args.dataset), out, params.data.on_bad_episode,
+                         engine=engine_from_env())
     log.info("%s: kept %d episodes (%d steps) in %d part(s), dropped %d", args.dataset, meta["episodes"], meta["steps"],
              len(meta["parts"]), len(meta["dropped"]))
     contact_sheet(out, meta, layout.plots_dir(args.dataset) / "episodes.png")

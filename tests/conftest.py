@@ -87,21 +87,32 @@ def tiny_steps(tmp_path_factory):
     return out, meta
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(scope="session")
 def ray_head():
-    """One private Ray head for the whole session, as `make repro` has: the stages (run in
-    subprocesses too) connect through RAY_ADDRESS in a second instead of each starting Ray."""
+    """One private Ray head (with its own token) for the tests that use Ray, started by the first
+    of them and stopped at the end of the session; None when RAY_ADDRESS names the user's cluster.
+    The other tests never start Ray: with no RAY_ADDRESS the stages run in-process."""
     if os.environ.get("RAY_ADDRESS"):
-        yield os.environ["RAY_ADDRESS"]
+        yield None
         return
     from dmlram.cluster import private_head
 
-    with private_head(cpus=os.cpu_count() or 1) as address:
-        os.environ["RAY_ADDRESS"] = address
+    with private_head(cpus=os.cpu_count() or 1) as head:
         try:
-            yield address
+            yield head
         finally:
             import ray
 
             ray.shutdown()  # this process's own connection first, so the head stops quietly
-            os.environ.pop("RAY_ADDRESS", None)
+
+
+@pytest.fixture
+def on_ray(ray_head, monkeypatch):
+    """This test's fetch and featurize (in this process and in the stages it starts) run on Ray:
+    the session's private head, or the user's RAY_ADDRESS cluster."""
+    if ray_head is not None:
+        monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
+        for key, value in ray_head.env.items():
+            monkeypatch.setenv(key, value)
+    monkeypatch.setenv("DMLRAM_ENGINE", "ray")
+    return ray_head

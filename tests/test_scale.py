@@ -1,5 +1,6 @@
-"""Scale-out: datasets as Parquet parts written by Ray tasks, featurize through Ray Data, and the
-faults a long run meets (a killed fetch, a killed actor, a corrupt shard)."""
+"""Scale-out: datasets as Parquet parts written by local processes or Ray tasks, featurize
+through Ray Data, the private Ray head, and the faults a long run meets (a killed fetch, a
+killed actor, a corrupt shard, an unreachable cluster)."""
 
 import os
 import signal
@@ -32,16 +33,19 @@ def all_columns(raw_dir) -> pa.Table:
     return read_steps(raw_dir, columns=list(COLUMNS))[0]
 
 
-def test_multi_shard_rlds_is_fetched_one_part_per_shard_through_ray(tmp_path):
+@pytest.mark.parametrize("engine", ["local", "ray"])
+def test_multi_shard_rlds_is_fetched_one_part_per_shard(engine, tmp_path, request):
     """A TFDS dataset of 2 shards per split becomes one part per shard it needs, read as
-    split[{k}shard] by Ray tasks; the rows equal those of the same data in one shard."""
+    split[{k}shard] by worker processes or Ray tasks; the rows equal those of the same data in one shard."""
+    if engine == "ray":
+        request.getfixturevalue("on_ray")
     sharded = fx.build(fx.OxeBridge, tmp_path / "sharded", shards=2)
     single = fx.build(fx.OxeBridge, tmp_path / "single", shards=1)
     keys = {"layout": "auto", "splits": ["train", "test"], "max_episodes": 5, "camera": None, "image_size": 32, "resize": "pad"}
     source = open_source("d", RldsData(source="rlds", path=sharded, **keys))
     plan = [(p["split"], p["shard"], p["take"], p["first_id"]) for p in source.parts]
     assert plan == [("train", 0, 3, 0), ("train", 1, 2, 3), ("test", 0, 1, 5), ("test", 1, 1, 6)]
-    meta = fetch_dataset("d", RldsData(source="rlds", path=sharded, **keys), tmp_path / "raw", "drop")
+    meta = fetch_dataset("d", RldsData(source="rlds", path=sharded, **keys), tmp_path / "raw", "drop", engine=engine)
     assert len(meta["parts"]) == 4 and meta["episodes"] == 7  # 5 of train, both of test
     one = open_source("d", RldsData(source="rlds", path=single, **keys))
     write_episodes(tmp_path / "ref", one.meta, one.episodes())
@@ -49,8 +53,11 @@ def test_multi_shard_rlds_is_fetched_one_part_per_shard_through_ray(tmp_path):
     assert [e["source_id"] for e in meta["episode_info"]] == [f"train/{i}" for i in range(5)] + ["test/0", "test/1"]
 
 
-def test_sim_parts_through_ray_equal_one_process(tmp_path):
-    meta = fetch_dataset("tiny", sim_cfg(10), tmp_path / "raw", "drop")
+@pytest.mark.parametrize("engine", ["local", "ray"])
+def test_sim_parts_from_workers_equal_one_process(engine, tmp_path, request):
+    if engine == "ray":
+        request.getfixturevalue("on_ray")
+    meta = fetch_dataset("tiny", sim_cfg(10), tmp_path / "raw", "drop", engine=engine)
     assert [p["rows"] for p in meta["parts"]] == [8 * 12, 2 * 12]
     source = open_source("tiny", sim_cfg(10))
     write_episodes(tmp_path / "ref", source.meta, source.episodes())
@@ -103,7 +110,7 @@ def raw_two_parts(tmp_path_factory):
 JOB = EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=16)
 
 
-def featurize_local_as_an_actor(raw, out, job):
+def featurize_local_as_an_actor(raw, out, job):  # needs on_ray: it asks Ray for the actors' cores
     """The local engine at the torch thread count of the Ray actors (bit for bit holds at the same
     thread count; a reduction split over threads may differ in the last bits on some CPUs)."""
     import torch
@@ -120,7 +127,7 @@ def featurize_local_as_an_actor(raw, out, job):
         torch.set_num_threads(before)
 
 
-def test_ray_and_local_featurize_agree_bit_for_bit_and_float16_halves_the_files(raw_two_parts, tmp_path):
+def test_ray_and_local_featurize_agree_bit_for_bit_and_float16_halves_the_files(raw_two_parts, tmp_path, on_ray):
     ray_info = featurize(raw_two_parts, tmp_path / "ray", JOB, engine="ray")
     featurize_local_as_an_actor(raw_two_parts, tmp_path / "local", JOB)
     a, info_a, keys_a = read_features(tmp_path / "ray")
@@ -138,7 +145,7 @@ def test_ray_and_local_featurize_agree_bit_for_bit_and_float16_halves_the_files(
     assert field.type.value_type == pa.float16()
 
 
-def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(raw_two_parts, tmp_path, monkeypatch):
+def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(raw_two_parts, tmp_path, monkeypatch, on_ray):
     featurize_local_as_an_actor(raw_two_parts, tmp_path / "clean", JOB)
     marker = tmp_path / "died"
     monkeypatch.setenv("DMLRAM_FAULT_ONCE", str(marker))  # the actor exits on its first batch, once
@@ -150,9 +157,66 @@ def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(ra
 
 
 def test_a_private_head_stops_all_of_its_processes_and_nothing_else(ray_head):
+    if ray_head is None:
+        pytest.skip("RAY_ADDRESS names the user's cluster: no session head to compare with")
     from dmlram.cluster import head_processes, private_head
 
-    with private_head(cpus=1) as address:
-        assert head_processes(address) and address != ray_head
-    assert head_processes(address) == []
-    assert head_processes(ray_head)  # the session's head is untouched
+    with private_head(cpus=1) as head:
+        assert head_processes(head.address) and head.address != ray_head.address
+        assert head.token_path.read_text() != ray_head.token_path.read_text()  # a token of its own
+    assert head_processes(head.address) == [] and not head.token_path.exists()
+    assert head_processes(ray_head.address)  # the session's head is untouched
+
+
+RAY_TASK = """
+from dmlram.cluster import connect
+ray = connect()
+print("answer", ray.get(ray.remote(lambda: 6 * 7).remote()))
+"""
+
+
+def fresh_env(home, **extra) -> dict:
+    """This environment as a new machine's: an empty HOME, no Ray variables of any cluster."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_") and k != "DMLRAM_ENGINE"}
+    return {**env, "HOME": str(home), "XDG_CACHE_HOME": str(home / ".cache"), **extra}
+
+
+def test_a_private_head_runs_a_task_on_a_machine_that_never_ran_ray(tmp_path):
+    """Ray >= 2.61 enforces token authentication and `ray start` makes no token: the private head
+    brings its own, without reading or writing the user's ~/.ray."""
+    home = tmp_path / "home"
+    home.mkdir()
+    cmd = [sys.executable, "-m", "dmlram.cluster", sys.executable, "-c", RAY_TASK]
+    run = subprocess.run(cmd, cwd=tmp_path, env=fresh_env(home), capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "answer 42" in run.stdout
+    assert not (home / ".ray").exists()  # no token written for the user
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1:9", "ray://127.0.0.1:9"])
+def test_an_unreachable_cluster_is_one_line_naming_it_within_seconds(tmp_path, address):
+    start = time.monotonic()
+    cmd = [sys.executable, str(ROOT / "stages" / "fetch.py"), "tiny"]
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(tiny_params()))
+    run = subprocess.run(cmd, cwd=tmp_path, env=fresh_env(tmp_path, RAY_ADDRESS=address), capture_output=True, text=True,
+                         timeout=120)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 2, run.stderr[-3000:]
+    assert lines[-1].startswith("error: RAY_ADDRESS=") and address in lines[-1] and "unset RAY_ADDRESS" in lines[-1]
+    assert "Traceback" not in run.stderr
+    assert time.monotonic() - start < 60  # not Ray's minute of retries (the stage itself starts in a few seconds)
+    assert not (tmp_path / "data" / "raw" / "tiny").exists()  # nothing half-written
+
+
+def test_a_cluster_that_refuses_the_token_is_one_line(ray_head, tmp_path):
+    """The session's head, asked with a wrong token: the stage stops with one line naming the address."""
+    if ray_head is None:
+        pytest.skip("RAY_ADDRESS names the user's cluster")
+    cmd = [sys.executable, str(ROOT / "stages" / "fetch.py"), "tiny"]
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(tiny_params()))
+    env = fresh_env(tmp_path, **{**ray_head.env, "RAY_AUTH_TOKEN": "0" * 64})
+    run = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2, run.stderr[-3000:]
+    last = run.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: could not connect to the Ray cluster at RAY_ADDRESS=" + ray_head.address), last
+    assert not (tmp_path / "data" / "raw" / "tiny").exists()

@@ -2,11 +2,11 @@
 described in dmlram.features).
 
 Two engines give the same features, through the same reader of the steps parts
-(`decoded_parts`). `ray` (the default) hands the parts to an actor pool with Ray Data (one
-actor per GPU; on CPUs up to MAX_CPU_ACTORS_PER_NODE per node, sharing its cores), each actor
-reading and decoding the parts it is given, so the same stage runs on every node of a cluster.
-`local` runs it in this process, a thread decoding ahead of the model (`read_ahead`;
-`DMLRAM_ENGINE=local`; also the reference the Ray path is measured against).
+(`decoded_parts`); `dmlram.cluster.engine_from_env` picks one (local on one machine, Ray on
+a cluster). `ray` hands the parts to an actor pool with Ray Data (one actor per GPU; on CPUs up
+to MAX_CPU_ACTORS_PER_NODE per node, sharing its cores), each actor reading and decoding the
+parts it is given, so the same stage runs on every node of a cluster. `local` runs it in this
+process, a thread decoding ahead of the model (`read_ahead`).
 Every batch has exactly `batch_size` rows (the last one padded), so a frame's embedding does
 not depend on which frames share its batch, and the engines agree bit for bit at the same torch
 thread count (across thread counts a backbone whose reductions torch splits over threads, e.g.
@@ -33,21 +33,11 @@ import pyarrow.parquet as pq
 from . import timing
 from .atomic import atomic_path, write_json
 from .contract import decode_image, part_paths, read_meta
-from .errors import ContractError, DmlramError, ParamsError
+from .errors import ContractError, DmlramError
 from .features import META_KEY, features_table
 from .progress import progress
 
 log = logging.getLogger(__name__)
-
-ENGINES = ("ray", "local")
-
-
-def engine_from_env() -> str:
-    engine = os.environ.get("DMLRAM_ENGINE", "ray")
-    if engine not in ENGINES:
-        raise ParamsError(f"DMLRAM_ENGINE={engine!r}: expected one of {list(ENGINES)} (unset: ray)")
-    return engine
-
 
 @dataclass(frozen=True)
 class EmbedJob:
@@ -128,7 +118,7 @@ class FeaturesWriter:
             pass
 
 
-def featurize(raw_dir, out_dir, job: EmbedJob, engine: str = "ray") -> dict:
+def featurize(raw_dir, out_dir, job: EmbedJob, engine: str = "local") -> dict:
     """Embed every frame of raw_dir's parts into out_dir's parts; returns the metadata and speed."""
     meta = read_meta(raw_dir)
     n = meta["steps"]

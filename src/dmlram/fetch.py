@@ -1,13 +1,19 @@
-"""fetch: one Ray task per part of a dataset (a block of sim episodes, a TFDS shard), each
-writing its part atomically; parts that already validate under this fingerprint are skipped,
-so a killed fetch resumes where it stopped (the stage's output is `persist: true` in dvc.yaml,
-so DVC leaves the finished parts in place for the re-run)."""
+"""fetch: one task per part of a dataset (a block of sim episodes, a TFDS shard), each
+writing its part atomically: in a pool of local processes (one per core), or as Ray tasks on a
+cluster (`dmlram.cluster.engine_from_env`); the parts are the same either way. Parts that
+already validate under this fingerprint are skipped, so a killed fetch resumes where it
+stopped (the stage's output is `persist: true` in dvc.yaml, so DVC leaves the finished parts in
+place for the re-run)."""
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import os
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from pathlib import Path
 
+from . import timing
 from .contract import finish_parts, finished_part, write_part
 from .sources import fingerprint, open_source
 
@@ -15,15 +21,13 @@ log = logging.getLogger(__name__)
 
 
 def fetch_part(name: str, cfg, part: dict, out_dir: str, meta: dict, on_bad: str, stamp: str) -> dict:
-    """Write one part (runs in a Ray worker: re-opens the source there)."""
+    """Write one part (runs in a worker process: re-opens the source there)."""
     source = open_source(name, cfg)
     return write_part(out_dir, part["index"], meta, source.part_episodes(part), on_bad=on_bad, fingerprint=stamp)
 
 
-def fetch_dataset(name: str, cfg, out_dir: str | Path, on_bad: str) -> dict:
-    """Fetch dataset `name` into out_dir through Ray; returns its meta (see dmlram.contract)."""
-    from .cluster import connect, gather
-
+def fetch_dataset(name: str, cfg, out_dir: str | Path, on_bad: str, engine: str = "local") -> dict:
+    """Fetch dataset `name` into out_dir on `engine` (local or ray); returns its meta (see dmlram.contract)."""
     out_dir = Path(out_dir).resolve()
     source = open_source(name, cfg)  # checks paths, layout, camera before any work
     stamp = fingerprint(cfg, on_bad)
@@ -36,10 +40,43 @@ def fetch_dataset(name: str, cfg, out_dir: str | Path, on_bad: str) -> dict:
             todo.append(part)
     log.info("%s: %s source, %d episodes in %d part(s); %d already written, %d to fetch -> %s", name, cfg.source,
              source.total, len(source.parts), len(summaries), len(todo), out_dir)
-    if todo:
-        ray = connect()
-        task = ray.remote(num_cpus=1)(fetch_part)
-        refs = [task.remote(name, cfg, part, str(out_dir), source.meta, on_bad, stamp) for part in todo]
-        for summary in gather(refs, desc=f"fetch {name}", unit="part"):
-            summaries[summary["part"]] = summary
+    timing.record(engine=engine, parts_fetched=len(todo))
+    args = [(name, cfg, part, str(out_dir), source.meta, on_bad, stamp) for part in todo]
+    run = _fetch_ray if engine == "ray" else _fetch_local
+    for summary in run(args, desc=f"fetch {name}") if todo else ():
+        summaries[summary["part"]] = summary
     return finish_parts(out_dir, source.meta, list(summaries.values()))
+
+
+def _fetch_ray(args: list[tuple], desc: str) -> list[dict]:
+    from .cluster import connect, gather
+
+    task = connect().remote(num_cpus=1)(fetch_part)
+    return gather([task.remote(*a) for a in args], desc=desc, unit="part")
+
+
+def _fetch_local(args: list[tuple], desc: str) -> list[dict]:
+    """One worker process per core (spawned: this process may hold threads that fork would
+    copy mid-lock); one part alone runs here, without a pool."""
+    from .progress import progress
+
+    workers = min(len(args), len(os.sched_getaffinity(0)))
+    with progress(total=len(args), desc=desc, unit="part") as bar:
+        if workers <= 1:
+            done = []
+            for a in args:
+                done.append(fetch_part(*a))
+                bar.update(1)
+            return done
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(fetch_part, *a) for a in args]
+            pending = set(futures)
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                bar.update(len(finished))
+                for f in finished:
+                    if f.exception() is not None:
+                        for p in pending:
+                            p.cancel()
+                        raise f.exception()
+            return [f.result() for f in futures]
