@@ -169,11 +169,11 @@ stages:
           cache: false
 
   fuse:
+    # one process for every pair (B, R) of the dataset: a pair's fit is cheaper than starting a
+    # process that imports torch; data/preds/D holds the image and state predictions it reads
     matrix:
       dataset: ${datasets}
-      backbone: ${image.compare}
-      regressor: ${state.compare}
-    cmd: python stages/fuse.py ${item.dataset} ${item.backbone} ${item.regressor}
+    cmd: python stages/fuse.py ${item.dataset}
     deps:
       - stages/fuse.py
       - src/dmlram/__init__.py
@@ -191,17 +191,17 @@ stages:
       - src/dmlram/training.py
       - src/dmlram/windows.py
       - data/windows/${item.dataset}
-      - data/preds/${item.dataset}/image-${item.backbone}.parquet
-      - data/preds/${item.dataset}/state-${item.regressor}.parquet
+      - data/preds/${item.dataset}
     params:
       - seed
       - fusion
+      - image.compare
+      - state.compare
     outs:
-      - data/preds/${item.dataset}/fusion-${item.backbone}+${item.regressor}.parquet
-      - data/models/${item.dataset}/fusion-${item.backbone}+${item.regressor}.pt
-      - dvclive/${item.dataset}/fusion-${item.backbone}+${item.regressor}:
+      - data/fusion/${item.dataset}
+      - dvclive/${item.dataset}/fusion:
           cache: false
-      - metrics/timing/fuse@${item.dataset}-${item.backbone}-${item.regressor}.json:
+      - metrics/timing/fuse@${item.dataset}.json:
           cache: false
 
   fuse_strategies:
@@ -265,6 +265,7 @@ stages:
       - data/raw
       - data/windows
       - data/preds
+      - data/fusion
       - data/strategies
     params:
       - seed
@@ -312,7 +313,7 @@ stages:
       - data/preds/${item.dataset}/image-${image.backbone}.parquet
       - data/models/${item.dataset}/image-${image.backbone}.pt
       - data/models/${item.dataset}/state-${state.regressor}.pkl
-      - data/models/${item.dataset}/fusion-${image.backbone}+${state.regressor}.pt
+      - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.pt
     params:
       - image.backbone
       - state.regressor
@@ -342,7 +343,7 @@ stages:
       - src/dmlram/windows.py
       - metrics/metrics.json
       - data/windows/${item.dataset}
-      - data/preds/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet
+      - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet
     params:
       - image.backbone
       - state.regressor
@@ -446,7 +447,7 @@ stages:
       # the headline pair's files only (params.yaml values are dvc.yaml variables)
       - data/preds/${item.dataset}/image-${image.backbone}.parquet
       - data/preds/${item.dataset}/state-${state.regressor}.parquet
-      - data/preds/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet
+      - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet
       - models/${item.dataset}/headline
     params:
       - seed

@@ -97,7 +97,7 @@ def test_repro_writes_every_output(project):
         assert (repo / "models" / d / "headline" / "headline.json").is_file()
         # curves: one dvclive custom plot per trained model, nothing else in its folder
         curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
-        models = ["fusion-resnet+rf", "fusion-vit+rf", "image-resnet", "image-vit"] + [
+        models = ["fusion/fusion-resnet+rf", "fusion/fusion-vit+rf", "image-resnet", "image-vit"] + [
             f"strategies-{b}/{s}" for b in ("resnet", "vit") for s in ("early", "hybrid")]
         assert curves == sorted(f"{m}/plots/custom/loss.json" for m in models)
         # the fusion strategies of the headline pair, each against late and the best single model
@@ -106,8 +106,8 @@ def test_repro_writes_every_output(project):
         assert (repo / "plots" / d / "fig5_fusion_strategies.png").stat().st_size > 1000
     import pyarrow.parquet as pq
 
-    for model in ("image-resnet", "state-rf", "fusion-vit+rf"):
-        preds = pq.read_table(repo / "data/preds/tiny" / f"{model}.parquet").to_pandas()
+    for path in ("data/preds/tiny/image-resnet.parquet", "data/preds/tiny/state-rf.parquet", "data/fusion/tiny/fusion-vit+rf.parquet"):
+        preds = pq.read_table(repo / path).to_pandas()
         windows = read_window_columns(repo / "data/windows/tiny", ["split", "fold"]).to_pandas()
         train = windows["split"] == "train"
         # every train prediction, the fusion's inputs included, is out of fold
@@ -123,7 +123,7 @@ def test_repro_writes_every_output(project):
     numbers = [v for v in pd.json_normalize(summary).iloc[0] if isinstance(v, float)]
     assert 10 <= len(numbers) <= 40  # compact: the full detail is metrics.json
     assert "vs_best_baseline" in metrics["tiny"]["headline"]
-    for stage in ("fetch@tiny", "featurize@tiny-vit", "train_image@tiny-resnet", "fuse@tiny-vit-rf", "evaluate", "export@tiny"):
+    for stage in ("fetch@tiny", "featurize@tiny-vit", "train_image@tiny-resnet", "fuse@tiny", "evaluate", "export@tiny"):
         timing = json.loads((repo / "metrics/timing" / f"{stage}.json").read_text())
         assert 0 < timing["startup_s"] <= timing["total_s"], stage
     assert json.loads((repo / "metrics/timing/featurize@tiny-vit.json").read_text())["frames_per_s"] > 0
@@ -202,7 +202,7 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
     os.chdir(repo)
     try:
         windows = read_windows("data/windows/tiny")
-        preds, _ = read_preds("data/preds/tiny/fusion-resnet+rf.parquet", windows)
+        preds, _ = read_preds("data/fusion/tiny/fusion-resnet+rf.parquet", windows)
         steps, _ = read_steps("data/raw/tiny", columns=["episode", "image", "state"])
         policy = HeadlinePredictor.load("models/tiny/headline")
         start = int(np.flatnonzero((windows.split == "test") & (windows.step == 0))[0])
@@ -382,7 +382,7 @@ def test_a_fresh_clone_pulls_every_output_and_has_nothing_to_run(shared, tmp_pat
     run(["dvc", "pull"], clone)
     assert json.loads(run(["dvc", "status", "--json"], clone).stdout) == {}
     assert stages_run(run(["dvc", "repro"], clone).stdout) == set()
-    for path in ("data/features/tiny/vit/part-00000.parquet", "data/preds/tiny/fusion-resnet+rf.parquet",
+    for path in ("data/features/tiny/vit/part-00000.parquet", "data/fusion/tiny/fusion-resnet+rf.parquet",
                  "models/tiny/headline/fusion.pt"):
         assert (clone / path).read_bytes() == (repo / path).read_bytes(), path
 
@@ -432,5 +432,5 @@ def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(project):
     repo, _ = project  # runs last in this module: it leaves the project changed
     ran, _ = repro_with(repo, False, **{"state.rf.n_estimators": 6})
     # rf is the headline's regressor: its export and the hybrid fusions (which read it) re-run too
-    assert ran == {"train_state@tiny-rf", "fuse@tiny-resnet-rf", "fuse@tiny-vit-rf", "fuse_strategies@tiny-resnet",
+    assert ran == {"train_state@tiny-rf", "fuse@tiny", "fuse_strategies@tiny-resnet",
                    "fuse_strategies@tiny-vit", "evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}

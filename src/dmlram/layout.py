@@ -48,12 +48,25 @@ def pair(backbone: str, regressor: str) -> str:
     return f"{backbone}+{regressor}"
 
 
+def fusion_dir(dataset: str) -> Path:
+    """Every late-fusion pair of a dataset, written by one stage (fuse@D): fusion-B+R.parquet
+    (predictions) and fusion-B+R.pt (the refit model)."""
+    return DATA / "fusion" / dataset
+
+
+def _is_fusion(model: str) -> bool:
+    return model.startswith("fusion-")
+
+
 def preds_path(dataset: str, model: str) -> Path:
-    return DATA / "preds" / dataset / f"{model}.parquet"
+    folder = fusion_dir(dataset) if _is_fusion(model) else DATA / "preds" / dataset
+    return folder / f"{model}.parquet"
 
 
 def model_path(dataset: str, model: str) -> Path:
     """A fitted model: torch modules as .pt, scikit-learn estimators as .pkl."""
+    if _is_fusion(model):
+        return fusion_dir(dataset) / f"{model}.pt"
     ext = ".pkl" if model.startswith("state-") else ".pt"
     return DATA / "models" / dataset / f"{model}{ext}"
 
@@ -72,8 +85,12 @@ def headline_dir(dataset: str) -> Path:
     return MODELS / dataset / "headline"
 
 
+def fusion_curves_dir(dataset: str) -> Path:
+    return DVCLIVE / dataset / "fusion"
+
+
 def curves_dir(dataset: str, model: str) -> Path:
-    return DVCLIVE / dataset / model
+    return (fusion_curves_dir(dataset) if _is_fusion(model) else DVCLIVE / dataset) / model
 
 
 def plots_dir(dataset: str) -> Path:
