@@ -103,10 +103,11 @@ stages:
           cache: false
 
   train_image:
+    # one process for every backbone of the dataset (a head's fit costs about what starting a
+    # process that imports torch does); data/features/D holds every backbone's features
     matrix:
       dataset: ${datasets}
-      backbone: ${image.compare}
-    cmd: python stages/train_image.py ${item.dataset} ${item.backbone}
+    cmd: python stages/train_image.py ${item.dataset}
     deps:
       - stages/train_image.py
       - src/dmlram/__init__.py
@@ -125,17 +126,17 @@ stages:
       - src/dmlram/training.py
       - src/dmlram/windows.py
       - data/windows/${item.dataset}
-      - data/features/${item.dataset}/${item.backbone}
+      - data/features/${item.dataset}
     params:
       - seed
+      - image.compare
       - image.head
       - image.buffer_parts
     outs:
-      - data/preds/${item.dataset}/image-${item.backbone}.parquet
-      - data/models/${item.dataset}/image-${item.backbone}.pt
-      - dvclive/${item.dataset}/image-${item.backbone}:
+      - data/image/${item.dataset}
+      - dvclive/${item.dataset}/image:
           cache: false
-      - metrics/timing/train_image@${item.dataset}-${item.backbone}.json:
+      - metrics/timing/train_image@${item.dataset}.json:
           cache: false
 
   train_state:
@@ -169,8 +170,8 @@ stages:
           cache: false
 
   fuse:
-    # one process for every pair (B, R) of the dataset: a pair's fit is cheaper than starting a
-    # process that imports torch; data/preds/D holds the image and state predictions it reads
+    # one process for every pair (B, R) of the dataset (a pair's fit is cheaper than starting a
+    # process that imports torch)
     matrix:
       dataset: ${datasets}
     cmd: python stages/fuse.py ${item.dataset}
@@ -191,6 +192,7 @@ stages:
       - src/dmlram/training.py
       - src/dmlram/windows.py
       - data/windows/${item.dataset}
+      - data/image/${item.dataset}
       - data/preds/${item.dataset}
     params:
       - seed
@@ -205,10 +207,10 @@ stages:
           cache: false
 
   fuse_strategies:
+    # one process for every backbone of the dataset, as train_image
     matrix:
       dataset: ${datasets}
-      backbone: ${image.compare}
-    cmd: python stages/fuse_strategies.py ${item.dataset} ${item.backbone}
+    cmd: python stages/fuse_strategies.py ${item.dataset}
     deps:
       - stages/fuse_strategies.py
       - src/dmlram/__init__.py
@@ -227,19 +229,20 @@ stages:
       - src/dmlram/training.py
       - src/dmlram/windows.py
       - data/windows/${item.dataset}
-      - data/features/${item.dataset}/${item.backbone}
-      - data/preds/${item.dataset}/image-${item.backbone}.parquet
+      - data/features/${item.dataset}
+      - data/image/${item.dataset}
       - data/preds/${item.dataset}/state-${state.regressor}.parquet
     params:
       - seed
       - fusion
+      - image.compare
       - state.regressor
       - image.buffer_parts
     outs:
-      - data/strategies/${item.dataset}/${item.backbone}
-      - dvclive/${item.dataset}/strategies-${item.backbone}:
+      - data/strategies/${item.dataset}
+      - dvclive/${item.dataset}/strategies:
           cache: false
-      - metrics/timing/fuse_strategies@${item.dataset}-${item.backbone}.json:
+      - metrics/timing/fuse_strategies@${item.dataset}.json:
           cache: false
 
   evaluate:
@@ -264,6 +267,7 @@ stages:
       - reference/paper_tables.json
       - data/raw
       - data/windows
+      - data/image
       - data/preds
       - data/fusion
       - data/strategies
@@ -310,8 +314,8 @@ stages:
       - src/dmlram/windows.py
       - data/windows/${item.dataset}
       # the headline pair's files only (params.yaml values are dvc.yaml variables)
-      - data/preds/${item.dataset}/image-${image.backbone}.parquet
-      - data/models/${item.dataset}/image-${image.backbone}.pt
+      - data/image/${item.dataset}/image-${image.backbone}.parquet
+      - data/image/${item.dataset}/image-${image.backbone}.pt
       - data/models/${item.dataset}/state-${state.regressor}.pkl
       - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.pt
     params:
@@ -445,7 +449,7 @@ stages:
       - data/raw/${item.dataset}
       - data/windows/${item.dataset}
       # the headline pair's files only (params.yaml values are dvc.yaml variables)
-      - data/preds/${item.dataset}/image-${image.backbone}.parquet
+      - data/image/${item.dataset}/image-${image.backbone}.parquet
       - data/preds/${item.dataset}/state-${state.regressor}.parquet
       - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet
       - models/${item.dataset}/headline

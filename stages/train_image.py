@@ -1,8 +1,17 @@
-"""train_image@D-B: the image head on backbone B's features, out-of-fold on train, refit for val/test."""
+"""train_image@D: for every backbone B of `image.compare`, the image head on B's features,
+out-of-fold on train, refit for val/test.
+
+One process for every backbone: a head's fit (a few seconds here) costs about what starting a
+process that imports torch does. Each head is trained exactly as alone (its own seeded fits,
+one thread), so its files do not depend on which other backbones are compared.
+"""
+
+import time
 
 import torch
 
-from dmlram import layout
+from dmlram import layout, timing
+from dmlram.atomic import atomic_path
 from dmlram.cli import stage_main, stage_setup
 from dmlram.crossfit import crossfit, write_preds
 from dmlram.features import FrameStore
@@ -13,8 +22,8 @@ from dmlram.windows import WindowStore, read_window_index
 
 @stage_main
 def main() -> None:
-    args, params = stage_setup(__doc__, "dataset", "backbone")
-    d, name = args.dataset, layout.image_model(args.backbone)
+    args, params = stage_setup(__doc__, "dataset")
+    d = args.dataset
     # As in fuse: with two threads, re-runs of the same stage differed in the last bits (seen on
     # the default run: other image-head predictions, other early-stopping epochs); one thread is
     # bitwise reproducible and the head is small.
@@ -22,15 +31,22 @@ def main() -> None:
     # the rows' episode/split/fold in memory; frame rows, targets and embeddings streamed from the parts
     index = read_window_index(layout.windows_dir(d))
     buffer = params.image.buffer_parts
-    windows = WindowStore(layout.windows_dir(d), ["frame_rows", "target"], cache_parts=2 * buffer)
-    frames = FrameStore(layout.features_dir(d, args.backbone), windows, cache_parts=2 * buffer)
-    model = ImageModel(frames, windows, params.image.head, buffer)
-    result = crossfit(index, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
-    info = {"model": name, "dataset": d, "features": frames.info, "head": params.image.head.model_dump(),
-            "refit": result.final.summary()}
-    write_preds(layout.preds_path(d, name), index, result, info)
-    result.final.model.save(layout.model_path(d, name), info)
-    log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
+    seconds = {}
+    with atomic_path(layout.image_dir(d), is_dir=True) as out:  # every head appears, or none
+        for backbone in params.image.compare:
+            start = time.perf_counter()
+            name = layout.image_model(backbone)
+            windows = WindowStore(layout.windows_dir(d), ["frame_rows", "target"], cache_parts=2 * buffer)
+            frames = FrameStore(layout.features_dir(d, backbone), windows, cache_parts=2 * buffer)
+            model = ImageModel(frames, windows, params.image.head, buffer)
+            result = crossfit(index, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
+            info = {"model": name, "dataset": d, "features": frames.info, "head": params.image.head.model_dump(),
+                    "refit": result.final.summary()}
+            write_preds(out / layout.preds_path(d, name).name, index, result, info)
+            result.final.model.save(out / layout.model_path(d, name).name, info)
+            log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
+            seconds[backbone] = round(time.perf_counter() - start, 3)
+    timing.record(backbones=len(seconds), backbone_s=seconds)
 
 
 if __name__ == "__main__":

@@ -113,7 +113,7 @@ CASES = [
     ("rlds unknown layout", lambda p: rlds(p, layout="oxe_kuka"), ("fetch", "real"), "layout=oxe_kuka: the dataset lacks", "data/raw/real"),
     ("rlds missing camera", lambda p: rlds(p, camera="wrist"), ("fetch", "real"), "camera=wrist: the dataset has no such camera", "data/raw/real"),
     ("weights of another architecture", wrong_arch, ("featurize", "tiny", "resnet"), "does not fit torchvision's resnet50", "data/features/tiny/resnet"),
-    ("missing features", lambda p: None, ("train_image", "tiny", "resnet"), "parts.json or norm.json not found", "data/preds"),
+    ("missing features", lambda p: None, ("train_image", "tiny"), "parts.json or norm.json not found", "data/image"),
 ]
 
 

@@ -97,8 +97,8 @@ def test_repro_writes_every_output(project):
         assert (repo / "models" / d / "headline" / "headline.json").is_file()
         # curves: one dvclive custom plot per trained model, nothing else in its folder
         curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
-        models = ["fusion/fusion-resnet+rf", "fusion/fusion-vit+rf", "image-resnet", "image-vit"] + [
-            f"strategies-{b}/{s}" for b in ("resnet", "vit") for s in ("early", "hybrid")]
+        models = ["fusion/fusion-resnet+rf", "fusion/fusion-vit+rf", "image/image-resnet", "image/image-vit"] + [
+            f"strategies/{b}/{s}" for b in ("resnet", "vit") for s in ("early", "hybrid")]
         assert curves == sorted(f"{m}/plots/custom/loss.json" for m in models)
         # the fusion strategies of the headline pair, each against late and the best single model
         assert set(m["strategies"]) == {"late", "early", "hybrid"}
@@ -106,7 +106,7 @@ def test_repro_writes_every_output(project):
         assert (repo / "plots" / d / "fig5_fusion_strategies.png").stat().st_size > 1000
     import pyarrow.parquet as pq
 
-    for path in ("data/preds/tiny/image-resnet.parquet", "data/preds/tiny/state-rf.parquet", "data/fusion/tiny/fusion-vit+rf.parquet"):
+    for path in ("data/image/tiny/image-resnet.parquet", "data/preds/tiny/state-rf.parquet", "data/fusion/tiny/fusion-vit+rf.parquet"):
         preds = pq.read_table(repo / path).to_pandas()
         windows = read_window_columns(repo / "data/windows/tiny", ["split", "fold"]).to_pandas()
         train = windows["split"] == "train"
@@ -123,7 +123,7 @@ def test_repro_writes_every_output(project):
     numbers = [v for v in pd.json_normalize(summary).iloc[0] if isinstance(v, float)]
     assert 10 <= len(numbers) <= 40  # compact: the full detail is metrics.json
     assert "vs_best_baseline" in metrics["tiny"]["headline"]
-    for stage in ("fetch@tiny", "featurize@tiny-vit", "train_image@tiny-resnet", "fuse@tiny", "evaluate", "export@tiny"):
+    for stage in ("fetch@tiny", "featurize@tiny-vit", "train_image@tiny", "fuse@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny"):
         timing = json.loads((repo / "metrics/timing" / f"{stage}.json").read_text())
         assert 0 < timing["startup_s"] <= timing["total_s"], stage
     assert json.loads((repo / "metrics/timing/featurize@tiny-vit.json").read_text())["frames_per_s"] > 0
@@ -350,7 +350,7 @@ def test_tuning_the_image_head_does_not_refeaturize(project):
         status = set(json.loads(run(["dvc", "status", "--json"], repo).stdout or "{}"))
     finally:
         (repo / "params.yaml").write_text(original)
-    assert status == {"train_image@tiny-resnet", "train_image@tiny-vit"}
+    assert status == {"train_image@tiny"}  # the heads of both backbones; no featurize
 
 
 def commit_all(repo, message: str) -> None:
@@ -432,5 +432,5 @@ def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(project):
     repo, _ = project  # runs last in this module: it leaves the project changed
     ran, _ = repro_with(repo, False, **{"state.rf.n_estimators": 6})
     # rf is the headline's regressor: its export and the hybrid fusions (which read it) re-run too
-    assert ran == {"train_state@tiny-rf", "fuse@tiny", "fuse_strategies@tiny-resnet",
-                   "fuse_strategies@tiny-vit", "evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
+    assert ran == {"train_state@tiny-rf", "fuse@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny",
+                   "explain@tiny", "plot@tiny"}

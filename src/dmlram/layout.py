@@ -48,49 +48,70 @@ def pair(backbone: str, regressor: str) -> str:
     return f"{backbone}+{regressor}"
 
 
+def image_dir(dataset: str) -> Path:
+    """Every image head of a dataset, written by one stage (train_image@D): image-B.parquet
+    (predictions) and image-B.pt (the refit head)."""
+    return DATA / "image" / dataset
+
+
 def fusion_dir(dataset: str) -> Path:
     """Every late-fusion pair of a dataset, written by one stage (fuse@D): fusion-B+R.parquet
     (predictions) and fusion-B+R.pt (the refit model)."""
     return DATA / "fusion" / dataset
 
 
-def _is_fusion(model: str) -> bool:
-    return model.startswith("fusion-")
+# the models whose stage writes all of a dataset's models of that kind into one folder
+_ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir}
+
+
+def _kind(model: str) -> str:
+    return model.split("-", 1)[0]
 
 
 def preds_path(dataset: str, model: str) -> Path:
-    folder = fusion_dir(dataset) if _is_fusion(model) else DATA / "preds" / dataset
+    folder = _ONE_STAGE_PER_KIND.get(_kind(model), lambda d: DATA / "preds" / d)(dataset)
     return folder / f"{model}.parquet"
 
 
 def model_path(dataset: str, model: str) -> Path:
-    """A fitted model: torch modules as .pt, scikit-learn estimators as .pkl."""
-    if _is_fusion(model):
-        return fusion_dir(dataset) / f"{model}.pt"
-    ext = ".pkl" if model.startswith("state-") else ".pt"
-    return DATA / "models" / dataset / f"{model}{ext}"
+    """A fitted model: torch modules as .pt beside their predictions, scikit-learn estimators
+    (the state models, one stage each) as .pkl in data/models/D/."""
+    if _kind(model) in _ONE_STAGE_PER_KIND:
+        return _ONE_STAGE_PER_KIND[_kind(model)](dataset) / f"{model}.pt"
+    return DATA / "models" / dataset / f"{model}.pkl"
+
+
+def strategies_root(dataset: str) -> Path:
+    """Every fusion strategy other than late of a dataset, one folder per backbone, written by
+    one stage (fuse_strategies@D)."""
+    return DATA / "strategies" / dataset
 
 
 def strategies_dir(dataset: str, backbone: str) -> Path:
     """The fusion strategies other than late for backbone B: <strategy>.parquet (predictions)
     and <strategy>.pt (the refit model)."""
-    return DATA / "strategies" / dataset / backbone
+    return strategies_root(dataset) / backbone
+
+
+def strategy_curves_root(dataset: str) -> Path:
+    return DVCLIVE / dataset / "strategies"
 
 
 def strategy_curves_dir(dataset: str, backbone: str) -> Path:
-    return DVCLIVE / dataset / f"strategies-{backbone}"
+    return strategy_curves_root(dataset) / backbone
 
 
 def headline_dir(dataset: str) -> Path:
     return MODELS / dataset / "headline"
 
 
-def fusion_curves_dir(dataset: str) -> Path:
-    return DVCLIVE / dataset / "fusion"
+def kind_curves_dir(dataset: str, kind: str) -> Path:
+    """The training curves of every model of one kind (image, fusion) of a dataset."""
+    return DVCLIVE / dataset / kind
 
 
 def curves_dir(dataset: str, model: str) -> Path:
-    return (fusion_curves_dir(dataset) if _is_fusion(model) else DVCLIVE / dataset) / model
+    return kind_curves_dir(dataset, _kind(model)) / model
 
 
 def plots_dir(dataset: str) -> Path:
