@@ -137,7 +137,10 @@ def featurize(raw_dir, out_dir, job: EmbedJob, engine: str = "local") -> dict:
         writer.abort(exc)
         raise
     speed = {"frames": n, "engine": engine, "embed_s": round(seconds, 3), "frames_per_s": round(n / seconds, 2) if seconds else None,
-             "peak_rss_mib": round(peak_rss / 2**20, 1), "compiled": info["execution"]["compiled"]}
+             "compiled": info["execution"]["compiled"]}
+    # local: this process's peak, sampled after every batch (it does all the work); ray: the
+    # driver's RSS at the end, which leaves out the actors' memory (bench/scale.py measures that)
+    speed["peak_rss_mib" if engine == "local" else "driver_rss_mib"] = round(peak_rss / 2**20, 1)
     timing.record(**speed)
     log.info("%s/%s: %d frames at %.1f frames/s via %s (%s on %s, %s weights, %s)", meta["dataset"], job.backbone, n,
              speed["frames_per_s"] or 0, engine, info["precision"], info["hardware"], info["weights_used"],
