@@ -4,10 +4,10 @@ By default `connect` starts a local Ray instance sized to this machine (Ray coun
 GPUs); with `RAY_ADDRESS` set (e.g. `RAY_ADDRESS=auto` after `ray start --head`, or
 `ray://head:10001`) the same stages run on that cluster with no other change, authenticating
 with that cluster's own token as Ray finds it (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or
-~/.ray/auth_token). `make repro` starts one private local head for the whole `dvc repro`, so
-each stage connects in about a second instead of starting Ray itself (~8 s on 2 cores):
-`python -m dmlram.cluster dvc repro` does that for any command. Tasks get absolute paths: a
-worker's working directory is not the project's.
+~/.ray/auth_token). Without RAY_ADDRESS the stages do not use Ray at all (`engine_from_env`);
+`python -m dmlram.cluster dvc repro` runs them on one private local head for the whole command,
+so each stage connects in about a second instead of starting Ray itself (~8 s on 2 cores).
+Tasks get absolute paths: a worker's working directory is not the project's.
 
 Token authentication (Ray's default since 2.59 for local clusters, 2.61 for all): `ray start`
 does not create a token, so a private head generates one of its own, keeps it in its temp dir
@@ -81,8 +81,9 @@ def connect():
     return ray
 
 
+_ALONE = "or unset RAY_ADDRESS to run on this machine alone"
 _HINT = ("check that the cluster is running and that this machine has its token (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH "
-         "or ~/.ray/auth_token), or unset RAY_ADDRESS to run on this machine alone")
+         f"or ~/.ray/auth_token), {_ALONE}")
 
 
 def check_reachable(address: str, timeout: float = REACH_TIMEOUT_S) -> None:
@@ -99,7 +100,7 @@ def check_reachable(address: str, timeout: float = REACH_TIMEOUT_S) -> None:
             pass
     except OSError as exc:
         raise ClusterError(f"RAY_ADDRESS={address}: nothing answers at {host}:{port} ({exc.strerror or exc}); "
-                           f"start the cluster (`ray start --head`) or unset RAY_ADDRESS to run on this machine alone") from None
+                           f"start the cluster (`ray start --head`) {_ALONE}") from None
 
 
 def data_context():
@@ -184,8 +185,8 @@ def private_head(cpus: int | None = None) -> Iterator[Head]:
     """Start a Ray head for this machine alone (a free port, its own temp dir and token) and
     yield it (no dashboard, no log monitor: the stages do not forward workers' logs, and its
     polling took ~1.5% of a core for the whole run); on exit stop exactly its processes (`ray
-    stop` would stop every Ray here, a user's cluster included). `make repro`, the tests and
-    bench/scale.py run the stages against one."""
+    stop` would stop every Ray here, a user's cluster included). `python -m dmlram.cluster`, the
+    tests that use Ray and `bench/scale.py --engine ray` run the stages against one."""
     import psutil
 
     with socket.socket() as sock:
@@ -208,11 +209,10 @@ def private_head(cpus: int | None = None) -> Iterator[Head]:
     if proc.returncode:
         shutil.rmtree(temp_dir, ignore_errors=True)
         raise RuntimeError(f"`{' '.join(cmd)}` failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
-    address = head.address
     try:
         yield head
     finally:
-        mine = head_processes(address)
+        mine = head_processes(head.address)
         for p in mine:
             with contextlib.suppress(psutil.Error):
                 p.terminate()

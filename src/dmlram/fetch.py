@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from . import timing
@@ -70,13 +70,12 @@ def _fetch_local(args: list[tuple], desc: str) -> list[dict]:
             return done
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(fetch_part, *a) for a in args]
-            pending = set(futures)
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                bar.update(len(finished))
-                for f in finished:
-                    if f.exception() is not None:
-                        for p in pending:
-                            p.cancel()
-                        raise f.exception()
+            try:
+                for finished in as_completed(futures):
+                    finished.result()  # the first error, raised as itself (it names the part and the fix)
+                    bar.update(1)
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
             return [f.result() for f in futures]
