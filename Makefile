@@ -37,8 +37,10 @@ repro: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# one worker per core; tests sharing an expensive fixture stay in one worker (tests/conftest.py),
+# and pytest-randomly shuffles the order every run (it prints its seed; `--randomly-seed=N` repeats an order)
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup --durations=25
 
 bench: $(STAMP)
 	$(BIN)/python bench/featurize.py

@@ -116,3 +116,19 @@ def on_ray(ray_head, monkeypatch):
             monkeypatch.setenv(key, value)
     monkeypatch.setenv("DMLRAM_ENGINE", "ray")
     return ray_head
+
+
+# Under pytest-xdist (`-n 2 --dist loadgroup`, as `make test` runs), the tests that share one
+# expensive fixture run in one worker, so it is built once; the rest go to whichever worker is free.
+SHARED_BY_GROUP = {"ray": {"ray_head"}, "pipeline": {"project", "shared"}}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        names = set(item.fixturenames)
+        if getattr(getattr(item, "callspec", None), "params", {}).get("engine") == "ray":
+            names.add("ray_head")  # asks for `on_ray` inside the test
+        for group, fixtures in SHARED_BY_GROUP.items():
+            if names & fixtures:
+                item.add_marker(pytest.mark.xdist_group(group))
+                break

@@ -1,6 +1,8 @@
 """Properties that would break if information leaked from held-out episodes, or if training
 were not reproducible."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -39,7 +41,8 @@ def test_training_is_deterministic_and_seeded(data):
 def test_with_targets_shuffled_across_episodes_nothing_beats_the_mean(data):
     windows, emb = data
     rng = np.random.default_rng(0)
-    windows.target = windows.target[rng.permutation(len(windows))]  # any link to the episode is gone
+    # a copy with any link from target to episode gone (the module's windows stay as they are)
+    windows = dataclasses.replace(windows, target=windows.target[rng.permutation(len(windows))])
     test = windows.split == "test"
     draws = bootstrap_draws(len(np.unique(windows.episode[test])), 500, seed=0)
     image = ImageModel(emb, windows, HEAD, buffer_parts=2)

@@ -1,3 +1,4 @@
+import logging
 import shutil
 
 import numpy as np
@@ -97,7 +98,9 @@ def test_bad_rlds_inputs_give_one_clear_line(tmp_path, oxe):
 
 
 def test_max_episodes_beyond_the_split_is_a_warning(tmp_path, oxe, caplog):
-    source = open_source("d", rlds(path=oxe["kuka"], max_episodes=50))
+    # the logger's level set here: what earlier tests in this process configured does not matter
+    with caplog.at_level(logging.WARNING, logger="dmlram.sources.rlds"):
+        source = open_source("d", rlds(path=oxe["kuka"], max_episodes=50))
     assert source.total == 8 and "max_episodes=50 is more than split train holds (8)" in caplog.text
 
 
