@@ -312,6 +312,14 @@ stages:
       - src/dmlram/crossfit.py
       - src/dmlram/export.py
       - src/dmlram/windows.py
+      - src/dmlram/policy.py
+      - src/dmlram/backbones.py
+      - src/dmlram/embedder.py
+      - src/dmlram/features.py
+      - src/dmlram/fusion.py
+      - src/dmlram/image_model.py
+      - src/dmlram/inference.py
+      - src/dmlram/training.py
       - data/windows/${item.dataset}
       # the headline pair's files only (params.yaml values are dvc.yaml variables)
       - data/image/${item.dataset}/image-${image.backbone}.parquet
@@ -402,6 +410,7 @@ stages:
       - src/dmlram/training.py
       - src/dmlram/windows.py
       - src/dmlram/sources
+      - src/dmlram/policy.py
       - data/raw/${item.dataset}
       - data/windows/${item.dataset}
       - models/${item.dataset}/headline
@@ -446,6 +455,7 @@ stages:
       - src/dmlram/progress.py
       - src/dmlram/training.py
       - src/dmlram/windows.py
+      - src/dmlram/policy.py
       - data/raw/${item.dataset}
       - data/windows/${item.dataset}
       # the headline pair's files only (params.yaml values are dvc.yaml variables)

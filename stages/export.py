@@ -1,4 +1,4 @@
-"""export@D: the headline pair's models in models/<D>/headline/, loadable by HeadlinePredictor."""
+"""export@D: the headline pair's models in models/<D>/headline/, loadable by HeadlinePolicy.from_pretrained."""
 
 from dmlram import layout
 from dmlram.cli import stage_main, stage_setup

@@ -65,7 +65,19 @@ def make_project(repo: Path, params: dict):
 
 @pytest.fixture(scope="module")
 def project(tmp_path_factory):
+    """The tiny project after its first `dvc repro`, shared by the tests that leave it as they
+    found it (they may re-run stages, but end with the same outputs and params)."""
     return make_project(tmp_path_factory.mktemp("project"), sim_params())
+
+
+@pytest.fixture
+def own_project(project, tmp_path):
+    """A copy of the built project (git history, DVC cache and outputs) for a test that changes
+    it, so that no other test depends on running before or after it."""
+    repo, first = project
+    copy = tmp_path / "project"
+    shutil.copytree(repo, copy, symlinks=True)
+    return copy, first
 
 
 def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
@@ -156,17 +168,11 @@ def stages_run(output: str) -> set[str]:
     return {line.split("'")[1] for line in output.splitlines() if line.startswith("Running stage")}
 
 
-def repro_with(repo, restore: bool, **params) -> tuple[set[str], str]:
-    original = set_params(repo, **params)
-    try:
-        ran = stages_run(run(["dvc", "repro"], repo).stdout)
-        diff = run(["dvc", "metrics", "diff"], repo).stdout
-    finally:
-        if restore:
-            (repo / "params.yaml").write_text(original)
-    if restore:
-        run(["dvc", "repro"], repo)
-    return ran, diff
+def repro_with(repo, **params) -> tuple[set[str], str]:
+    """Set params in the project's params.yaml and `dvc repro`: (the stages that ran, `dvc metrics diff`)."""
+    set_params(repo, **params)
+    ran = stages_run(run(["dvc", "repro"], repo).stdout)
+    return ran, run(["dvc", "metrics", "diff"], repo).stdout
 
 
 def test_dvc_metrics_and_plots_commands_work(project):
@@ -253,7 +259,7 @@ def test_batched_policies_predict_what_the_headline_predictor_does(project, monk
     policies = load_policies("models/tiny/headline", ("headline", "image_only", "state_only"))
     together = Together([policies[n] for n in ("headline", "image_only", "state_only")], 2)
     together.reset()
-    alone = ModelPolicy(policies["headline"].p, "headline")
+    alone = ModelPolicy(policies["headline"].policy.view("headline"))  # its own histories, the same models
     alone.reset(2)
     for t in range(4):
         rgbs = [decode_image(images[s + t]) for s in starts]
@@ -275,8 +281,8 @@ def test_rolling_out_again_gives_the_same_bytes_and_dvc_sees_nothing_to_do(proje
     assert stages_run(run(["dvc", "repro"], repo).stdout) == set()
 
 
-def test_explanations_of_the_headline_are_deterministic_and_consistent(project):
-    repo, _ = project
+def test_explanations_of_the_headline_are_deterministic_and_consistent(own_project):
+    repo, _ = own_project  # a copy: running a stage outside DVC rewrites its timing file
     written = (repo / "metrics/explain/tiny.json").read_text()
     run([sys.executable, "stages/explain.py", "tiny"], repo)  # again, outside DVC
     assert (repo / "metrics/explain/tiny.json").read_text() == written  # same seed, same bytes
@@ -335,9 +341,9 @@ def test_forced_refeaturize_with_identical_numbers_keeps_every_hash(project):
     assert stages_run(run(["dvc", "repro"], repo).stdout) == set()
 
 
-def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(project):
-    repo, _ = project
-    ran, diff = repro_with(repo, False, **{"image.backbone": "vit"})  # left set: the next test does not care
+def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(own_project):
+    repo, _ = own_project
+    ran, diff = repro_with(repo, **{"image.backbone": "vit"})
     assert ran == {"evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
     assert "summary.json" in diff and "tiny.headline.pair" in diff
     assert len(diff.strip().splitlines()) <= 40, diff
@@ -359,10 +365,11 @@ def commit_all(repo, message: str) -> None:
 
 @pytest.fixture(scope="module")
 def shared(project, tmp_path_factory):
-    """The project's results committed, a DVC remote (a local folder) set as default and pushed,
-    and a bare git repository as `origin`: how a team shares one."""
-    repo, _ = project
-    run(["dvc", "repro"], repo)  # whatever earlier tests left changed
+    """A copy of the project with its results committed, a DVC remote (a local folder) set as
+    default and pushed, and a bare git repository as `origin`: how a team shares one."""
+    repo = tmp_path_factory.mktemp("shared") / "project"
+    shutil.copytree(project[0], repo, symlinks=True)
+    assert stages_run(run(["dvc", "repro"], repo).stdout) == set()  # the copy is up to date
     storage = tmp_path_factory.mktemp("dvc-remote")
     run(["dvc", "remote", "add", "--default", "--force", "storage", str(storage)], repo)
     commit_all(repo, "results and a remote")
@@ -428,9 +435,9 @@ def test_a_queued_sweep_runs_every_experiment(shared):
     assert swept == {"resnet+rf", "vit+rf"}
 
 
-def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(project):
-    repo, _ = project  # runs last in this module: it leaves the project changed
-    ran, _ = repro_with(repo, False, **{"state.rf.n_estimators": 6})
+def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(own_project):
+    repo, _ = own_project
+    ran, _ = repro_with(repo, **{"state.rf.n_estimators": 6})
     # rf is the headline's regressor: its export and the hybrid fusions (which read it) re-run too
     assert ran == {"train_state@tiny-rf", "fuse@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny",
                    "explain@tiny", "plot@tiny"}

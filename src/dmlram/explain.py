@@ -43,7 +43,6 @@ Outputs: `metrics/explain/<D>.json` (`metrics_path`) and `plots/<D>/explain_*.pn
 from __future__ import annotations
 
 import logging
-import pickle
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -477,36 +476,17 @@ def plot_saliency(frames: np.ndarray, maps: np.ndarray, labels: list[str], title
 
 # --- the stage ------------------------------------------------------------------------------------
 
-def load_headline(folder) -> dict:
-    """The exported headline pair: manifest, norm, image head, state model, fusion CNN."""
-    import json
-
-    from .export import FILES, MANIFEST
-    from .fusion import FusionCNN
-    from .image_model import ImageHead
-
-    folder = Path(folder)
-    if not (folder / MANIFEST).is_file():
-        raise ContractError(f"{folder}: no {MANIFEST}; run `dvc repro` (the export stage writes it)")
-    manifest = json.loads((folder / MANIFEST).read_text())
-    state_model = pickle.loads((folder / FILES["state_model"]).read_bytes())
-    if hasattr(state_model, "n_jobs"):
-        state_model.n_jobs = 1  # threads make a forest's sums differ in the last bits between runs
-    return {"manifest": manifest, "head": ImageHead.load(folder / FILES["image_head"])[0],
-            "state_model": state_model, "fusion": FusionCNN.load(folder / FILES["fusion"])[0]}
-
-
 def explain_headline(dataset: str, *, backbone: str, regressor: str, seed: int, n_repeats: int = REPEATS,
                      n_frames: int = SALIENCY_FRAMES, n_steps: int = IG_STEPS, baseline: str = "blur") -> dict:
     """Everything the explain stage computes and writes for one dataset; returns the JSON written."""
     from .crossfit import read_preds
-    from .embedder import Embedder
+    from .policy import HeadlinePolicy
     from .windows import read_window_index, read_windows
 
     torch.manual_seed(seed)
     d = dataset
-    h = load_headline(layout.headline_dir(d))
-    m = h["manifest"]
+    policy = HeadlinePolicy.from_pretrained(layout.headline_dir(d))
+    m = policy.manifest
     if (m["backbone"], m["regressor"]) != (backbone, regressor):
         raise ContractError(f"{layout.headline_dir(d)}: holds {m['backbone']}+{m['regressor']}, params say "
                             f"{backbone}+{regressor}; run `dvc repro` (export writes it)")
@@ -524,19 +504,18 @@ def explain_headline(dataset: str, *, backbone: str, regressor: str, seed: int, 
     pair = layout.pair(backbone, regressor)
     clock = time.perf_counter()
 
-    modalities = modality_occlusion(h["fusion"], means, image_pred, state_pred, windows.target, names)
-    intact = occluded_predictions(h["fusion"], image_pred, state_pred, means)["intact"]
+    modalities = modality_occlusion(policy.fusion, means, image_pred, state_pred, windows.target, names)
+    intact = occluded_predictions(policy.fusion, image_pred, state_pred, means)["intact"]
     modalities["max_abs_diff_vs_fusion_preds"] = _g(np.abs(intact - fusion_pred).max())
     t_mod = time.perf_counter()
 
-    state = state_importance(h["state_model"], h["fusion"], windows, image_pred, n_repeats=n_repeats, seed=seed)
+    state = state_importance(policy.state_model, policy.fusion, windows, image_pred, n_repeats=n_repeats, seed=seed)
     t_state = time.perf_counter()
 
     rows = choose_frames(windows, n_frames, seed)
     frames = read_frames(layout.raw_dir(d), windows.frame_rows[rows])
     features = m["features"]
-    embedder = Embedder.from_description(features, device="cpu" if features["device"] == "cpu" else "auto")
-    maps, per_frame = saliency_maps(embedder, h["head"], frames, baseline=baseline, n_steps=n_steps)
+    maps, per_frame = saliency_maps(policy.embedder, policy.head, frames, baseline=baseline, n_steps=n_steps)
     if maps.shape != frames.shape[:1] + frames.shape[2:4] or not np.isfinite(maps).all():
         raise ContractError(f"{d}: saliency maps of shape {maps.shape} are not finite frame-sized maps")  # a bug guard
     for r, info in zip(rows, per_frame):

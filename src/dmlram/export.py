@@ -1,22 +1,17 @@
 """The `export` stage's job: the headline pair's fitted models in one self-describing folder
-(`models/<D>/headline/`), which `dmlram.predictor.HeadlinePredictor` loads.
+(`models/<D>/headline/`, `dmlram.policy.save_pretrained`), which
+`dmlram.policy.HeadlinePolicy.from_pretrained` loads.
 
 Plain file copies plus a manifest: no torch import, so the stage costs what copying costs.
 """
 
 from __future__ import annotations
 
-import json
-import shutil
-
 from . import layout
-from .atomic import atomic_path
 from .contract import file_metadata
 from .crossfit import META_KEY as PREDS_META_KEY
 from .errors import ContractError
-
-MANIFEST = "headline.json"
-FILES = {"image_head": "image_head.pt", "state_model": "state_model.pkl", "fusion": "fusion.pt", "norm": "norm.json"}
+from .policy import save_pretrained
 
 
 def export_headline(folder, *, dataset: str, backbone: str, regressor: str, norm: dict) -> dict:
@@ -33,11 +28,5 @@ def export_headline(folder, *, dataset: str, backbone: str, regressor: str, norm
         "dataset": dataset, "backbone": backbone, "regressor": regressor,
         "features": image_info["features"], "frames": norm["frames"],
         "state_history": norm["state_history"], "action_names": norm["action_names"],
-        "files": FILES,
     }
-    with atomic_path(folder, is_dir=True) as tmp:
-        for key, path in sources.items():
-            shutil.copy(path, tmp / FILES[key])
-        (tmp / FILES["norm"]).write_text(json.dumps(norm, indent=2) + "\n")
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-    return manifest
+    return save_pretrained(folder, model_files=sources, norm=norm, manifest=manifest)

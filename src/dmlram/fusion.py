@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from .parts import buffered_order
-from .training import Fitted, SavedModule, fit, predict, project_frames, robust_standardiser
+from .training import Fitted, SavedModule, fit, predict, project_windows, robust_standardiser
 from .windows import FRAMES, last_frames, state_features
 
 
@@ -83,10 +83,18 @@ class EarlyFusionNet(SavedModule):
         self.mlp = nn.Sequential(nn.Linear((FRAMES + 1) * hidden, hidden), nn.ReLU(), nn.Dropout(dropout),
                                  nn.Linear(hidden, action_dim))
 
+    def project_frames(self, embeddings: torch.Tensor) -> torch.Tensor:
+        """(..., dim) raw embeddings -> (..., hidden), as the image head's."""
+        return self.project((embeddings - self.mean) / self.std)
+
+    def from_projections(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """(B, FRAMES, hidden) projected frames and (B, state_dim) state features -> (B, A)."""
+        return self.mlp(torch.cat([z.flatten(1), self.state(state)], dim=1))
+
     def forward(self, frames: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """frames: (B, FRAMES, dim) raw embeddings; state: (B, state_dim) state features."""
-        z = self.project((frames - self.mean) / self.std).flatten(1)
-        return self.mlp(torch.cat([z, self.state(state)], dim=1))
+        """frames: (B, FRAMES, dim) raw embeddings; state: (B, state_dim) state features.
+        Training runs the same two steps (each distinct frame of a batch projected once)."""
+        return self.from_projections(self.project_frames(frames), state)
 
 
 class HybridFusionNet(SavedModule):
@@ -131,9 +139,8 @@ class EarlyFusionModel:
         self.order = buffered_order(frames.part_of(last_frames(windows)), buffer_parts)
 
     def _forward(self, model: EarlyFusionNet, batch: dict) -> torch.Tensor:
-        z = project_frames(model.project, model.mean, model.std, self.frames, batch["frame_rows"])
-        state = torch.from_numpy(state_features(batch["state"], self.history))
-        return model.mlp(torch.cat([z, model.state(state)], dim=1))
+        z = project_windows(model, self.frames, batch["frame_rows"])
+        return model.from_projections(z, torch.from_numpy(state_features(batch["state"], self.history)))
 
     def fit(self, train_rows, val_rows, seed) -> Fitted:
         torch.manual_seed(seed)

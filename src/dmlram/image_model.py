@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from .parts import buffered_order
-from .training import Fitted, SavedModule, fit, predict, project_frames, robust_standardiser
+from .training import Fitted, SavedModule, fit, predict, project_windows, robust_standardiser
 from .windows import FRAMES, last_frames
 
 
@@ -26,10 +26,18 @@ class ImageHead(SavedModule):
         self.mlp = nn.Sequential(nn.Linear(FRAMES * hidden, hidden), nn.ReLU(), nn.Dropout(dropout),
                                  nn.Linear(hidden, action_dim))
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        """frames: (B, FRAMES, dim) raw embeddings."""
-        z = self.project((frames - self.mean) / self.std)
+    def project_frames(self, embeddings: torch.Tensor) -> torch.Tensor:
+        """(..., dim) raw embeddings -> (..., hidden): standardised, then the shared projection."""
+        return self.project((embeddings - self.mean) / self.std)
+
+    def from_projections(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, FRAMES, hidden) projected frames -> (B, A) standardised action."""
         return self.mlp(z.flatten(1))
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """frames: (B, FRAMES, dim) raw embeddings. Training runs the same two steps, projecting
+        each distinct frame of a batch once (training.project_windows)."""
+        return self.from_projections(self.project_frames(frames))
 
 
 class ImageModel:
@@ -46,7 +54,7 @@ class ImageModel:
         self.order = buffered_order(frames.part_of(last_frames(windows)), buffer_parts)
 
     def _forward(self, model: ImageHead, batch: dict) -> torch.Tensor:
-        return model.mlp(project_frames(model.project, model.mean, model.std, self.frames, batch["frame_rows"]))
+        return model.from_projections(project_windows(model, self.frames, batch["frame_rows"]))
 
     def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
         torch.manual_seed(seed)

@@ -9,7 +9,7 @@ the actions chosen by each policy, and scored by the scene's own rule (the objec
 
   scripted     the scene's own noisy scripted policy: the reference, which must reproduce the
                recorded success of every episode (checked and reported)
-  headline     `HeadlinePredictor` (models/<D>/headline) on the rendered frame and measured state
+  headline     `HeadlinePolicy` (models/<D>/headline) on the rendered frame and measured state
   image_only   the headline's image head alone (frames t-2..t), de-standardised with norm.json
   state_only   the headline's state regressor alone (states t-2..t and their differences)
   mean_action  the train-split mean action of norm.json at every step: a baseline
@@ -38,7 +38,6 @@ import json
 import logging
 import math
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -143,12 +142,6 @@ def to_command(raw: np.ndarray) -> np.ndarray:
     return a
 
 
-def _push(queue: deque, item) -> None:
-    if not queue:  # an episode's first observation is its own history, as in training
-        queue.extend([item] * (queue.maxlen - 1))
-    queue.append(item)
-
-
 class MeanActionPolicy:
     """The train-split mean action at every step."""
 
@@ -166,64 +159,27 @@ class MeanActionPolicy:
 
 
 class ModelPolicy:
-    """The headline (fusion), or its image head or state regressor alone, as a batched policy
-    over several episodes stepped together (`dmlram.sources.sim.run_lockstep`): each step embeds
-    all episodes' new frames in one backbone call (on a CPU a batch of a few frames costs about
-    what one does). Per episode it keeps the history `HeadlinePredictor.step` keeps (the first
-    observation repeated as history) and computes what it computes; all three share one loaded
-    `HeadlinePredictor`."""
+    """The headline, or its image head or state regressor alone (a `dmlram.policy.HeadlinePolicy`
+    of that kind), as a rollout policy over several episodes stepped together
+    (`dmlram.sources.sim.run_lockstep`): its raw actions played as the scene's commands. Each
+    step embeds all episodes' new frames in one backbone call (on a CPU a batch of a few frames
+    costs about what one does); the kinds share one loaded set of models."""
 
-    def __init__(self, predictor, kind: str):
-        if kind not in ("headline", "image_only", "state_only"):
-            raise ValueError(kind)
-        self.p, self.kind = predictor, kind
-        self.needs_images = kind != "state_only"
-        self.embedder = predictor.embedder if self.needs_images else None
-        self.reset(1)
+    def __init__(self, policy):
+        self.policy = policy
+        self.needs_images = policy.needs_images
+        self.embedder = policy.embedder if self.needs_images else None
 
     def reset(self, episodes: int) -> None:
-        m = self.p.manifest
-        self.embeddings = [deque(maxlen=m["frames"]) for _ in range(episodes)]
-        self.states = [deque(maxlen=m["state_history"]) for _ in range(episodes)]
+        self.policy.reset(episodes)
 
     def predict(self, which: list[int], rgbs, states, embedded=None) -> np.ndarray:
-        """(len(which), A) raw actions, as `HeadlinePredictor.step` gives them (float32).
-        `embedded`: the frames' embeddings when the caller has computed them (`together`)."""
-        import torch
-
-        from .fusion import stack_inputs
-        from .windows import state_features
-
-        p = self.p
-        with torch.inference_mode():
-            image_pred = state_pred = None
-            if self.kind != "state_only":
-                if embedded is None:
-                    embedded = embed_frames(p.embedder, rgbs)
-                for row, i in enumerate(which):
-                    _push(self.embeddings[i], embedded[row])
-                image_pred = p.head(torch.stack([torch.stack(list(self.embeddings[i])) for i in which])).numpy()
-            if self.kind != "image_only":
-                for state, i in zip(states, which):
-                    _push(self.states[i], (np.asarray(state, np.float64) - p.s_mean) / p.s_std)
-                window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
-                state_pred = p.state_model.predict(state_features(window, p.manifest["state_history"]))
-            if self.kind == "headline":
-                z = p.fusion(torch.from_numpy(stack_inputs(image_pred, state_pred))).numpy()
-            else:
-                z = image_pred if self.kind == "image_only" else state_pred
-        return (np.asarray(z) * p.a_std + p.a_mean).astype(np.float32)
+        """(len(which), A) raw actions (`HeadlinePolicy.select_action`). `embedded`: the frames'
+        embeddings when the caller has computed them (`Together`)."""
+        return self.policy.select_action(rgbs, states, episodes=which, embedded=embedded)
 
     def __call__(self, which: list[int], rgbs, states, embedded=None) -> list[np.ndarray]:
         return [to_command(a) for a in self.predict(which, rgbs, states, embedded)]
-
-
-def embed_frames(embedder, rgbs):
-    """(N, dim) torch embeddings of N HxWx3 uint8 frames, in one backbone call."""
-    import torch
-
-    frames = torch.from_numpy(np.stack([np.asarray(r, np.uint8) for r in rgbs])).permute(0, 3, 1, 2)
-    return torch.from_numpy(embedder.embed(frames))
 
 
 class Together:
@@ -248,6 +204,8 @@ class Together:
 
     def __call__(self, which: list[int], rgbs, states) -> list:
         imaged = [pos for pos, j in enumerate(which) if self.policies[j // self.n].needs_images]
+        from .policy import embed_frames
+
         embedded = embed_frames(self.embedder, [rgbs[pos] for pos in imaged]) if imaged else None
         row_of = {pos: row for row, pos in enumerate(imaged)}
         out: list = [None] * len(which)
@@ -274,7 +232,7 @@ def load_policies(headline_dir, names=POLICIES) -> dict:
         raise ValueError(f"unknown policies {unknown}; expected some of {POLICIES}")
     folder = Path(headline_dir)
     out: dict = {}
-    predictor = None
+    loaded = None
     for name in names:
         if name == "scripted":
             out[name] = None
@@ -284,11 +242,11 @@ def load_policies(headline_dir, names=POLICIES) -> dict:
                 raise ContractError(f"{norm}: not found; run `dvc repro` (the export stage writes it)")
             out[name] = MeanActionPolicy(json.loads(norm.read_text()))
         else:
-            if predictor is None:
-                from .predictor import HeadlinePredictor
+            if loaded is None:
+                from .policy import HeadlinePolicy
 
-                predictor = HeadlinePredictor.load(folder)
-            out[name] = ModelPolicy(predictor, name)
+                loaded = HeadlinePolicy.from_pretrained(folder)
+            out[name] = ModelPolicy(loaded.view(name))
     return out
 
 
@@ -394,7 +352,7 @@ def rollout_dataset(dataset: str, cfg, headline_dir=None, names=POLICIES) -> tup
     results, film, seconds = run_rollouts(cfg, episodes, policies)
     notes = {
         "scripted": "the scene's own scripted noisy policy (the reference)",
-        "headline": "HeadlinePredictor: the fused image + state models",
+        "headline": "HeadlinePolicy: the fused image + state models",
         "image_only": "the headline's image head alone",
         "state_only": "the headline's state regressor alone",
         "mean_action": "the train-split mean action at every step (baseline)",

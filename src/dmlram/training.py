@@ -54,13 +54,13 @@ def robust_standardiser(store, windows, rows: np.ndarray, last_only: bool = Fals
     return torch.from_numpy(m.mean.astype(np.float32)), torch.from_numpy(std.astype(np.float32))
 
 
-def project_frames(project: nn.Module, mean: torch.Tensor, std: torch.Tensor, store,
-                   frame_rows: np.ndarray) -> torch.Tensor:
-    """(B, FRAMES * width): `project` over the standardised embeddings of each window's frames,
-    each distinct frame of the batch computed once (consecutive windows share two of three)."""
+def project_windows(model: nn.Module, store, frame_rows: np.ndarray) -> torch.Tensor:
+    """(B, FRAMES, width): `model.project_frames` (the same projection its forward applies) of
+    each window's frames, each distinct frame of the batch computed once (consecutive windows
+    share two of three)."""
     uniq, inverse = np.unique(frame_rows, return_inverse=True)
     frames = torch.from_numpy(store.take(uniq)).float()
-    return project((frames - mean) / std)[torch.from_numpy(inverse.reshape(frame_rows.shape))].flatten(1)
+    return model.project_frames(frames)[torch.from_numpy(inverse.reshape(frame_rows.shape))]
 
 
 @dataclass

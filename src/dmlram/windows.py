@@ -220,6 +220,12 @@ VECTOR_COLUMNS = ("frame_rows", "state", "target", "prev_action", "action")
 SCALAR_COLUMNS = ("episode", "step", "split", "fold")
 
 
+def raw_actions(standardised: np.ndarray, norm: dict) -> np.ndarray:
+    """Actions in raw units from the standardised scale of `norm` (the train statistics of
+    norm.json): the one inverse of the standardisation above."""
+    return np.asarray(standardised) * np.asarray(norm["action_std"]) + np.asarray(norm["action_mean"])
+
+
 @dataclass
 class Windows:
     """All window rows of one dataset, as aligned arrays (row i of each is window i)."""
@@ -242,7 +248,7 @@ class Windows:
         return self.split == split
 
     def to_raw(self, standardised: np.ndarray) -> np.ndarray:
-        return standardised * np.asarray(self.norm["action_std"]) + np.asarray(self.norm["action_mean"])
+        return raw_actions(standardised, self.norm)
 
     # the row source of a WindowStore, for windows held in memory (one part)
     def take(self, rows: np.ndarray) -> dict[str, np.ndarray]:
