@@ -47,7 +47,7 @@ def main() -> None:
                     image_pred, _ = read_preds(layout.preds_path(d, layout.image_model(b)), index)
                     model = HybridFusionModel(image_pred, state_pred, frames, windows, params.fusion, buffer)
                     inputs = [layout.image_model(b), layout.state_model(r), f"features {b}", "state window"]
-                name = f"{strategy}-{b}" if strategy == "early" else f"{strategy}-{b}+{r}"
+                name = layout.strategy_model(strategy, b, r)
                 result = crossfit(index, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
                 info = {"model": name, "strategy": strategy, "dataset": d, "inputs": inputs, "features": frames.info,
                         "fusion": params.fusion.model_dump(), "refit": result.final.summary()}

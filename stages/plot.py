@@ -33,7 +33,7 @@ def main() -> None:
     preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows, split="test")
     actual, predicted = windows.action, windows.to_raw(preds)
     names = windows.norm["action_names"]
-    title = f"{d}: headline {b}+{r}, test episodes\n{embedded_with_line({b: metrics[d]['precision'][b]})}"
+    title = f"{d}: headline {layout.pair(b, r)}, test episodes\n{embedded_with_line({b: metrics[d]['precision'][b]})}"
     pred_vs_actual(actual, predicted, names, title, out / "headline_pred_vs_actual.png")
     rows = pd.DataFrame({
         "dimension": np.repeat(np.array(names)[None], len(windows), 0).ravel(),

@@ -43,7 +43,7 @@ from torchvision.transforms import InterpolationMode
 
 from .errors import WeightsError
 from .inference import isa
-from .params import BACKBONES, backbone_architecture
+from .params import ARCHITECTURES, BACKBONES, backbone_architecture
 
 log = logging.getLogger(__name__)
 
@@ -77,25 +77,76 @@ class Preprocess:
         return F.normalize(x, list(self.mean), list(self.std))
 
 
+def _no_kwargs(input_size: int) -> dict:
+    return {}
+
+
+def _state_as_is(state: dict, input_size: int, origin: str) -> dict:
+    return state
+
+
+def _vit_kwargs(input_size: int) -> dict:
+    return {"image_size": input_size}
+
+
+def _vit_state(state: dict, input_size: int, origin: str) -> dict:
+    """ImageNet's position embeddings (224 px) interpolated to the input size."""
+    return interpolate_embeddings(input_size, 16, state) if input_size != 224 else state
+
+
+def _timm_state(state: dict, input_size: int, origin: str) -> dict:
+    return _to_timm_keys(state, origin)
+
+
+def _cut_vgg16(model: nn.Module) -> None:
+    model.classifier = model.classifier[:5]  # fc6, relu, dropout, fc7, relu
+
+
+def _cut_resnet(model: nn.Module) -> None:
+    model.fc = nn.Identity()
+
+
+def _cut_vit(model: nn.Module) -> None:
+    model.heads = nn.Identity()
+
+
+def _cut_timm(model: nn.Module) -> None:
+    model.reset_classifier(0)  # timm: the pooled features, classifier -> Identity
+
+
 @dataclass(frozen=True)
 class BackboneSpec:
+    """One backbone architecture: everything the project knows about it is in its entry of SPECS
+    (its name among params.ARCHITECTURES)."""
+
     build: Callable[..., nn.Module]  # the full ImageNet classifier
     weights: models.WeightsEnum | None  # torchvision's ImageNet weights; None: bundled with a package
-    layer: str
+    layer: str  # where the embedder cuts it (`cut`), in words
     dim: int
+    cut: Callable[[nn.Module], None]  # the classifier -> the embedder, in place
     library: str = "torchvision"
     transforms: Preprocess | None = None  # at the reference size; None: the weights enum's own
+    build_kwargs: Callable[[int], dict] = _no_kwargs  # input size -> the builder's keyword arguments
+    adapt_state: Callable[[dict, int, str], dict] = _state_as_is  # (ImageNet/file state, input size, origin)
+    channels_last: bool = True  # convolutions run faster channels-last; ViT's attention does not
+    compile_pays: bool = False  # torch.compile measured to repay its compile time (dmlram.inference)
 
 
 SPECS: dict[str, BackboneSpec] = {
-    "vgg16": BackboneSpec(models.vgg16, models.VGG16_Weights.IMAGENET1K_V1, "fc7 (classifier[4], after ReLU)", 4096),
-    "resnet": BackboneSpec(models.resnet50, models.ResNet50_Weights.IMAGENET1K_V2, "avgpool (2048, input of fc)", 2048),
-    "vit": BackboneSpec(models.vit_b_16, models.ViT_B_16_Weights.IMAGENET1K_V1, "class token after encoder LayerNorm (768)", 768),
+    "vgg16": BackboneSpec(models.vgg16, models.VGG16_Weights.IMAGENET1K_V1, "fc7 (classifier[4], after ReLU)", 4096,
+                          _cut_vgg16),
+    "resnet": BackboneSpec(models.resnet50, models.ResNet50_Weights.IMAGENET1K_V2, "avgpool (2048, input of fc)", 2048,
+                           _cut_resnet, compile_pays=True),
+    "vit": BackboneSpec(models.vit_b_16, models.ViT_B_16_Weights.IMAGENET1K_V1, "class token after encoder LayerNorm (768)", 768,
+                        _cut_vit, build_kwargs=_vit_kwargs, adapt_state=_vit_state, channels_last=False),
     "efficientnet": BackboneSpec(
         tf_efficientnet_lite0, None, "global average pool (1280, after conv_head/BN/ReLU6, input of classifier)",
-        1280, library="timm", transforms=Preprocess(256, 224, (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic"),
+        1280, _cut_timm, library="timm", transforms=Preprocess(256, 224, (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic"),
+        adapt_state=_timm_state,
     ),
 }
+if set(SPECS) != set(ARCHITECTURES):  # params validates names against ARCHITECTURES without importing torch
+    raise RuntimeError(f"backbones.SPECS {sorted(SPECS)} and params.ARCHITECTURES {sorted(ARCHITECTURES)} differ")
 
 
 def architecture(name: str) -> tuple[str, bool]:
@@ -256,16 +307,13 @@ def build_classifier(name: str, weights: ResolvedWeights, input_size: int, seed:
     """The whole ImageNet classifier (logits over 1000 classes) with these weights, frozen, in eval mode."""
     arch, _ = architecture(name)
     s = SPECS[arch]
-    kwargs = {"image_size": input_size} if arch == "vit" else {}
+    kwargs = s.build_kwargs(input_size)
     state = weights.state
     torch.manual_seed(seed)  # 'random' weights are the same for the same seed
     if state is None:
         model = s.build(**kwargs)
     else:
-        if arch == "vit" and input_size != 224:
-            state = interpolate_embeddings(input_size, 16, state)
-        elif arch == "efficientnet":
-            state = _to_timm_keys(state, weights.requested)
+        state = s.adapt_state(state, input_size, weights.requested)
         with torch.device("meta"):  # no random initialisation to throw away
             model = s.build(**kwargs)
         _load(model, state, arch, weights.requested)
@@ -274,16 +322,8 @@ def build_classifier(name: str, weights: ResolvedWeights, input_size: int, seed:
 
 def build_embedder(name: str, weights: ResolvedWeights, input_size: int, seed: int) -> nn.Module:
     """The frozen backbone, cut at its embedding layer (the module docstring names it), in eval mode."""
-    arch, _ = architecture(name)
     model = build_classifier(name, weights, input_size, seed)
-    if arch == "vgg16":
-        model.classifier = model.classifier[:5]  # fc6, relu, dropout, fc7, relu
-    elif arch == "resnet":
-        model.fc = nn.Identity()
-    elif arch == "vit":
-        model.heads = nn.Identity()
-    else:
-        model.reset_classifier(0)  # timm: the pooled features, classifier -> Identity
+    spec(name).cut(model)
     model.eval().requires_grad_(False)
     return model
 

@@ -25,7 +25,7 @@ class Embedder:
         self.preprocess = preprocess_for(name, input_size)
         self.arch = architecture(name)[0]
         model, self.batchnorm_folded = fold_batchnorm(build_embedder(name, self.weights, self.preprocess.crop, seed))
-        self.memory_format = torch.contiguous_format if self.arch == "vit" else torch.channels_last
+        self.memory_format = torch.channels_last if spec(name).channels_last else torch.contiguous_format
         self.model = model.to(self.device, self.dtype, memory_format=self.memory_format)
         self._run = self.model
         self.compiled, self.compile_reason = False, "not asked (Embedder.prepare)"

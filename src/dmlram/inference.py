@@ -30,9 +30,8 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 log = logging.getLogger(__name__)
 
-# Architectures torch.compile was measured to speed up (see the module docstring).
-COMPILE_PAYS = ("resnet",)
-# Compile costs ~30-55 s on 2 cores (warm/cold inductor cache) and saves ~0.0055 s per GFLOP of
+# Which architectures torch.compile was measured to speed up is each one's `compile_pays`
+# (backbones.SPECS; see the module docstring). Compile costs ~30-55 s on 2 cores (warm/cold inductor cache) and saves ~0.0055 s per GFLOP of
 # ResNet work (61 -> 92 GFLOP/s): it pays off from ~10 TFLOP of embedding work, i.e. ~1,200
 # frames at 224 px or ~15,000 at 64 px. Below that the eager model is faster end to end.
 COMPILE_BREAK_EVEN_GFLOP = 10_000.0
@@ -111,7 +110,9 @@ def should_compile(arch: str, requested: str, work_gflop: Callable[[], float]) -
         return False, why
     if requested == "always":
         return True, "image.compile: always"
-    if arch not in COMPILE_PAYS:
+    from .backbones import SPECS
+
+    if not SPECS[arch].compile_pays:
         return False, f"torch.compile was not measured to speed up {arch}"
     work = work_gflop()
     if work < COMPILE_BREAK_EVEN_GFLOP:

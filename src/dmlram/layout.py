@@ -48,6 +48,11 @@ def pair(backbone: str, regressor: str) -> str:
     return f"{backbone}+{regressor}"
 
 
+def strategy_model(strategy: str, backbone: str, regressor: str) -> str:
+    """A fusion strategy's model id: early reads no regressor's predictions, hybrid does."""
+    return f"{strategy}-{backbone}" if strategy == "early" else f"{strategy}-{pair(backbone, regressor)}"
+
+
 def image_dir(dataset: str) -> Path:
     """Every image head of a dataset, written by one stage (train_image@D): image-B.parquet
     (predictions) and image-B.pt (the refit head)."""

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import layout
 from .metrics import Scored, bootstrap_draws, paired, score_errors
 from .params import RANDOM_SUFFIX, backbone_architecture
 
@@ -68,10 +69,10 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
     }
 
     b, r = headline
-    pair = f"{b}+{r}"
+    pair = layout.pair(b, r)
     head = scored["fusion"][pair]
     best_base = min(BASELINES, key=lambda k: result["baseline"][k]["mse"])
-    inputs = {f"image-{b}": scored["image"][b], f"state-{r}": scored["state"][r]}
+    inputs = {layout.image_model(b): scored["image"][b], layout.state_model(r): scored["state"][r]}
     best_input = min(inputs, key=lambda m: inputs[m].scores["mse"])
     result["headline"] = {
         "pair": pair,
@@ -91,8 +92,8 @@ def compare_strategies(scored: dict[str, dict[str, Scored]], headline, draws, ci
     the backbone's features and the state window) and hybrid, scored, and each paired against
     late and against the better of the pair's two single models."""
     b, r = headline
-    by_strategy = {"late": scored["fusion"][f"{b}+{r}"], **scored["strategies"].get(b, {})}
-    singles = {f"image-{b}": scored["image"][b], f"state-{r}": scored["state"][r]}
+    by_strategy = {"late": scored["fusion"][layout.pair(b, r)], **scored["strategies"].get(b, {})}
+    singles = {layout.image_model(b): scored["image"][b], layout.state_model(r): scored["state"][r]}
     best_single = min(singles, key=lambda m: singles[m].scores["mse"])
     comparison = {}
     for s, x in by_strategy.items():
@@ -114,9 +115,9 @@ def pretraining_ablation(scored: dict[str, dict[str, Scored]], draws, ci, *, reg
         if forced_random or random_name not in scored["image"]:
             continue
         rows = {"image": (scored["image"][name], scored["image"][random_name])}
-        if f"{name}+{regressor}" in scored["fusion"] and f"{random_name}+{regressor}" in scored["fusion"]:
-            rows[f"fusion with {regressor}"] = (scored["fusion"][f"{name}+{regressor}"],
-                                                scored["fusion"][f"{random_name}+{regressor}"])
+        pretrained, random_twin = layout.pair(name, regressor), layout.pair(random_name, regressor)
+        if pretrained in scored["fusion"] and random_twin in scored["fusion"]:
+            rows[f"fusion with {regressor}"] = (scored["fusion"][pretrained], scored["fusion"][random_twin])
         out[arch] = {}
         for label, (pre, rnd) in rows.items():
             diff = paired(pre, rnd, draws, ci)
@@ -137,7 +138,8 @@ def compact_summary(result: dict) -> dict:
     paired differences (negative = the headline is better) with their intervals."""
     h = result["headline"]
     fused = result["fusion"][h["pair"]]
-    singles = {f"image-{m}": v for m, v in result["image"].items()} | {f"state-{m}": v for m, v in result["state"].items()}
+    singles = ({layout.image_model(m): v for m, v in result["image"].items()}
+               | {layout.state_model(m): v for m, v in result["state"].items()})
 
     def diff(d: dict, label: str) -> dict:
         return {"vs": d[label], "mse_diff": d["mse_difference"], "lo": d["ci95"][0], "hi": d["ci95"][1]}
