@@ -146,9 +146,22 @@ def test_ray_and_local_featurize_agree_bit_for_bit_and_float16_halves_the_files(
 
 
 def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(raw_two_parts, tmp_path, monkeypatch, on_ray):
+    import dmlram.featurize
+
     featurize_local_as_an_actor(raw_two_parts, tmp_path / "clean", JOB)
     marker = tmp_path / "died"
-    monkeypatch.setenv("DMLRAM_FAULT_ONCE", str(marker))  # the actor exits on its first batch, once
+
+    class DiesOnce(dmlram.featurize.EmbedActor):
+        """The production actor, except that the first one to get a batch exits at once (a
+        local class: Ray pickles it by value, so its workers need not import this module)."""
+
+        def __call__(self, parts):
+            if not marker.exists():
+                marker.write_text(str(os.getpid()))
+                os._exit(1)
+            return super().__call__(parts)
+
+    monkeypatch.setattr(dmlram.featurize, "EmbedActor", DiesOnce)
     featurize(raw_two_parts, tmp_path / "faulty", JOB, engine="ray")
     assert marker.exists()  # it did die
     a, _, keys_a = read_features(tmp_path / "faulty")

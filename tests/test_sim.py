@@ -22,13 +22,16 @@ def digest(episodes) -> str:
     return h.hexdigest()
 
 
-def test_same_seed_same_bytes_in_one_or_two_processes():
+def test_same_seed_same_bytes():
+    # (in other processes too: tests/test_scale.py compares fetch's worker-made parts with one process)
     one = digest(iter_sim_episodes(cfg("bridge", 2, max_steps=8)))
     again = digest(iter_sim_episodes(cfg("bridge", 2, max_steps=8)))
-    parallel = digest(iter_sim_episodes(cfg("bridge", 2, max_steps=8), workers=2))
     other_seed = digest(iter_sim_episodes(cfg("bridge", 2, max_steps=8, seed=4)))
-    assert one == again == parallel
+    assert one == again
     assert one != other_seed
+    # an episode's bytes depend on its index only, not on where a run starts (a part's first episode)
+    assert digest(iter_sim_episodes(cfg("bridge", 2, max_steps=8), start=1)) == digest(
+        iter_sim_episodes(cfg("bridge", 3, max_steps=8), start=1, stop=2))
 
 
 def test_episode_shapes_and_action_convention():
@@ -44,7 +47,7 @@ def test_scripted_policy_really_grasps_and_lifts():
     # Real friction grasps (no constraint): stated floors, measured 100% (bridge) and 70-90% (kuka)
     # over 40 episodes at seed 0.
     for scene, floor in (("bridge", 0.8), ("kuka", 0.5)):
-        eps = list(iter_sim_episodes(cfg(scene, 6), workers=2))
+        eps = list(iter_sim_episodes(cfg(scene, 6)))
         rate = np.mean([ep.info["success"] for ep in eps])
         assert rate >= floor, f"{scene}: grasp success {rate:.2f} below {floor}"
         lifted = [ep.info["lift_m"] for ep in eps if ep.info["success"]]
@@ -61,7 +64,7 @@ def gripper_axis(state) -> np.ndarray:
 
 def test_scripted_policy_tilts_the_wrist_and_grasps_level():
     for scene in ("kuka", "bridge"):
-        eps = list(iter_sim_episodes(cfg(scene, 3), workers=2))
+        eps = list(iter_sim_episodes(cfg(scene, 3)))
         action = np.concatenate([ep.action for ep in eps])
         std = action.std(axis=0)
         assert (std > 1e-4).all(), f"{scene}: an action dimension is constant: {std}"
@@ -78,7 +81,7 @@ def test_scripted_policy_tilts_the_wrist_and_grasps_level():
             assert at_close < 0.04, f"{scene}: gripper {at_close:.3f} rad off top-down at the grasp"
 
         # without noise the tilt is still there, and leans toward where the arm is going
-        eps = list(iter_sim_episodes(cfg(scene, 2, action_noise=0.0), workers=2))
+        eps = list(iter_sim_episodes(cfg(scene, 2, action_noise=0.0)))
         action = np.concatenate([ep.action for ep in eps])
         assert action[:, 3:5].std(axis=0).min() > 0.01, f"{scene}: no deterministic tilt"
         cos = []

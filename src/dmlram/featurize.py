@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import threading
 import time
 from collections.abc import Iterable, Iterator
@@ -261,14 +260,10 @@ class EmbedActor:
             self.on_gpu = self.embedder.device.type == "cuda"
         except DmlramError as exc:
             self.error = exc
-        self.fault = os.environ.get("DMLRAM_FAULT_ONCE")  # tests: die once, mid-run, to check the retry
 
     def __call__(self, parts: dict) -> Iterator[dict]:
         if self.error is not None:
             raise self.error
-        if self.fault and not os.path.exists(self.fault):
-            Path(self.fault).write_text(str(os.getpid()))
-            os._exit(1)
         items = [{"path": p, "first_row": r} for p, r in zip(parts["path"], parts["first_row"])]
         held: list[tuple] = []
         batches = decoded_parts(items, self.batch_size)
@@ -308,14 +303,13 @@ def _embed_ray(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tu
     per_node = min(cpus, MAX_CPU_ACTORS_PER_NODE)
     threads = cpus // per_node
     pool = ray.data.ActorPoolStrategy(size=gpus or nodes * per_node)
-    env = {k: os.environ[k] for k in ("DMLRAM_FAULT_ONCE",) if k in os.environ}
     # the parts are listed, not globbed: ray.data.read_parquet costs seconds of file listing and
     # metadata reads per run here
     parts = _part_list(raw_dir, meta)
     ds = ray.data.from_items(parts, override_num_blocks=len(parts))
     ds = ds.map_batches(EmbedActor, fn_constructor_kwargs={"job": job, "frames": meta["steps"], "threads": threads},
                         batch_size=1, batch_format="numpy", compute=pool, num_cpus=1 if gpus else threads,
-                        num_gpus=1 if gpus else None, **({"runtime_env": {"env_vars": env}} if env else {}))
+                        num_gpus=1 if gpus else None)
     descriptions = set()
     with progress(total=meta["steps"], desc=f"featurize {meta['dataset']}/{job.backbone} (ray)", unit="frame") as bar:
         try:

@@ -39,7 +39,6 @@ so that a policy can act on all of them in one batch.
 from __future__ import annotations
 
 import math
-import multiprocessing
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
@@ -546,14 +545,6 @@ def sim_meta(name: str, cfg) -> dict:
     }
 
 
-_worker_scene: Scene | None = None
-
-
-def _init_worker(scene: str, image_size: int, max_steps: int, action_noise: float) -> None:
-    global _worker_scene
-    _worker_scene = Scene(scene, image_size, max_steps, action_noise)
-
-
 def episode_rng(seed: int, index: int) -> np.random.Generator:
     """The stream that seeds episode `index` of a sim dataset with `seed`."""
     return np.random.default_rng([seed, index])
@@ -569,25 +560,14 @@ def parse_source_id(sid: str) -> tuple[str, int, int]:
     return scene, int(seed), int(index)
 
 
-def _run_one(args: tuple[int, int, str]) -> Episode:
-    seed, index, scene = args
-    ep = _worker_scene.run_episode(episode_rng(seed, index))
-    ep.source_id = source_id(scene, seed, index)
-    return ep
-
-
-def iter_sim_episodes(cfg, workers: int = 1, start: int = 0, stop: int | None = None) -> Iterator[Episode]:
-    """Episodes start..stop-1 (default: all) in index order. Each depends only on (seed, index),
-    so running them in `workers` processes, or in parts on many machines, gives the same bytes."""
-    init = (cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise)
-    jobs = [(cfg.seed, i, cfg.scene) for i in range(start, cfg.episodes if stop is None else stop)]
-    if workers <= 1:
-        _init_worker(*init)
-        try:
-            yield from map(_run_one, jobs)
-        finally:
-            _worker_scene.close()
-        return
-    ctx = multiprocessing.get_context("spawn")  # fork would copy a live PyBullet client
-    with ctx.Pool(workers, initializer=_init_worker, initargs=init) as pool:
-        yield from pool.imap(_run_one, jobs)
+def iter_sim_episodes(cfg, start: int = 0, stop: int | None = None) -> Iterator[Episode]:
+    """Episodes start..stop-1 (default: all) in index order, in this process. Each depends only
+    on (seed, index), so fetch's parts made by other processes or machines give the same bytes."""
+    scene = Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise)
+    try:
+        for index in range(start, cfg.episodes if stop is None else stop):
+            episode = scene.run_episode(episode_rng(cfg.seed, index))
+            episode.source_id = source_id(cfg.scene, cfg.seed, index)
+            yield episode
+    finally:
+        scene.close()
