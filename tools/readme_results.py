@@ -1,0 +1,91 @@
+"""README's results table, made from the committed outputs (metrics/*.json), so that a number in
+README is always what `dvc repro` wrote.
+
+    python tools/readme_results.py            # rewrite the table in README.md
+    python tools/readme_results.py --check    # exit 1 if README's table differs (tests run this)
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+START, END = "<!-- results: tools/readme_results.py -->", "<!-- /results -->"
+
+
+def interval(block: dict) -> str:
+    lo, hi = block["ci95"]["mse"]
+    return f"{block['mse']:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def diff(block: dict) -> str:
+    return f"{block['mse_diff']:+.3f} [{block['lo']:+.3f}, {block['hi']:+.3f}]"
+
+
+def weights(metrics: dict, backbone: str) -> str:
+    return "ImageNet" if metrics["weights"][backbone] == "imagenet" else "random weights"
+
+
+def best(models: dict) -> str:
+    return min(models, key=lambda name: models[name]["mse"])
+
+
+def table(root: Path = ROOT) -> str:
+    metrics = json.loads((root / "metrics/metrics.json").read_text())
+    summary = json.loads((root / "metrics/summary.json").read_text())
+    datasets = [d for d in summary if d != "headline"]
+    backbone, regressor = summary["headline"].split("+")
+    rows = {}
+
+    def add(label, cell):
+        rows.setdefault(label, []).append(cell)
+
+    for d in datasets:
+        m, s = metrics[d], summary[d]
+        rollouts = json.loads((root / f"metrics/rollouts/{d}.json").read_text())[d]
+        add("test episodes (windows)", f"{m['test']['episodes']} ({m['test']['rows']})")
+        for name in ("mean", "previous_action"):
+            add(f"baseline: {name.replace('_', ' ')}", interval(m["baseline"][name]))
+        image = best(m["image"])
+        add("best image model", f"{image} ({weights(m, image)}): {interval(m['image'][image])}")
+        add(f"state: {regressor}", interval(m["state"][regressor]))
+        add(f"**headline {summary['headline']}** ({backbone}: {weights(m, backbone)})", f"**{interval(m['fusion'][summary['headline']])}**")
+        add(f"headline minus {s['headline_vs_input']['vs']} (paired)", diff(s["headline_vs_input"]))
+        pair = best(m["fusion"])
+        add("best pair", f"{pair}: {interval(m['fusion'][pair])}")
+        policies = ("scripted", "headline", "state_only")
+        add("closed loop: successes of scripted / headline / state only",
+            " / ".join(str(rollouts[p]["successes"]) for p in policies) + f" of {rollouts['headline']['episodes']} episodes")
+    lines = [f"| test MSE (standardised actions), 95% interval over test episodes | {' | '.join(datasets)} |",
+             "|---|" + "---|" * len(datasets)]
+    lines += [f"| {label} | {' | '.join(cells)} |" for label, cells in rows.items()]
+    return "\n".join(lines)
+
+
+def replaced(readme: str, new_table: str) -> str:
+    if START not in readme or END not in readme:
+        raise SystemExit(f"{README}: the markers {START} ... {END} are missing; put them where the table goes")
+    head, rest = readme.split(START, 1)
+    _, tail = rest.split(END, 1)
+    return f"{head}{START}\n{new_table}\n{END}{tail}"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--check", action="store_true", help="only check that README's table is up to date")
+    args = parser.parse_args()
+    readme = README.read_text()
+    want = replaced(readme, table())
+    if args.check:
+        if want != readme:
+            print(f"{README}: the results table differs from metrics/; run `python tools/readme_results.py`", file=sys.stderr)
+            return 1
+        return 0
+    README.write_text(want)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
