@@ -57,11 +57,12 @@ window:
   folds: 4                      # K-fold by episode on train, for out-of-fold predictions
 
 image:
-  # backbones featurized and trained (Tables II and V). efficientnet (EfficientNet-Lite0) has
-  # ImageNet weights bundled in its wheel, so it is pre-trained offline; <arch>_random is the
+  # backbones featurized and trained (Tables II and V). efficientnet_lite2 (EfficientNet-Lite2;
+  # `efficientnet` is Lite0) has ImageNet weights bundled in its wheel, so it is pre-trained
+  # offline, unlike vgg16, resnet and vit without torchvision's files; <arch>_random is the
   # pretraining ablation: the same architecture with random weights ("Does pre-training help?")
-  compare: [vgg16, resnet, vit, efficientnet, efficientnet_random]
-  backbone: vgg16               # the headline pair's backbone (must be in compare)
+  compare: [vgg16, resnet, vit, efficientnet_lite2, efficientnet_lite2_random]
+  backbone: efficientnet_lite2  # the headline pair's backbone (must be in compare): pre-trained offline
   weights: auto                 # auto | imagenet | random | path/to/state_dict.pth
   precision: auto               # auto | fp32 | bf16 (auto: bf16 where the hardware has it)
   device: auto                  # auto | cpu | cuda
@@ -71,6 +72,7 @@ image:
     resnet: 64
     vit: 64
     efficientnet: 96            # the smallest size at which ImageNet photos are still classified right
+    efficientnet_lite2: 96      # likewise (at 64 its espresso is a cup; tests/test_imagenet_weights.py)
   batch_size: 32
   feature_dtype: float32        # float32 | float16: how features are stored (float16 halves disk and memory; full datasets)
   # the models that train on features (image head, early and hybrid fusion) read them part by part:

@@ -237,6 +237,8 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert out["scripted"]["reproduces_recorded"]
     assert {r["source_id"]: r["success"] for r in out["scripted"]["per_episode"]} == recorded
     assert all(r["steps"] == 12 for r in out["headline"]["per_episode"])  # a learned policy plays the budget
+    paired = out["headline"]["paired"]  # McNemar on the same initial conditions
+    assert set(paired) == {"vs_state_only", "vs_image_only"} and all(c["episodes"] == len(test_eps) for c in paired.values())
     assert (repo / "plots/tiny/rollouts.png").stat().st_size > 5000
     timing = json.loads((repo / "metrics/timing/rollout@tiny.json").read_text())
     assert set(timing["rollout_s"]) == {"scripted", "learned"} and timing["episodes"] == len(test_eps)

@@ -60,8 +60,24 @@ def test_compact_summary_names_best_models_and_stays_small():
     assert summary["headline"]["pair"] == "vgg16+rf" and summary["best_pair"]["name"] == "vit+rf"
     assert summary["best_single"]["name"] == "image-vit" and summary["best_baseline"]["name"] == "mean"
     assert summary["headline_vs_input"]["vs"] == "state-rf"  # the better of the headline's own two inputs
+    assert summary["headline"]["weights"] == "random"  # what `dvc metrics show` prints beside the headline
     leaves = [v for group in summary.values() for v in group.values()]
     assert len(leaves) <= 25 and all(isinstance(v, (str, float)) for v in leaves)
+
+
+def test_every_table_row_of_a_random_weight_model_says_so():
+    w = synthetic_windows()
+    t = w.target
+    preds = {"image": {"efficientnet": noisy(t, 0.3, 1), "vgg16": noisy(t, 0.5, 2)}, "state": {"rf": noisy(t, 0.4, 3)},
+             "fusion": {"efficientnet+rf": noisy(t, 0.2, 4), "vgg16+rf": noisy(t, 0.35, 5)}}
+    result = evaluate_dataset(w, preds, weights={"efficientnet": "imagenet", "vgg16": "random"},
+                              headline=("efficientnet", "rf"), n_boot=100, ci=0.95, seed=0)
+    rows = [line for line in tables_markdown({"d": result}, {"d": "bridge"}, {"tables": {}}).splitlines()
+            if line.startswith("| ")]
+    assert any(r.startswith("| vgg16 (random weights) |") for r in rows)
+    assert any(r.startswith("| vgg16+rf (random weights) |") for r in rows)
+    assert any(r.startswith("| efficientnet |") for r in rows) and any(r.startswith("| efficientnet+rf |") for r in rows)
+    assert not any(r.startswith(("| vgg16 |", "| vgg16+rf |")) for r in rows)
 
 
 def test_scoring_the_test_rows_one_model_at_a_time_gives_the_same_numbers():

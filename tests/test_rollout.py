@@ -93,6 +93,31 @@ def test_gripper_threshold_and_summary():
     assert out["final_distance_m"]["median"] == 0.03 and out["reproduces_recorded"] and out["mismatches"] == []
 
 
+def test_a_scripted_replay_that_misses_the_recorded_outcome_stops_the_stage():
+    from dmlram.errors import ContractError
+    from dmlram.rollout import check_scripted, summarize
+
+    rows = [{"source_id": f"s{i}", "success": s, "steps_to_success": None, "final_distance_m": 0.1, "recorded_success": r}
+            for i, (s, r) in enumerate([(True, True), (False, True), (False, False)])]
+    with pytest.raises(ContractError, match=r"d: replaying the scripted policy .* on 1 of 3 test episodes \(s1\).*fetch@d"):
+        check_scripted("d", summarize(rows))
+    check_scripted("d", summarize([{**r, "recorded_success": r["success"]} for r in rows]))  # reproduced: silent
+
+
+def test_mcnemar_pairs_policies_on_the_same_conditions():
+    from dmlram.rollout import mcnemar
+
+    def rows(successes):
+        return [{"source_id": f"s{i}", "success": bool(s)} for i, s in enumerate(successes)]
+
+    a, b = rows([1] * 9 + [0] * 3 + [1] * 8), rows([0] * 9 + [0] * 3 + [1] * 8)
+    out = mcnemar(a, b)
+    assert (out["both"], out["only_first"], out["only_second"], out["neither"]) == (8, 9, 0, 3)
+    assert out["mcnemar_exact_p"] == round(2 * 0.5 ** 9, 4) and out["success_difference"] == 0.45
+    assert mcnemar(a, a)["mcnemar_exact_p"] == 1.0  # no discordant episode: no evidence either way
+    assert mcnemar(a, list(reversed(b)))["episodes"] == 20  # matched by source_id, not by position
+
+
 def test_a_non_sim_dataset_gets_files_saying_rollouts_are_not_available(tmp_path):
     from dmlram.rollout import write_unavailable
 

@@ -19,7 +19,7 @@ from .errors import ParamsError
 
 # Backbone architectures (dmlram.backbones documents each). `<arch>_random` is the pretraining
 # ablation: the same architecture with seeded random weights, whatever image.weights says.
-ARCHITECTURES = ("vgg16", "resnet", "vit", "efficientnet")
+ARCHITECTURES = ("vgg16", "resnet", "vit", "efficientnet", "efficientnet_lite2")
 RANDOM_SUFFIX = "_random"
 BACKBONES = ARCHITECTURES + tuple(a + RANDOM_SUFFIX for a in ARCHITECTURES)
 REGRESSORS = ("rf", "sgd")

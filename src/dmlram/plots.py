@@ -85,8 +85,9 @@ def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str |
         yerr = np.abs(np.vstack([values - ci[:, 0], ci[:, 1] - values]))
         bars = ax.bar(range(len(models)), values, yerr=yerr, capsize=3,
                       color=[colours(i % 10) for i in range(len(models))])
+        weights = result.get("weights", {})
         for bar, model in zip(bars, models):
-            if "_random" in model:  # the pretraining ablation: same architecture, random weights
+            if weights.get(model.split("+", 1)[0]) == "random":  # random-weight features (an ablation twin, or no ImageNet file)
                 bar.set_hatch("//")
         if headline in models:
             bars[models.index(headline)].set_edgecolor("black")
@@ -103,7 +104,7 @@ def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str |
     weights = ", ".join(f"{b}: {w}" for b, w in result.get("weights", {}).items())
     title = f"{FIGURES[group][1]} on {dataset} (test episodes, 95% bootstrap CI)"
     if weights and group in ("image", "fusion"):
-        title += f"\nbackbone weights: {weights}; hatched = the same architecture with random weights"
+        title += f"\nbackbone weights: {weights}; hatched = random-weight features"
     if result.get("precision") and group != "state":
         title += f"\n{embedded_with_line(result['precision'])}"
     fig.suptitle(title, fontsize=10)

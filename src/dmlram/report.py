@@ -147,6 +147,7 @@ def compact_summary(result: dict) -> dict:
     return {
         "headline": {"pair": h["pair"], "mse": fused["mse"], "mse_lo": fused["ci95"]["mse"][0],
                      "mse_hi": fused["ci95"]["mse"][1], "mae": fused["mae"], "rmse": fused["rmse"],
+                     "weights": h["weights"],
                      **({"embedded_with": h["embedded_with"]} if "embedded_with" in h else {})},
         "best_baseline": _best(result["baseline"]),
         "best_single": _best(singles),
@@ -154,6 +155,11 @@ def compact_summary(result: dict) -> dict:
         "headline_vs_baseline": diff(h["vs_best_baseline"], "baseline"),
         "headline_vs_input": diff(h["vs_best_input"], "model"),
     }
+
+
+def random_features(model: str, weights: dict) -> bool:
+    """Whether a table row's model (a backbone B, or a pair B+R) sees random-weight features."""
+    return weights.get(model.split("+", 1)[0]) == "random"
 
 
 def _fmt(x: float) -> str:
@@ -196,7 +202,8 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) ->
                 ref = paper.get(twin, {}).get(group, {}).get(model)
                 ref_cells = [_fmt(v) for v in ref] if ref else ["-", "-", "-"]
                 ci = m["ci95"]["mse"]
-                lines.append(f"| {model} | {_fmt(m['mse'])} | [{_fmt(ci[0])}, {_fmt(ci[1])}] | {_fmt(m['mae'])} | "
+                label = f"{model} (random weights)" if random_features(model, result["weights"]) else model
+                lines.append(f"| {label} | {_fmt(m['mse'])} | [{_fmt(ci[0])}, {_fmt(ci[1])}] | {_fmt(m['mae'])} | "
                              f"{_fmt(m['rmse'])} | " + " | ".join(ref_cells) + " |")
             lines.append("")
         lines += pretraining_markdown(result.get("pretraining", {}))

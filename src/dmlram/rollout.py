@@ -360,9 +360,43 @@ def rollout_dataset(dataset: str, cfg, headline_dir=None, names=POLICIES) -> tup
     out = {}
     for name, rows in results.items():
         out[name] = {"policy": notes[name], "max_steps": cfg.max_steps, **summarize(rows)}
-        if name != "scripted":
+        if name == "scripted":
+            check_scripted(dataset, out[name])
+        else:
             out[name]["gripper"] = f"open (1) if predicted >= {GRIPPER_THRESHOLD} else closed (0)"
+    if "headline" in results:  # the same initial conditions for every policy: paired
+        out["headline"]["paired"] = {f"vs_{other}": mcnemar(results["headline"], results[other])
+                                     for other in ("state_only", "image_only") if other in results}
     return {dataset: out}, film, seconds
+
+
+def check_scripted(dataset: str, summary: dict) -> None:
+    """The replayed scripted policy must reach fetch's recorded outcome on every episode: if it
+    does not, the closed loop no longer replays the episodes (scene code, physics or seeds moved
+    since fetch) and every learned policy's number would be measured in a different world."""
+    if summary.get("reproduces_recorded", True):
+        return
+    raise ContractError(
+        f"{dataset}: replaying the scripted policy does not reproduce fetch's recorded success on "
+        f"{len(summary['mismatches'])} of {summary['episodes']} test episodes ({', '.join(summary['mismatches'][:5])}); "
+        f"the simulation changed since fetch: re-fetch with `dvc repro --force fetch@{dataset}`, then `dvc repro`")
+
+
+def mcnemar(a_rows: list[dict], b_rows: list[dict]) -> dict:
+    """Success of two policies from the same initial conditions, paired: McNemar's exact test
+    (two-sided binomial test on the discordant episodes: only a succeeded vs only b did)."""
+    from scipy.stats import binomtest
+
+    by_id = {r["source_id"]: r["success"] for r in b_rows}
+    pairs = [(r["success"], by_id[r["source_id"]]) for r in a_rows if r["source_id"] in by_id]
+    only_a = sum(a and not b for a, b in pairs)
+    only_b = sum(b and not a for a, b in pairs)
+    discordant = only_a + only_b
+    p = binomtest(only_a, discordant, 0.5).pvalue if discordant else 1.0
+    return {"episodes": len(pairs), "both": sum(a and b for a, b in pairs), "only_first": only_a,
+            "only_second": only_b, "neither": sum(not a and not b for a, b in pairs),
+            "success_difference": round((only_a - only_b) / len(pairs), 4) if pairs else None,
+            "mcnemar_exact_p": round(float(p), 4)}
 
 
 def write_rollouts(dataset: str, result: dict, film: dict | None, json_path=None, png_path=None) -> None:
