@@ -28,12 +28,12 @@ def r2(y: np.ndarray, pred: np.ndarray) -> float:
 
 
 def probe(x_train, y_train, x_test, y_test) -> list[float]:
-    """R^2 per target of a ridge probe (alpha by leave-one-out on train) on standardised features."""
+    """R^2 per target of a ridge probe (alpha from 0.1 to 1e6 by leave-one-out on train) on standardised features."""
     from sklearn.linear_model import RidgeCV
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
-    model = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-1, 4, 11)))
+    model = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-1, 6, 15)))
     model.fit(x_train, y_train)
     pred = model.predict(x_test)
     return [r2(y_test[:, j], pred[:, j]) for j in range(y_test.shape[1])]

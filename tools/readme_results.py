@@ -55,9 +55,17 @@ def table(root: Path = ROOT) -> str:
         add(f"headline minus {s['headline_vs_input']['vs']} (paired)", diff(s["headline_vs_input"]))
         pair = best(m["fusion"])
         add("best pair", f"{pair}: {interval(m['fusion'][pair])}")
+        ablation = m.get("pretraining", {}).get(backbone, {}).get("image")
+        if ablation:
+            lo, hi = ablation["ci95"]
+            add(f"{backbone} image model, ImageNet minus random weights (paired)",
+                f"{ablation['pretrained_minus_random']:+.3f} [{lo:+.3f}, {hi:+.3f}]")
         policies = ("scripted", "headline", "state_only")
         add("closed loop: successes of scripted / headline / state only",
             " / ".join(str(rollouts[p]["successes"]) for p in policies) + f" of {rollouts['headline']['episodes']} episodes")
+        paired = rollouts["headline"].get("paired", {}).get("vs_state_only")
+        if paired:
+            add("closed loop: headline vs state only, McNemar exact p", f"{paired['mcnemar_exact_p']:.2f}")
     lines = [f"| test MSE (standardised actions), 95% interval over test episodes | {' | '.join(datasets)} |",
              "|---|" + "---|" * len(datasets)]
     lines += [f"| {label} | {' | '.join(cells)} |" for label, cells in rows.items()]
