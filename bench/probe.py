@@ -28,14 +28,16 @@ def r2(y: np.ndarray, pred: np.ndarray) -> float:
 
 
 def probe(x_train, y_train, x_test, y_test) -> list[float]:
-    """R^2 per target of a ridge probe (alpha from 0.1 to 1e6 by leave-one-out on train) on standardised features."""
+    """R^2 per target of a ridge probe (alpha from 0.1 to 1e6 by leave-one-out on train) on
+    features standardised with train statistics, each std floored at a tenth of the median (as
+    the models' own standardiser: a near-constant column, e.g. a dead unit, would otherwise blow
+    up on new frames)."""
     from sklearn.linear_model import RidgeCV
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
 
-    model = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-1, 6, 15)))
-    model.fit(x_train, y_train)
-    pred = model.predict(x_test)
+    mean, std = x_train.mean(0), x_train.std(0)
+    std = np.maximum(std, 0.1 * max(float(np.median(std)), 1e-8))
+    model = RidgeCV(alphas=np.logspace(-1, 6, 15)).fit((x_train - mean) / std, y_train)
+    pred = model.predict((x_test - mean) / std)
     return [r2(y_test[:, j], pred[:, j]) for j in range(y_test.shape[1])]
 
 
