@@ -38,9 +38,12 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 # one worker per core; tests sharing an expensive fixture stay in one worker (tests/conftest.py),
-# and pytest-randomly shuffles the order every run (it prints its seed; `--randomly-seed=N` repeats an order)
+# and pytest-randomly shuffles the order every run: the seed is printed, `TEST_SEED=N make test`
+# repeats that order
 test: lint
-	$(BIN)/python -m pytest -q -n auto --dist loadgroup --durations=25
+	@seed=$${TEST_SEED:-$$($(BIN)/python -c 'import random; print(random.randrange(10**6))')}; \
+	echo "test order: pytest-randomly seed $$seed (TEST_SEED=$$seed make test repeats it)"; \
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup --durations=25 -p randomly --randomly-seed=$$seed
 
 bench: $(STAMP)
 	$(BIN)/python bench/featurize.py
