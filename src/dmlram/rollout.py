@@ -203,9 +203,9 @@ class Together:
             policy.reset(self.n)
 
     def __call__(self, which: list[int], rgbs, states) -> list:
-        imaged = [pos for pos, j in enumerate(which) if self.policies[j // self.n].needs_images]
         from .policy import embed_frames
 
+        imaged = [pos for pos, j in enumerate(which) if self.policies[j // self.n].needs_images]
         embedded = embed_frames(self.embedder, [rgbs[pos] for pos in imaged]) if imaged else None
         row_of = {pos: row for row, pos in enumerate(imaged)}
         out: list = [None] * len(which)
