@@ -368,7 +368,8 @@ def commit_all(repo, message: str) -> None:
 @pytest.fixture(scope="module")
 def shared(project, tmp_path_factory):
     """A copy of the project with its results committed, a DVC remote (a local folder) set as
-    default and pushed, and a bare git repository as `origin`: how a team shares one."""
+    default and pushed, and a bare git repository as `origin`: how a team shares one.
+    (repo, origin, {path: its bytes as pushed} for the PUSHED outputs)."""
     repo = tmp_path_factory.mktemp("shared") / "project"
     shutil.copytree(project[0], repo, symlinks=True)
     assert stages_run(run(["dvc", "repro"], repo).stdout) == set()  # the copy is up to date
@@ -380,20 +381,25 @@ def shared(project, tmp_path_factory):
     run(["git", "init", "-q", "--bare", str(origin)], repo)
     run(["git", "remote", "add", "origin", str(origin)], repo)
     run("git push -q origin HEAD:main", repo)
-    return repo, origin
+    return repo, origin, {path: (repo / path).read_bytes() for path in PUSHED}
+
+
+# outputs the fresh clone compares with what was pushed (the workspace itself may have moved on:
+# an experiment run in it rewrites the exported headline)
+PUSHED = ("data/features/tiny/vit/part-00000.parquet", "data/fusion/tiny/fusion-resnet+rf.parquet",
+          "models/tiny/headline/fusion.pt")
 
 
 def test_a_fresh_clone_pulls_every_output_and_has_nothing_to_run(shared, tmp_path):
-    repo, origin = shared
+    repo, origin, pushed = shared
     clone = tmp_path / "clone"
     run(["git", "clone", "-q", "-b", "main", str(origin), str(clone)], tmp_path)
     assert not (clone / "data").exists()
     run(["dvc", "pull"], clone)
     assert json.loads(run(["dvc", "status", "--json"], clone).stdout) == {}
     assert stages_run(run(["dvc", "repro"], clone).stdout) == set()
-    for path in ("data/features/tiny/vit/part-00000.parquet", "data/fusion/tiny/fusion-resnet+rf.parquet",
-                 "models/tiny/headline/fusion.pt"):
-        assert (clone / path).read_bytes() == (repo / path).read_bytes(), path
+    for path in PUSHED:
+        assert (clone / path).read_bytes() == pushed[path], path
 
 
 def experiments(repo) -> dict[str, tuple[dict, dict]]:
@@ -408,7 +414,7 @@ def experiments(repo) -> dict[str, tuple[dict, dict]]:
 
 
 def test_experiments_travel_through_a_git_remote_with_their_data(shared, tmp_path):
-    repo, origin = shared
+    repo, origin, _ = shared
     run(["dvc", "exp", "run", "--name", "headline-vit", "-S", "image.backbone=vit"], repo)
     run(["dvc", "exp", "push", "origin", "headline-vit"], repo)  # git refs to origin, data to the DVC remote
     clone = tmp_path / "clone"
@@ -422,7 +428,7 @@ def test_experiments_travel_through_a_git_remote_with_their_data(shared, tmp_pat
 
 
 def test_a_queued_sweep_runs_every_experiment(shared):
-    repo, _ = shared
+    repo, _, _ = shared
     run("dvc exp run --queue -S 'image.backbone=resnet,vit' -S evaluate.bootstrap=60", repo)
     run(["dvc", "queue", "start", "--jobs", "1"], repo)
     deadline = time.time() + 600
