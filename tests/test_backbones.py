@@ -55,6 +55,9 @@ def test_auto_falls_back_to_random_and_says_so(torch_cache, caplog):
         weights = resolve_weights("vgg16", "auto")
     assert weights.used == "random" and "auto fallback" in weights.detail
     assert "RANDOM weights" in caplog.text
+    # the recorded detail (hashed with the features) names no machine-specific directory; the log does
+    cache_dir = str(checkpoint_path("vgg16").parent)
+    assert cache_dir not in weights.detail and cache_dir in caplog.text
 
 
 def test_wrong_architecture_file_is_rejected(tmp_path):

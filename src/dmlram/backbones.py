@@ -299,10 +299,14 @@ def resolve_weights(name: str, requested: str) -> ResolvedWeights:
             bundled = SPECS[arch].bundled
             if bundled is not None:
                 reason = f"the package {bundled.package} that bundles {bundled.file} is not installed"
+                where = reason
             else:
                 path = checkpoint_path(arch)
-                reason = f"ImageNet file {path.name} not in {path.parent} and not downloadable"
-            log.warning("%s: %s; using RANDOM weights: features are not pre-trained", name, reason)
+                reason = f"ImageNet file {path.name} not in torch's cache and not downloadable"
+                where = f"ImageNet file {path.name} not in {path.parent} and not downloadable"
+            # the directory (under HOME) goes to the log only: recorded in the features' metadata
+            # it would change their hash, and re-run everything downstream, from machine to machine
+            log.warning("%s: %s; using RANDOM weights: features are not pre-trained", name, where)
             return ResolvedWeights(requested, "random", f"auto fallback: {reason}", None)
     path = Path(requested)
     try:
