@@ -30,7 +30,7 @@ lock:
 	rm -rf $(LOCK_VENV)
 
 # on one machine the stages run in-process; with RAY_ADDRESS set, fetch and featurize run on
-# that cluster (dmlram.cluster.engine_from_env)
+# that cluster (dmlram.core.cluster.engine_from_env)
 repro: $(STAMP)
 	$(BIN)/dvc repro
 

@@ -1,8 +1,11 @@
 # The pipeline: one DVC matrix stage per step, each running one script in stages/.
-# Deps list every module the script imports, transitively (tests/test_dvc_deps.py checks it),
-# so editing any of them re-runs exactly the stages that use it. Every stage also writes
-# metrics/timing/<stage>.json (wall times, throughput): uncached, so that timings never change
-# the hash of the data that later stages read.
+# Code deps are the layers of src/dmlram/ the script imports (core, data, sources, features,
+# models, evaluation, deploy, analysis/explain, analysis/rollout), transitively, imports inside
+# functions included: tests/test_dvc_deps.py checks that they cover every module, and that each
+# stage's `params:` cover the params its code reads. Editing a module re-runs the stages that use
+# its layer; a stage whose outputs come out unchanged stops the re-run there. Every stage also
+# writes metrics/timing/<stage>.json (wall times, throughput): uncached, so that timings never
+# change the hash of the data that later stages read.
 stages:
   fetch:
     matrix:
@@ -11,25 +14,15 @@ stages:
     deps:
       - stages/fetch.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/timing.py
-      - src/dmlram/plots.py
-      - src/dmlram/progress.py
+      - src/dmlram/core
+      - src/dmlram/data
       - src/dmlram/sources
-      - src/dmlram/fetch.py
-      - src/dmlram/cluster.py
     params:
       - data.${item.dataset}
       - data.on_bad_episode
     outs:
       # persist: a killed fetch leaves its finished parts for the re-run to skip (each part
-      # carries the fingerprint of the params and code that made it; dmlram.fetch)
+      # carries the fingerprint of the params and code that made it; dmlram.sources.fetch)
       - data/raw/${item.dataset}:
           persist: true
       - plots/${item.dataset}/episodes.png:
@@ -44,16 +37,8 @@ stages:
     deps:
       - stages/window.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/windows.py
+      - src/dmlram/core
+      - src/dmlram/data
       - data/raw/${item.dataset}
     params:
       - seed
@@ -71,22 +56,9 @@ stages:
     deps:
       - stages/featurize.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/backbones.py
-      - src/dmlram/embedder.py
-      - src/dmlram/inference.py
-      - src/dmlram/features.py
-      - src/dmlram/progress.py
-      - src/dmlram/cluster.py
-      - src/dmlram/featurize.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/features
       - data/raw/${item.dataset}
     params:
       - seed
@@ -111,20 +83,9 @@ stages:
     deps:
       - stages/train_image.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/crossfit.py
-      - src/dmlram/features.py
-      - src/dmlram/image_model.py
-      - src/dmlram/training.py
-      - src/dmlram/windows.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/models
       - data/windows/${item.dataset}
       - data/features/${item.dataset}
     params:
@@ -147,18 +108,9 @@ stages:
     deps:
       - stages/train_state.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/crossfit.py
-      - src/dmlram/state_models.py
-      - src/dmlram/windows.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/models
       - data/windows/${item.dataset}
     params:
       - seed
@@ -178,19 +130,9 @@ stages:
     deps:
       - stages/fuse.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/crossfit.py
-      - src/dmlram/fusion.py
-      - src/dmlram/training.py
-      - src/dmlram/windows.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/models
       - data/windows/${item.dataset}
       - data/image/${item.dataset}
       - data/preds/${item.dataset}
@@ -214,20 +156,9 @@ stages:
     deps:
       - stages/fuse_strategies.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/crossfit.py
-      - src/dmlram/features.py
-      - src/dmlram/fusion.py
-      - src/dmlram/training.py
-      - src/dmlram/windows.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/models
       - data/windows/${item.dataset}
       - data/features/${item.dataset}
       - data/image/${item.dataset}
@@ -250,20 +181,10 @@ stages:
     deps:
       - stages/evaluate.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/features.py
-      - src/dmlram/crossfit.py
-      - src/dmlram/metrics.py
-      - src/dmlram/report.py
-      - src/dmlram/windows.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/models
+      - src/dmlram/evaluation
       - reference/paper_tables.json
       - data/raw
       - data/windows
@@ -300,26 +221,11 @@ stages:
     deps:
       - stages/export.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/crossfit.py
-      - src/dmlram/export.py
-      - src/dmlram/windows.py
-      - src/dmlram/policy.py
-      - src/dmlram/backbones.py
-      - src/dmlram/embedder.py
-      - src/dmlram/features.py
-      - src/dmlram/fusion.py
-      - src/dmlram/image_model.py
-      - src/dmlram/inference.py
-      - src/dmlram/training.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/features
+      - src/dmlram/models
+      - src/dmlram/deploy
       - data/windows/${item.dataset}
       # the headline pair's files only (params.yaml values are dvc.yaml variables)
       - data/image/${item.dataset}/image-${image.backbone}.parquet
@@ -341,18 +247,10 @@ stages:
     deps:
       - stages/plot.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/crossfit.py
-      - src/dmlram/plots.py
-      - src/dmlram/windows.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/models
+      - src/dmlram/evaluation
       - metrics/metrics.json
       - data/windows/${item.dataset}
       - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet
@@ -386,31 +284,14 @@ stages:
     deps:
       - stages/rollout.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/backbones.py
-      - src/dmlram/crossfit.py
-      - src/dmlram/embedder.py
-      - src/dmlram/inference.py
-      - src/dmlram/export.py
-      - src/dmlram/features.py
-      - src/dmlram/fusion.py
-      - src/dmlram/image_model.py
-      - src/dmlram/predictor.py
-      - src/dmlram/plots.py
-      - src/dmlram/progress.py
-      - src/dmlram/rollout.py
-      - src/dmlram/training.py
-      - src/dmlram/windows.py
+      - src/dmlram/core
+      - src/dmlram/data
       - src/dmlram/sources
-      - src/dmlram/policy.py
+      - src/dmlram/features
+      - src/dmlram/models
+      - src/dmlram/deploy
+      - src/dmlram/analysis/__init__.py
+      - src/dmlram/analysis/rollout
       - data/raw/${item.dataset}
       - data/windows/${item.dataset}
       - models/${item.dataset}/headline
@@ -433,29 +314,13 @@ stages:
     deps:
       - stages/explain.py
       - src/dmlram/__init__.py
-      - src/dmlram/arrow.py
-      - src/dmlram/atomic.py
-      - src/dmlram/cli.py
-      - src/dmlram/contract.py
-      - src/dmlram/errors.py
-      - src/dmlram/layout.py
-      - src/dmlram/params.py
-      - src/dmlram/parts.py
-      - src/dmlram/timing.py
-      - src/dmlram/backbones.py
-      - src/dmlram/crossfit.py
-      - src/dmlram/embedder.py
-      - src/dmlram/inference.py
-      - src/dmlram/explain.py
-      - src/dmlram/export.py
-      - src/dmlram/features.py
-      - src/dmlram/fusion.py
-      - src/dmlram/image_model.py
-      - src/dmlram/plots.py
-      - src/dmlram/progress.py
-      - src/dmlram/training.py
-      - src/dmlram/windows.py
-      - src/dmlram/policy.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/features
+      - src/dmlram/models
+      - src/dmlram/deploy
+      - src/dmlram/analysis/__init__.py
+      - src/dmlram/analysis/explain
       - data/raw/${item.dataset}
       - data/windows/${item.dataset}
       # the headline pair's files only (params.yaml values are dvc.yaml variables)

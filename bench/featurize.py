@@ -3,8 +3,8 @@
 Per backbone and precision (fp32 always, bf16 where the CPU has AMX or AVX512-BF16), at 224 px:
   naive     one image at a time, fp32, the weights' own PIL transforms (what a first script does)
   plain     batched, inference mode, channels-last convnets: the stage's path before the
-            optimisations of dmlram.inference (nothing folded, not compiled)
-  eager     the stage's eager path: dmlram.embedder.Embedder (BatchNorm folded, ...)
+            optimisations of dmlram.features.inference (nothing folded, not compiled)
+  eager     the stage's eager path: dmlram.features.embedder.Embedder (BatchNorm folded, ...)
   compiled  the same through torch.compile (inductor, freezing), with its compile time and the
             number of frames after which it pays off against `eager`
 and, from the FLOPs torch counts for one forward pass, the share of the matmul peak (measured in
@@ -31,9 +31,9 @@ import torch
 import yaml
 from PIL import Image
 
-from dmlram.backbones import SPECS, bf16_supported, build_embedder, resolve_weights
-from dmlram.embedder import Embedder
-from dmlram.inference import BatchRunner, compile_frozen, cpu_model, forward_gflop, isa
+from dmlram.features.backbones import SPECS, bf16_supported, build_embedder, resolve_weights
+from dmlram.features.embedder import Embedder
+from dmlram.features.inference import BatchRunner, compile_frozen, cpu_model, forward_gflop, isa
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 224
@@ -101,7 +101,7 @@ def whole_stage(dataset: str, backbones: list[str], episodes: int | None) -> lis
     """fetch + featurize at the default params (optionally more episodes) in a scratch directory,
     featurize run once per engine (Ray Data, then the single-process path) on the same data, with
     one private Ray head; featurize's own timing."""
-    from dmlram.cluster import private_head
+    from dmlram.core.cluster import private_head
 
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
     if episodes:

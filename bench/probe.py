@@ -42,9 +42,9 @@ def probe(x_train, y_train, x_test, y_test) -> list[float]:
 
 
 def dataset_probes(project: Path, dataset: str) -> dict:
-    from dmlram.contract import read_steps, vectors
-    from dmlram.features import read_features
-    from dmlram.windows import read_window_columns
+    from dmlram.data.contract import read_steps, vectors
+    from dmlram.data.features import read_features
+    from dmlram.data.windows import read_window_columns
 
     steps, meta = read_steps(project / "data/raw" / dataset, columns=["episode", "step", "state", "action"])
     state, action = vectors(steps, "state"), vectors(steps, "action")
@@ -80,7 +80,7 @@ def main() -> int:
     parser.add_argument("--datasets", nargs="+", default=["sim_kuka", "sim_bridge"])
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    from dmlram.inference import cpu_model, isa
+    from dmlram.features.inference import cpu_model, isa
 
     result = {"cpu": f"{cpu_model()} ({isa()})", "datasets": {d: dataset_probes(args.project, d) for d in args.datasets}}
     for d, r in result["datasets"].items():

@@ -16,6 +16,7 @@ the timing files. The CPU is named in the output: numbers differ from CPU to CPU
 import argparse
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -27,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def cpu_name() -> str:
-    from dmlram.inference import cpu_model, isa
+    from dmlram.features.inference import cpu_model, isa
 
     return f"{cpu_model()} ({isa()}, {os.cpu_count()} cores)"
 
@@ -46,7 +47,8 @@ def repro_command(clone: Path) -> list[str]:
     private Ray head) where its Makefile does that, plain otherwise."""
     makefile = clone / "Makefile"
     recipe = makefile.read_text().split("\nrepro:", 1)[-1].split("\n\n", 1)[0] if makefile.is_file() else ""
-    return [sys.executable, "-m", "dmlram.cluster", "dvc", "repro"] if "dmlram.cluster" in recipe else ["dvc", "repro"]
+    wrapper = re.search(r"-m (dmlram(?:\.core)?\.cluster)\b", recipe)  # the module moved into core/
+    return [sys.executable, "-m", wrapper.group(1), "dvc", "repro"] if wrapper else ["dvc", "repro"]
 
 
 def startup(project: Path, repeats: int = 3) -> dict:

@@ -50,7 +50,7 @@ def project_params(episodes: int, args) -> dict:
 
 def ray_pss(address: str | None) -> int:
     """PSS in bytes of this run's Ray processes (its private head's; none without one)."""
-    from dmlram.cluster import head_processes
+    from dmlram.core.cluster import head_processes
 
     if address is None:
         return 0
@@ -102,7 +102,7 @@ def repro(episodes: int, args) -> dict:
                  "dvc config core.analytics false && git add -A && git commit -qm init")
         subprocess.run(setup, shell=True, cwd=repo, check=True, capture_output=True, env=ENV)
         peaks: dict[str, int] = {}
-        from dmlram.cluster import private_head
+        from dmlram.core.cluster import private_head
 
         start = time.perf_counter()
         with private_head() if args.engine == "ray" else contextlib.nullcontext() as head:
@@ -163,7 +163,7 @@ def plot(runs: list[dict], out: Path) -> None:
 
 
 def main() -> None:
-    from dmlram.inference import cpu_model, isa
+    from dmlram.features.inference import cpu_model, isa
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=24)

@@ -1,14 +1,14 @@
 """evaluate: metrics/metrics.json (every model, in full), metrics/summary.json (the compact
 top-level DVC metrics) and metrics/tables.md (the paper's tables beside ours)."""
 
-from dmlram import layout
-from dmlram.atomic import write_json, write_text
-from dmlram.cli import stage_main, stage_setup
-from dmlram.contract import read_meta
-from dmlram.crossfit import read_preds, read_preds_info
-from dmlram.features import embedded_with
-from dmlram.report import compact_summary, evaluate_dataset, load_paper_tables, paper_counterpart, tables_markdown
-from dmlram.windows import read_windows
+from dmlram.core import layout
+from dmlram.core.atomic import write_json, write_text
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.data.contract import read_meta
+from dmlram.data.features import embedded_with
+from dmlram.data.windows import read_windows
+from dmlram.evaluation.report import compact_summary, evaluate_dataset, load_paper_tables, paper_counterpart, tables_markdown
+from dmlram.models.crossfit import read_preds, read_preds_info
 
 
 def weights_label(features: dict) -> str:

@@ -1,9 +1,9 @@
 """export@D: the headline pair's models in models/<D>/headline/, loadable by HeadlinePolicy.from_pretrained."""
 
-from dmlram import layout
-from dmlram.cli import stage_main, stage_setup
-from dmlram.export import export_headline
-from dmlram.windows import read_norm
+from dmlram.core import layout
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.data.windows import read_norm
+from dmlram.deploy.export import export_headline
 
 
 @stage_main

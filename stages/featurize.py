@@ -1,9 +1,9 @@
 """featurize@D-B: embed every frame of data/raw/<D>/ with backbone B into data/features/<D>/<B>/ (in-process, or Ray Data on a cluster)."""
 
-from dmlram import layout
-from dmlram.cli import stage_main, stage_setup
-from dmlram.cluster import engine_from_env
-from dmlram.featurize import EmbedJob, featurize
+from dmlram.core import layout
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.core.cluster import engine_from_env
+from dmlram.features.featurize import EmbedJob, featurize
 
 
 @stage_main

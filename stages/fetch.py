@@ -2,11 +2,11 @@
 
 import logging
 
-from dmlram import layout
-from dmlram.cli import stage_main, stage_setup
-from dmlram.cluster import engine_from_env
-from dmlram.fetch import fetch_dataset
-from dmlram.plots import contact_sheet
+from dmlram.core import layout
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.core.cluster import engine_from_env
+from dmlram.sources.contact_sheet import contact_sheet
+from dmlram.sources.fetch import fetch_dataset
 
 log = logging.getLogger("fetch")
 

@@ -9,14 +9,14 @@ import time
 
 import torch
 
-from dmlram import layout, timing
-from dmlram.arrow import from_fixed_list
-from dmlram.atomic import atomic_path
-from dmlram.cli import stage_main, stage_setup
-from dmlram.crossfit import crossfit, read_preds, write_preds
-from dmlram.fusion import FusionModel
-from dmlram.training import log_curves
-from dmlram.windows import read_window_columns, read_window_index
+from dmlram.core import layout, timing
+from dmlram.core.arrow import from_fixed_list
+from dmlram.core.atomic import atomic_path
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.data.windows import read_window_columns, read_window_index
+from dmlram.models.crossfit import crossfit, read_preds, write_preds
+from dmlram.models.fusion import FusionModel
+from dmlram.models.training import log_curves
 
 
 @stage_main
@@ -26,11 +26,11 @@ def main() -> None:
     # The model is tiny: one thread is as fast, and two made runs differ in the last bits, which
     # early stopping then amplified (up to 0.01 in test MSE between identical runs).
     torch.set_num_threads(1)
-    # late fusion reads predictions only: it holds them, the rows' targets and their index
-    windows = read_window_index(layout.windows_dir(d))
+    # late fusion reads predictions only: it holds them, the rows' targets and their index (a WindowIndex)
+    index = read_window_index(layout.windows_dir(d))
     target = from_fixed_list(read_window_columns(layout.windows_dir(d), ["target"])["target"])
-    image = {b: read_preds(layout.preds_path(d, layout.image_model(b)), windows) for b in params.image.compare}
-    state = {r: read_preds(layout.preds_path(d, layout.state_model(r)), windows)[0] for r in params.state.compare}
+    image = {b: read_preds(layout.preds_path(d, layout.image_model(b)), index) for b in params.image.compare}
+    state = {r: read_preds(layout.preds_path(d, layout.state_model(r)), index)[0] for r in params.state.compare}
     seconds = {}
     # all pairs appear together or not at all
     with atomic_path(layout.fusion_dir(d), is_dir=True) as out:
@@ -39,11 +39,11 @@ def main() -> None:
                 start = time.perf_counter()
                 name = layout.fusion_model(b, r)
                 model = FusionModel(image_pred, state_pred, target, params.fusion)
-                result = crossfit(windows, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
+                result = crossfit(index, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
                 info = {"model": name, "dataset": d, "inputs": [layout.image_model(b), layout.state_model(r)],
                         "trained_on": "out-of-fold predictions of the train episodes", "features": image_info["features"],
                         "fusion": params.fusion.model_dump(), "refit": result.final.summary()}
-                write_preds(out / layout.preds_path(d, name).name, windows, result, info)
+                write_preds(out / layout.preds_path(d, name).name, index, result, info)
                 result.final.model.save(out / layout.model_path(d, name).name, info)
                 log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
                 seconds[layout.pair(b, r)] = round(time.perf_counter() - start, 3)

@@ -9,14 +9,14 @@ import time
 
 import torch
 
-from dmlram import layout, timing
-from dmlram.atomic import atomic_path
-from dmlram.cli import stage_main, stage_setup
-from dmlram.crossfit import crossfit, read_preds, write_preds
-from dmlram.features import FrameStore
-from dmlram.fusion import EarlyFusionModel, HybridFusionModel
-from dmlram.training import log_curves
-from dmlram.windows import WindowStore, read_window_index
+from dmlram.core import layout, timing
+from dmlram.core.atomic import atomic_path
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.data.features import FrameStore
+from dmlram.data.windows import WindowStore, read_window_index
+from dmlram.models.crossfit import crossfit, read_preds, write_preds
+from dmlram.models.fusion import STRATEGIES
+from dmlram.models.training import log_curves
 
 
 @stage_main
@@ -28,25 +28,25 @@ def main() -> None:
     index = read_window_index(layout.windows_dir(d))
     buffer = params.image.buffer_parts
     strategies = [s for s in params.fusion.compare if s != "late"]
-    state_pred = read_preds(layout.preds_path(d, layout.state_model(r)), index)[0] if "hybrid" in strategies else None
+    needs_state = any("state_pred" in STRATEGIES[s].needs for s in strategies)
+    state_pred = read_preds(layout.preds_path(d, layout.state_model(r)), index)[0] if needs_state else None
     seconds = {}
     # with fusion.compare: [late] there is nothing to fit, but DVC still expects both outputs
     layout.strategy_curves_root(d).mkdir(parents=True, exist_ok=True)
     with atomic_path(layout.strategies_root(d), is_dir=True) as root:
         for b in params.image.compare:
-            windows = WindowStore(layout.windows_dir(d), ["frame_rows", "state", "target"], cache_parts=2 * buffer)
-            frames = FrameStore(layout.features_dir(d, b), windows, cache_parts=2 * buffer)
+            store = WindowStore(layout.windows_dir(d), ["frame_rows", "state", "target"], cache_parts=2 * buffer)
+            frames = FrameStore(layout.features_dir(d, b), store, cache_parts=2 * buffer)
             out = root / layout.strategies_dir(d, b).name
             out.mkdir()
             for strategy in strategies:
                 start = time.perf_counter()
-                if strategy == "early":
-                    model = EarlyFusionModel(frames, windows, params.fusion, buffer)
-                    inputs = [f"features {b}", "state window"]
-                else:
-                    image_pred, _ = read_preds(layout.preds_path(d, layout.image_model(b)), index)
-                    model = HybridFusionModel(image_pred, state_pred, frames, windows, params.fusion, buffer)
-                    inputs = [layout.image_model(b), layout.state_model(r), f"features {b}", "state window"]
+                cls = STRATEGIES[strategy]
+                image_pred = (read_preds(layout.preds_path(d, layout.image_model(b)), index)[0]
+                              if "image_pred" in cls.needs else None)
+                model = cls.build({"image_pred": image_pred, "state_pred": state_pred, "frames": frames,
+                                   "windows": store}, params.fusion, buffer)
+                inputs = cls.inputs(b, r)
                 name = layout.strategy_model(strategy, b, r)
                 result = crossfit(index, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
                 info = {"model": name, "strategy": strategy, "dataset": d, "inputs": inputs, "features": frames.info,

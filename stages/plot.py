@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pandas as pd
 
-from dmlram import layout
-from dmlram.atomic import atomic_path
-from dmlram.cli import stage_main, stage_setup
-from dmlram.crossfit import read_preds
-from dmlram.errors import ContractError
-from dmlram.plots import FIGURES, embedded_with_line, metric_bars, pred_vs_actual
-from dmlram.windows import read_windows
+from dmlram.core import layout
+from dmlram.core.atomic import atomic_path
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.core.errors import ContractError
+from dmlram.data.windows import read_windows
+from dmlram.evaluation.plots import FIGURES, embedded_with_line, metric_bars, pred_vs_actual
+from dmlram.models.crossfit import read_preds
 
 
 @stage_main

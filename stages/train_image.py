@@ -10,14 +10,14 @@ import time
 
 import torch
 
-from dmlram import layout, timing
-from dmlram.atomic import atomic_path
-from dmlram.cli import stage_main, stage_setup
-from dmlram.crossfit import crossfit, write_preds
-from dmlram.features import FrameStore
-from dmlram.image_model import ImageModel
-from dmlram.training import log_curves
-from dmlram.windows import WindowStore, read_window_index
+from dmlram.core import layout, timing
+from dmlram.core.atomic import atomic_path
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.data.features import FrameStore
+from dmlram.data.windows import WindowStore, read_window_index
+from dmlram.models.crossfit import crossfit, write_preds
+from dmlram.models.image import ImageModel
+from dmlram.models.training import log_curves
 
 
 @stage_main
@@ -36,9 +36,9 @@ def main() -> None:
         for backbone in params.image.compare:
             start = time.perf_counter()
             name = layout.image_model(backbone)
-            windows = WindowStore(layout.windows_dir(d), ["frame_rows", "target"], cache_parts=2 * buffer)
-            frames = FrameStore(layout.features_dir(d, backbone), windows, cache_parts=2 * buffer)
-            model = ImageModel(frames, windows, params.image.head, buffer)
+            store = WindowStore(layout.windows_dir(d), ["frame_rows", "target"], cache_parts=2 * buffer)
+            frames = FrameStore(layout.features_dir(d, backbone), store, cache_parts=2 * buffer)
+            model = ImageModel(frames, store, params.image.head, buffer)
             result = crossfit(index, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
             info = {"model": name, "dataset": d, "features": frames.info, "head": params.image.head.model_dump(),
                     "refit": result.final.summary()}

@@ -2,9 +2,9 @@
 
 import logging
 
-from dmlram import layout
-from dmlram.cli import stage_main, stage_setup
-from dmlram.windows import window_dataset
+from dmlram.core import layout
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.data.windows import window_dataset
 
 log = logging.getLogger("window")
 

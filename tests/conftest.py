@@ -18,7 +18,7 @@ def base_params() -> dict:
 
 def section(key: str, **changes):
     """A validated section of the project's params.yaml (e.g. "image.head"), with some fields changed."""
-    from dmlram.params import validate_params
+    from dmlram.core.params import validate_params
 
     node = validate_params(base_params())
     for part in key.split("."):
@@ -61,10 +61,11 @@ def params():
 def tiny_in_parts(tmp_path_factory):
     """The tiny dataset in parts of 2 episodes (4 parts) and its windows (one part per raw part):
     (raw folder, windows folder), shared by the tests of the part-by-part readers."""
-    from dmlram.contract import write_episodes
-    from dmlram.params import validate_params
+    from dmlram.core.params import validate_params
+    from dmlram.data.windows import window_dataset
     from dmlram.sources import open_source
-    from dmlram.windows import window_dataset
+
+    from memory import write_episodes
 
     root = tmp_path_factory.mktemp("parted")
     source = open_source("tiny", validate_params(tiny_params()).dataset("tiny"))
@@ -76,9 +77,10 @@ def tiny_in_parts(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_steps(tmp_path_factory):
     """A tiny simulated dataset written through the contract, shared by the tests that read one."""
-    from dmlram.contract import write_episodes
-    from dmlram.params import validate_params
+    from dmlram.core.params import validate_params
     from dmlram.sources import open_source
+
+    from memory import write_episodes
 
     cfg = validate_params(tiny_params()).dataset("tiny")
     out = tmp_path_factory.mktemp("raw") / "tiny"
@@ -95,7 +97,7 @@ def ray_head():
     if os.environ.get("RAY_ADDRESS"):
         yield None
         return
-    from dmlram.cluster import private_head
+    from dmlram.core.cluster import private_head
 
     with private_head(cpus=os.cpu_count() or 1) as head:
         try:

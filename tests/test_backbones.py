@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from dmlram.backbones import SPECS, build_embedder, checkpoint_path, preprocess_for, resolve_weights, spec
-from dmlram.embedder import Embedder
-from dmlram.errors import WeightsError
-from dmlram.features import read_features
-from dmlram.featurize import EmbedJob, featurize
-from dmlram.inference import cpu_model, isa
-from dmlram.params import ARCHITECTURES, BACKBONES
+from dmlram.core.errors import WeightsError
+from dmlram.core.params import ARCHITECTURES, BACKBONES
+from dmlram.data.features import read_features
+from dmlram.features.backbones import SPECS, build_embedder, checkpoint_path, preprocess_for, resolve_weights, spec
+from dmlram.features.embedder import Embedder
+from dmlram.features.featurize import EmbedJob, featurize
+from dmlram.features.inference import cpu_model, isa
 
 
 @pytest.fixture

@@ -5,8 +5,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from dmlram.contract import Episode, encode_image, read_meta, read_steps, write_episodes
-from dmlram.errors import ContractError
+from dmlram.core.errors import ContractError
+from dmlram.data.contract import Episode, encode_image, read_meta, read_steps
+
+from memory import write_episodes
 
 META = {"dataset": "t", "source": "test", "state_names": ["a", "b"], "action_names": ["x", "y", "z"],
         "image_shape": [8, 8, 3]}
@@ -111,7 +113,7 @@ def test_parts_concatenate_in_order_and_skip_when_finished(tmp_path):
         ("part-00000.parquet", 0), ("part-00000.parquet", 3), ("part-00001.parquet", 5)]
     table, _ = read_steps(tmp_path)
     assert table["episode"].to_pylist() == [0] * 3 + [1] * 2 + [2] * 4
-    from dmlram.contract import finished_part, take_images, write_part
+    from dmlram.data.contract import finished_part, take_images, write_part
 
     assert set(take_images(tmp_path, [8, 0, 5])) == {0, 5, 8}
     summary = write_part(tmp_path, 0, META, enumerate([episode(3)]), fingerprint="abc")

@@ -1,11 +1,11 @@
 import numpy as np
 
-from dmlram.contract import read_steps
-from dmlram.crossfit import crossfit
-from dmlram.state_models import StateModel
-from dmlram.windows import build_windows
+from dmlram.data.contract import read_steps
+from dmlram.models.crossfit import crossfit
+from dmlram.models.state import StateModel
 
 from conftest import section
+from memory import build_windows
 
 
 def windows(tiny_steps):

@@ -1,4 +1,4 @@
-"""Explanations of the headline pair (dmlram.explain): modality occlusion, state-group permutation
+"""Explanations of the headline pair (dmlram.analysis.explain): modality occlusion, state-group permutation
 importance and image saliency, on tiny synthetic models; and the explain stage on a tiny pipeline."""
 
 from types import SimpleNamespace
@@ -7,24 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from dmlram.explain import (
-    OCCLUSIONS,
-    baseline_for,
-    choose_frames,
-    group_columns,
-    group_permutation_importance,
-    modality_occlusion,
-    occluded_predictions,
-    occlusion_means,
-    plot_modalities,
-    plot_saliency,
-    plot_state_importance,
-    preprocess_float,
-    saliency_maps,
-    state_groups,
-)
-from dmlram.fusion import FusionCNN, FusionModel
-from dmlram.windows import state_features
+from dmlram.analysis.explain.figures import plot_modalities, plot_saliency, plot_state_importance
+from dmlram.analysis.explain.importance import group_columns, group_permutation_importance, state_groups
+from dmlram.analysis.explain.occlusion import OCCLUSIONS, modality_occlusion, occluded_predictions, occlusion_means
+from dmlram.analysis.explain.saliency import baseline_for, choose_frames, preprocess_float, saliency_maps
+from dmlram.data.windows import state_features
+from dmlram.models.fusion import FusionCNN, FusionModel
 
 from conftest import section
 
@@ -154,8 +142,8 @@ def test_importance_is_deterministic_for_a_seed_and_several_outputs_share_the_pe
 
 @pytest.fixture(scope="module")
 def image_model():
-    from dmlram.embedder import Embedder
-    from dmlram.image_model import ImageHead
+    from dmlram.features.embedder import Embedder
+    from dmlram.models.image import ImageHead
 
     embedder = Embedder("resnet", "random", 32, "fp32", "cpu", 0)
     torch.manual_seed(0)

@@ -7,15 +7,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dmlram.crossfit import crossfit
-from dmlram.errors import ContractError
-from dmlram.features import FrameStore, read_features
-from dmlram.featurize import EmbedJob, featurize
-from dmlram.image_model import ImageModel
-from dmlram.parts import part_buffered_order
-from dmlram.windows import WindowStore, read_window_index, read_windows
+from dmlram.core.errors import ContractError
+from dmlram.data.features import FrameStore, read_features
+from dmlram.data.parts import part_buffered_order
+from dmlram.data.windows import WindowStore, read_window_index, read_windows
+from dmlram.features.featurize import EmbedJob, featurize
+from dmlram.models.crossfit import crossfit
+from dmlram.models.image import ImageModel
 
 from conftest import section
+from memory import in_memory
 
 HEAD = section("image.head", hidden=16, epochs=4, patience=2, batch_size=16)
 
@@ -26,7 +27,7 @@ def parted(tiny_in_parts, tmp_path_factory):
     raw, windows = tiny_in_parts
     features = tmp_path_factory.mktemp("parted-features") / "features"
     featurize(raw, features, EmbedJob("resnet", "random", 32, "fp32", "cpu", 0, batch_size=16), engine="local")
-    return read_windows(windows), features, windows
+    return in_memory(read_windows(windows)), features, windows
 
 
 def test_take_gives_the_stored_rows_holding_at_most_the_cache(parted):

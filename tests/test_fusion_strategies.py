@@ -5,16 +5,17 @@ import numpy as np
 import pytest
 import torch
 
-from dmlram.contract import read_steps
-from dmlram.crossfit import crossfit
-from dmlram.features import FrameStore
-from dmlram.featurize import EmbedJob, featurize
-from dmlram.fusion import EarlyFusionModel, EarlyFusionNet, HybridFusionModel, HybridFusionNet
-from dmlram.image_model import ImageModel
-from dmlram.state_models import StateModel
-from dmlram.windows import build_windows
+from dmlram.core.params import FUSION_STRATEGIES
+from dmlram.data.contract import read_steps
+from dmlram.data.features import FrameStore
+from dmlram.features.featurize import EmbedJob, featurize
+from dmlram.models.crossfit import crossfit
+from dmlram.models.fusion import STRATEGIES, EarlyFusionModel, EarlyFusionNet, HybridFusionModel, HybridFusionNet
+from dmlram.models.image import ImageModel
+from dmlram.models.state import StateModel
 
 from conftest import section
+from memory import build_windows
 
 FUSION = section("fusion", epochs=8, patience=3, hidden=16, projection=4)
 
@@ -54,6 +55,24 @@ def test_hybrid_sees_the_predictions_and_the_projections(data):
     model.preds = model.preds.copy()
     model.preds[rows] += 1.0  # the inputs' predictions matter
     assert not np.allclose(model.predict(result.final, rows), base)
+
+
+def test_every_strategy_is_one_registered_class_built_by_name(data):
+    """The fuse_strategies stage builds a strategy from its params name alone: what the class
+    declares it needs, nothing else; a missing input says which."""
+    windows, emb, image_pred, state_pred = data
+    assert tuple(STRATEGIES) == FUSION_STRATEGIES
+    available = {"image_pred": image_pred, "state_pred": state_pred, "target": windows.target, "frames": emb,
+                 "windows": windows}
+    built = {name: cls.build(available, FUSION, 2) for name, cls in STRATEGIES.items()}
+    assert isinstance(built["early"], EarlyFusionModel) and isinstance(built["hybrid"], HybridFusionModel)
+    rows = np.flatnonzero(windows.split == "train")
+    late = crossfit(windows, built["late"].fit, built["late"].predict, seed=0)
+    assert late.preds.shape == windows.target.shape and len(rows)
+    assert STRATEGIES["late"].inputs("vgg16", "rf") == ["image-vgg16", "state-rf"]
+    assert "state-rf" not in STRATEGIES["early"].inputs("vgg16", "rf") and not STRATEGIES["early"].uses_regressor
+    with pytest.raises(ValueError, match=r"'hybrid' needs \['frames', 'windows'\]"):
+        STRATEGIES["hybrid"].build({"image_pred": image_pred, "state_pred": state_pred}, FUSION, 2)
 
 
 @pytest.mark.parametrize("cls", [EarlyFusionNet, HybridFusionNet])

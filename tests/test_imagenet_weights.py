@@ -11,10 +11,10 @@ import pytest
 import torch
 from torchvision import models
 
-from dmlram import backbones
-from dmlram.backbones import build_classifier, build_embedder, checkpoint_path, preprocess_for, resolve_weights, spec
-from dmlram.embedder import Embedder
-from dmlram.errors import WeightsError
+from dmlram.core.errors import WeightsError
+from dmlram.features import backbones
+from dmlram.features.backbones import build_classifier, build_embedder, checkpoint_path, preprocess_for, resolve_weights, spec
+from dmlram.features.embedder import Embedder
 
 skimage_data = pytest.importorskip("skimage.data")
 

@@ -1,4 +1,4 @@
-"""Every inference optimisation keeps the plain fp32 eager model's numbers (dmlram.inference)."""
+"""Every inference optimisation keeps the plain fp32 eager model's numbers (dmlram.features.inference)."""
 
 import functools
 import threading
@@ -8,10 +8,10 @@ import pytest
 import torch
 from torch import nn
 
-from dmlram.backbones import build_embedder, resolve_weights
-from dmlram.embedder import Embedder
-from dmlram.inference import COMPILE_BREAK_EVEN_GFLOP, compile_available, fold_batchnorm, forward_gflop, should_compile
-from dmlram.params import ARCHITECTURES
+from dmlram.core.params import ARCHITECTURES
+from dmlram.features.backbones import build_embedder, resolve_weights
+from dmlram.features.embedder import Embedder
+from dmlram.features.inference import COMPILE_BREAK_EVEN_GFLOP, compile_available, fold_batchnorm, forward_gflop, should_compile
 
 SIZE = 32
 FP32_COSINE = 0.9999
@@ -116,8 +116,8 @@ def test_compiled_path_matches_the_plain_model_with_a_padded_last_batch(frames):
 
 
 def test_the_read_ahead_thread_stops_when_the_reader_stops_and_hands_over_errors(tiny_steps):
-    from dmlram.contract import part_paths, read_meta
-    from dmlram.featurize import decoded_parts, read_ahead
+    from dmlram.data.contract import part_paths, read_meta
+    from dmlram.features.featurize import decoded_parts, read_ahead
 
     meta = read_meta(tiny_steps[0])
     parts = [{"path": str(p), "first_row": e["first_row"]} for p, e in zip(part_paths(tiny_steps[0], meta), meta["parts"])]

@@ -6,17 +6,17 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dmlram.contract import read_steps
-from dmlram.crossfit import crossfit
-from dmlram.features import FrameStore
-from dmlram.featurize import EmbedJob, featurize
-from dmlram.fusion import FusionModel
-from dmlram.image_model import ImageModel
-from dmlram.metrics import bootstrap_draws, paired_difference
-from dmlram.state_models import StateModel
-from dmlram.windows import build_windows
+from dmlram.data.contract import read_steps
+from dmlram.data.features import FrameStore
+from dmlram.evaluation.metrics import bootstrap_draws, paired_difference
+from dmlram.features.featurize import EmbedJob, featurize
+from dmlram.models.crossfit import crossfit
+from dmlram.models.fusion import FusionModel
+from dmlram.models.image import ImageModel
+from dmlram.models.state import StateModel
 
 from conftest import section
+from memory import build_windows
 
 HEAD = section("image.head", hidden=16, epochs=30, patience=5)
 

@@ -1,7 +1,7 @@
 import pytest
 
-from dmlram.errors import ParamsError
-from dmlram.params import validate_params
+from dmlram.core.errors import ParamsError
+from dmlram.core.params import validate_params
 
 from conftest import tiny_params
 
@@ -70,7 +70,7 @@ def test_missing_weights_file():
 
 
 def test_load_params_reports_missing_file(tmp_path):
-    from dmlram.params import load_params
+    from dmlram.core.params import load_params
 
     with pytest.raises(ParamsError, match="not found"):
         load_params(tmp_path / "params.yaml")

@@ -16,8 +16,8 @@ import pandas as pd
 import pytest
 import yaml
 
-from dmlram.inference import cpu_model
-from dmlram.windows import read_window_columns
+from dmlram.data.windows import read_window_columns
+from dmlram.features.inference import cpu_model
 
 from conftest import ROOT, SHARED_BRIDGE, tiny_params
 
@@ -199,10 +199,10 @@ def test_dvc_metrics_and_plots_commands_work(project):
 def test_exported_headline_predicts_what_the_pipeline_predicted(project):
     repo, _ = project
 
-    from dmlram.contract import decode_image, read_steps
-    from dmlram.crossfit import read_preds
-    from dmlram.predictor import HeadlinePredictor
-    from dmlram.windows import read_windows
+    from dmlram.data.contract import decode_image, read_steps
+    from dmlram.data.windows import read_windows
+    from dmlram.deploy.predictor import HeadlinePredictor
+    from dmlram.models.crossfit import read_preds
 
     cwd = os.getcwd()
     os.chdir(repo)
@@ -248,9 +248,9 @@ def test_batched_policies_predict_what_the_headline_predictor_does(project, monk
     """Episodes stepped together, and policies sharing one backbone call, give what
     HeadlinePredictor.step gives one episode at a time."""
 
-    from dmlram.contract import decode_image, read_steps
-    from dmlram.predictor import HeadlinePredictor
-    from dmlram.rollout import ModelPolicy, Together, load_policies
+    from dmlram.analysis.rollout.policies import ModelPolicy, Together, load_policies
+    from dmlram.data.contract import decode_image, read_steps
+    from dmlram.deploy.predictor import HeadlinePredictor
 
     monkeypatch.chdir(project[0])
     steps, _ = read_steps("data/raw/tiny", columns=["episode", "image", "state"])

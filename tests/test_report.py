@@ -3,8 +3,8 @@ constant action dimensions."""
 
 import numpy as np
 
-from dmlram.report import compact_summary, evaluate_dataset, tables_markdown
-from dmlram.windows import Windows
+from dmlram.data.windows import Windows
+from dmlram.evaluation.report import compact_summary, evaluate_dataset, tables_markdown
 
 NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from dmlram.contract import COLUMNS, decode_image, read_steps, vectors, write_episodes
-from dmlram.errors import SourceError
-from dmlram.params import RldsData
+from dmlram.core.errors import SourceError
+from dmlram.core.params import RldsData
+from dmlram.data.contract import COLUMNS, decode_image, read_steps, vectors
 from dmlram.sources import open_source
-from dmlram.windows import build_windows
 
 import rlds_fixtures as fx
 from conftest import SHARED_BRIDGE, section
+from memory import build_windows, write_episodes
 
 # what a minimal `data.<D>` entry of params.yaml says for the keys a test does not care about
 RLDS_KEYS = {"layout": "auto", "splits": ["train"], "max_episodes": 100, "camera": None, "image_size": None, "resize": "pad"}

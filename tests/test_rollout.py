@@ -63,7 +63,7 @@ def test_a_callback_policy_drives_the_scene_and_is_deterministic():
 
 
 def test_wilson_interval():
-    from dmlram.rollout import wilson_interval
+    from dmlram.analysis.rollout.stats import wilson_interval
 
     assert wilson_interval(0, 0) == (0.0, 1.0)
     lo, hi = wilson_interval(0, 10)
@@ -82,7 +82,8 @@ def test_wilson_interval():
 
 
 def test_gripper_threshold_and_summary():
-    from dmlram.rollout import summarize, to_command
+    from dmlram.analysis.rollout.policies import to_command
+    from dmlram.analysis.rollout.stats import summarize
 
     assert to_command([0.01, 0, 0, 0, 0, 0, 0.7])[6] == 1.0 and to_command([0, 0, 0, 0, 0, 0, 0.49])[6] == 0.0
     assert to_command([0.01, 0, 0, 0, 0, 0, 0.5])[0] == 0.01
@@ -94,8 +95,8 @@ def test_gripper_threshold_and_summary():
 
 
 def test_a_scripted_replay_that_misses_the_recorded_outcome_stops_the_stage():
-    from dmlram.errors import ContractError
-    from dmlram.rollout import check_scripted, summarize
+    from dmlram.analysis.rollout.stats import check_scripted, summarize
+    from dmlram.core.errors import ContractError
 
     rows = [{"source_id": f"s{i}", "success": s, "steps_to_success": None, "final_distance_m": 0.1, "recorded_success": r}
             for i, (s, r) in enumerate([(True, True), (False, True), (False, False)])]
@@ -105,7 +106,7 @@ def test_a_scripted_replay_that_misses_the_recorded_outcome_stops_the_stage():
 
 
 def test_mcnemar_pairs_policies_on_the_same_conditions():
-    from dmlram.rollout import mcnemar
+    from dmlram.analysis.rollout.stats import mcnemar
 
     def rows(successes):
         return [{"source_id": f"s{i}", "success": bool(s)} for i, s in enumerate(successes)]
@@ -119,7 +120,7 @@ def test_mcnemar_pairs_policies_on_the_same_conditions():
 
 
 def test_a_non_sim_dataset_gets_files_saying_rollouts_are_not_available(tmp_path):
-    from dmlram.rollout import write_unavailable
+    from dmlram.analysis.rollout.closed_loop import write_unavailable
 
     write_unavailable("bridge_debug", "rlds", tmp_path / "r.json", tmp_path / "r.png")
     out = json.loads((tmp_path / "r.json").read_text())["bridge_debug"]
@@ -129,8 +130,8 @@ def test_a_non_sim_dataset_gets_files_saying_rollouts_are_not_available(tmp_path
 
 def test_stale_data_are_refused(tmp_path, monkeypatch):
     """Test episodes map through meta.json's source_id; data fetched with another seed stop the stage."""
-    from dmlram.errors import ContractError
-    from dmlram.rollout import held_out_episodes
+    from dmlram.analysis.rollout.conditions import held_out_episodes
+    from dmlram.core.errors import ContractError
 
     monkeypatch.chdir(tmp_path)
     import pyarrow as pa
@@ -148,22 +149,23 @@ def test_stale_data_are_refused(tmp_path, monkeypatch):
             {"episode": 2, "source_id": "bridge-0-4", "success": True}]
     Path("data/raw/d/meta.json").write_text(json.dumps({"source": "sim", "image_shape": [32, 32, 3],
                                                         "episode_info": info}))
-    eps = held_out_episodes("d", sim_cfg("bridge", 5, seed=0))
+    eps = held_out_episodes("data/raw/d", "data/windows/d", sim_cfg("bridge", 5, seed=0))
     assert [(e.episode, e.index, e.recorded_success) for e in eps] == [(1, 3, False), (2, 4, True)]
     with pytest.raises(ContractError, match="seed"):
-        held_out_episodes("d", sim_cfg("bridge", 5, seed=1))
+        held_out_episodes("data/raw/d", "data/windows/d", sim_cfg("bridge", 5, seed=1))
     with pytest.raises(ContractError, match="px"):
-        held_out_episodes("d", sim_cfg("bridge", 5, seed=0, image_size=64))
+        held_out_episodes("data/raw/d", "data/windows/d", sim_cfg("bridge", 5, seed=0, image_size=64))
 
 
 def test_rollouts_in_chunks_bound_the_worlds_and_give_the_same_results(monkeypatch):
     """Memory holds (policies x chunk) PyBullet worlds, not one per test episode: the results
     do not depend on how many run together."""
-    from dmlram import rollout
+    from dmlram.analysis.rollout import closed_loop
+    from dmlram.analysis.rollout.conditions import HeldOutEpisode
     from dmlram.sources import sim
 
     cfg = sim_cfg("bridge", 3, max_steps=20)
-    episodes = [rollout.HeldOutEpisode(i, f"bridge-3-{i}", i, 3, True) for i in range(3)]
+    episodes = [HeldOutEpisode(i, f"bridge-3-{i}", i, 3, True) for i in range(3)]
     alive, most = [0], [0]
     original_init, original_close = sim.Scene.__init__, sim.Scene.close
 
@@ -178,9 +180,9 @@ def test_rollouts_in_chunks_bound_the_worlds_and_give_the_same_results(monkeypat
 
     monkeypatch.setattr(sim.Scene, "__init__", counted_init)
     monkeypatch.setattr(sim.Scene, "close", counted_close)
-    together, _, _ = rollout.run_rollouts(cfg, episodes, {"scripted": None}, chunk=3)
+    together, _, _ = closed_loop.run_rollouts(cfg, episodes, {"scripted": None}, chunk=3)
     assert most[0] == 3
     most[0] = 0
-    chunked, _, _ = rollout.run_rollouts(cfg, episodes, {"scripted": None}, chunk=2)
+    chunked, _, _ = closed_loop.run_rollouts(cfg, episodes, {"scripted": None}, chunk=2)
     assert most[0] == 2 and alive[0] == 0
     assert chunked == together and len(chunked["scripted"]) == 3

@@ -14,15 +14,16 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from dmlram.contract import COLUMNS, read_steps, write_episodes
-from dmlram.features import read_features
-from dmlram.featurize import EmbedJob, featurize
-from dmlram.fetch import fetch_dataset
-from dmlram.params import RldsData, validate_params
+from dmlram.core.params import RldsData, validate_params
+from dmlram.data.contract import COLUMNS, read_steps
+from dmlram.data.features import read_features
+from dmlram.features.featurize import EmbedJob, featurize
 from dmlram.sources import open_source
+from dmlram.sources.fetch import fetch_dataset
 
 import rlds_fixtures as fx
 from conftest import ROOT, tiny_params
+from memory import write_episodes
 
 
 def sim_cfg(episodes: int):
@@ -115,8 +116,8 @@ def featurize_local_as_an_actor(raw, out, job):  # needs on_ray: it asks Ray for
     thread count; a reduction split over threads may differ in the last bits on some CPUs)."""
     import torch
 
-    from dmlram.cluster import node_cpus
-    from dmlram.featurize import MAX_CPU_ACTORS_PER_NODE
+    from dmlram.core.cluster import node_cpus
+    from dmlram.features.featurize import MAX_CPU_ACTORS_PER_NODE
 
     cpus = node_cpus()
     before = torch.get_num_threads()
@@ -146,12 +147,12 @@ def test_ray_and_local_featurize_agree_bit_for_bit_and_float16_halves_the_files(
 
 
 def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(raw_two_parts, tmp_path, monkeypatch, on_ray):
-    import dmlram.featurize
+    import dmlram.features.featurize
 
     featurize_local_as_an_actor(raw_two_parts, tmp_path / "clean", JOB)
     marker = tmp_path / "died"
 
-    class DiesOnce(dmlram.featurize.EmbedActor):
+    class DiesOnce(dmlram.features.featurize.EmbedActor):
         """The production actor, except that the first one to get a batch exits at once (a
         local class: Ray pickles it by value, so its workers need not import this module)."""
 
@@ -161,7 +162,7 @@ def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(ra
                 os._exit(1)
             return super().__call__(parts)
 
-    monkeypatch.setattr(dmlram.featurize, "EmbedActor", DiesOnce)
+    monkeypatch.setattr(dmlram.features.featurize, "EmbedActor", DiesOnce)
     featurize(raw_two_parts, tmp_path / "faulty", JOB, engine="ray")
     assert marker.exists()  # it did die
     a, _, keys_a = read_features(tmp_path / "faulty")
@@ -172,7 +173,7 @@ def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(ra
 def test_a_private_head_stops_all_of_its_processes_and_nothing_else(ray_head):
     if ray_head is None:
         pytest.skip("RAY_ADDRESS names the user's cluster: no session head to compare with")
-    from dmlram.cluster import head_processes, private_head
+    from dmlram.core.cluster import head_processes, private_head
 
     with private_head(cpus=1) as head:
         assert head_processes(head.address) and head.address != ray_head.address
@@ -182,7 +183,7 @@ def test_a_private_head_stops_all_of_its_processes_and_nothing_else(ray_head):
 
 
 RAY_TASK = """
-from dmlram.cluster import connect
+from dmlram.core.cluster import connect
 ray = connect()
 print("answer", ray.get(ray.remote(lambda: 6 * 7).remote()))
 """
@@ -199,7 +200,7 @@ def test_a_private_head_runs_a_task_on_a_machine_that_never_ran_ray(tmp_path):
     brings its own, without reading or writing the user's ~/.ray."""
     home = tmp_path / "home"
     home.mkdir()
-    cmd = [sys.executable, "-m", "dmlram.cluster", sys.executable, "-c", RAY_TASK]
+    cmd = [sys.executable, "-m", "dmlram.core.cluster", sys.executable, "-c", RAY_TASK]
     run = subprocess.run(cmd, cwd=tmp_path, env=fresh_env(home), capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "answer 42" in run.stdout

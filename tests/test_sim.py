@@ -3,7 +3,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from dmlram.contract import decode_image
+from dmlram.data.contract import decode_image
 from dmlram.sources.sim import iter_sim_episodes
 
 

@@ -10,12 +10,13 @@ from sklearn.multioutput import MultiOutputRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from dmlram.crossfit import CrossFitResult, crossfit, read_preds, write_preds
-from dmlram.errors import ContractError
-from dmlram.state_models import STATE_COLUMNS, StateModel
-from dmlram.windows import WindowStore, read_window_index, read_windows, state_features
+from dmlram.core.errors import ContractError
+from dmlram.data.windows import WindowStore, read_window_index, read_windows, state_features
+from dmlram.models.crossfit import CrossFitResult, crossfit, read_preds, write_preds
+from dmlram.models.state import STATE_COLUMNS, StateModel
 
 from conftest import section
+from memory import in_memory
 
 
 @pytest.fixture(scope="module")
@@ -58,18 +59,18 @@ def test_one_split_is_read_alone_from_windows_and_predictions(parted, tmp_path):
 
 def test_the_forest_gives_the_same_predictions_from_the_store_as_from_memory(parted):
     state = section("state")
-    whole = read_windows(parted)
-    in_memory = crossfit(whole, *(lambda m: (m.fit, m.predict))(StateModel("rf", whole, state)), seed=0).preds
+    whole = in_memory(read_windows(parted))
+    from_memory = crossfit(whole, *(lambda m: (m.fit, m.predict))(StateModel("rf", whole, state)), seed=0).preds
     store = WindowStore(parted, STATE_COLUMNS, cache_parts=1)
     streamed = crossfit(read_window_index(parted), *(lambda m: (m.fit, m.predict))(StateModel("rf", store, state)), seed=0)
-    assert np.array_equal(streamed.preds, in_memory)
+    assert np.array_equal(streamed.preds, from_memory)
     assert store.parts.held == 1
 
 
 def test_streamed_sgd_learns_what_sgdregressor_fit_learns_holding_its_buffer(parted, monkeypatch):
-    import dmlram.state_models
+    import dmlram.models.state
 
-    monkeypatch.setattr(dmlram.state_models, "BATCH_ROWS", 16)  # many batches per epoch, even here
+    monkeypatch.setattr(dmlram.models.state, "BATCH_ROWS", 16)  # many batches per epoch, even here
     state = section("state")
     sgd = state.model_copy(update={"sgd": state.sgd.model_copy(update={"buffer_parts": 1})})
     whole = read_windows(parted)

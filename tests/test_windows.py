@@ -2,11 +2,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dmlram.contract import read_steps, vectors
-from dmlram.errors import ContractError
-from dmlram.windows import Moments, assign_splits, build_windows, history_index, read_windows, window_dataset, write_windows
+from dmlram.core.errors import ContractError
+from dmlram.data.contract import read_steps, vectors
+from dmlram.data.windows import Moments, assign_splits, history_index, read_windows, window_dataset
 
 from conftest import section
+from memory import build_windows, write_windows
 
 
 def test_history_padding_repeats_the_first_frame():
@@ -89,11 +90,12 @@ def test_moments_merged_over_parts_equal_the_whole():
 def test_the_stage_streams_parts_and_gives_the_in_memory_windows(tiny_steps, tmp_path):
     """window_dataset over 3-episode parts writes one windows part per raw part, and its windows
     equal build_windows over the whole table (frame rows global, statistics reduced over parts)."""
-    from dmlram.contract import read_meta, write_episodes
-    from dmlram.params import validate_params
+    from dmlram.core.params import validate_params
+    from dmlram.data.contract import read_meta
     from dmlram.sources import open_source
 
     from conftest import tiny_params
+    from memory import write_episodes
 
     source = open_source("tiny", validate_params(tiny_params()).dataset("tiny"))
     write_episodes(tmp_path / "raw", source.meta, source.episodes(), episodes_per_part=3)

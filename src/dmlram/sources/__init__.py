@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..contract import Episode
+from dmlram.data.contract import Episode
 
 SIM_EPISODES_PER_PART = 8  # a sim part: 8 episodes, a few MB at 128 px; enough parts to keep 2+ cores busy
 
@@ -36,7 +36,7 @@ class Source:
 
 def open_source(name: str, cfg) -> Source:
     if cfg.source == "sim":
-        from .sim import iter_sim_episodes, sim_meta
+        from dmlram.sources.sim import iter_sim_episodes, sim_meta
 
         parts = [{"index": i, "episodes": [start, min(start + SIM_EPISODES_PER_PART, cfg.episodes)]}
                  for i, start in enumerate(range(0, cfg.episodes, SIM_EPISODES_PER_PART))]
@@ -46,7 +46,7 @@ def open_source(name: str, cfg) -> Source:
             return zip(range(start, stop), iter_sim_episodes(cfg, start=start, stop=stop))
 
         return Source(sim_meta(name, cfg), cfg.episodes, parts, part_episodes)
-    from .rlds import open_rlds
+    from dmlram.sources.rlds import open_rlds
 
     return open_rlds(name, cfg)
 
@@ -56,7 +56,8 @@ def fingerprint(cfg, on_bad: str) -> str:
     A part written under another fingerprint is re-made, so a resumed fetch never keeps a part
     from other params or older code."""
     digest = hashlib.sha256(json.dumps({"cfg": cfg.model_dump(mode="json"), "on_bad": on_bad}, sort_keys=True).encode())
-    package = Path(__file__).resolve().parents[1]
-    for path in sorted([*Path(__file__).parent.glob("*.py"), package / "contract.py", package / "arrow.py"]):
+    here, package = Path(__file__).resolve().parent, Path(__file__).resolve().parents[1]
+    code = [here / "__init__.py", here / "sim.py", here / "rlds.py", package / "data" / "contract.py", package / "core" / "arrow.py"]
+    for path in sorted(code, key=lambda p: p.name):
         digest.update(path.name.encode() + path.read_bytes())
     return digest.hexdigest()[:16]

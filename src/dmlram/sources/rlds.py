@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from ..contract import Episode, encode_image
-from ..errors import SourceError
-from . import Source
+from dmlram.core.errors import SourceError
+from dmlram.data.contract import Episode, encode_image
+from dmlram.sources import Source
 
 log = logging.getLogger(__name__)
 EE_STATE = ["ee_x", "ee_y", "ee_z", "ee_roll", "ee_pitch", "ee_yaw", "gripper"]

@@ -47,7 +47,7 @@ import pybullet as pb
 import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
-from ..contract import Episode, decode_image, encode_image
+from dmlram.data.contract import Episode, decode_image, encode_image
 
 CONTROL_HZ = 10
 PHYSICS_HZ = 240

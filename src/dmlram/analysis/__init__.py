@@ -1,0 +1,1 @@
+"""What the headline does, beyond its scores: explanations and closed-loop rollouts."""

@@ -1,0 +1,139 @@
+"""Running every policy from the same initial conditions and writing the stage's outputs."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from dmlram.analysis.rollout.conditions import HeldOutEpisode, held_out_episodes
+from dmlram.analysis.rollout.figures import plot_rollouts
+from dmlram.analysis.rollout.policies import GRIPPER_THRESHOLD, POLICIES, Together, load_policies
+from dmlram.analysis.rollout.stats import check_scripted, mcnemar, summarize
+from dmlram.core.atomic import write_json
+from dmlram.core.figures import pyplot, save_figure
+
+log = logging.getLogger(__name__)
+
+FILM_POLICY = "headline"
+
+
+# Episodes stepped together: a learned policy's backbone call per step batches this many frames
+# per image policy, and memory holds (learned policies x this) PyBullet worlds of ~0.1 GB each
+# (bench/scale.py measured rollout's peak PSS at 1.7 GiB for 2 test episodes, 4.9 GiB for 10).
+EPISODES_TOGETHER = 4
+
+
+def run_rollouts(cfg, episodes: list[HeldOutEpisode], policies: dict, *, film_policy: str = FILM_POLICY,
+                 chunk: int = EPISODES_TOGETHER):
+    """Every policy from every episode's initial conditions, `chunk` episodes at a time (each
+    (policy, episode) holds a PyBullet world, ~0.1 GB: memory stays bounded whatever the number
+    of test episodes). Returns ({policy: [per-episode result]}, film, {"scripted"/"learned":
+    seconds}), film being the frames and result of `film_policy`'s rollout of the first episode
+    (None when that policy is not run)."""
+    results: dict = {name: [] for name in policies}
+    seconds: dict = {}
+    film = None
+    for start in range(0, len(episodes), chunk):
+        part, part_film, part_seconds = _run_together(cfg, episodes[start:start + chunk], policies,
+                                                      film_policy if film is None else None)
+        for name, rows in part.items():
+            results[name] += rows
+        film = film or part_film  # the first episode's: later chunks keep no frames
+        for key, value in part_seconds.items():
+            seconds[key] = round(seconds.get(key, 0) + value, 2)
+    return results, film, seconds
+
+
+def _run_together(cfg, episodes: list[HeldOutEpisode], policies: dict, film_policy: str):
+    """`episodes` in one PyBullet world per (policy, episode): the scripted episodes together,
+    then every other policy's together (`Together`, one backbone call per step)."""
+    from dmlram.sources.sim import Scene, episode_rng, run_lockstep
+
+    n = len(episodes)
+    learned = [name for name, policy in policies.items() if policy is not None]
+    groups = [(["scripted"], None)] if "scripted" in policies else []
+    if learned:
+        groups.append((learned, Together([policies[name] for name in learned], n)))
+    scenes = [Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise) for _ in range(n * max(1, len(learned)))]
+    results: dict = {}
+    seconds: dict = {}
+    film = None
+    try:
+        for names, policy in groups:
+            start = time.perf_counter()
+            if policy is not None:
+                policy.reset()
+            worlds = scenes[:n * len(names)]
+            keep = [names[j // n] == film_policy and j % n == 0 for j in range(len(worlds))]
+            rollouts = run_lockstep(worlds, [episode_rng(episodes[j % n].seed, episodes[j % n].index)
+                                             for j in range(len(worlds))], policy,
+                                    images=[policy is not None and policy.policies[j // n].needs_images
+                                            for j in range(len(worlds))], keep_frames=keep)
+            for k, name in enumerate(names):
+                results[name] = []
+                for ep, r in zip(episodes, rollouts[k * n:(k + 1) * n]):
+                    row = {"episode": ep.episode, "source_id": ep.source_id, "success": r.success,
+                           "lift_m": r.lift_m, "steps_to_success": r.steps_to_lift if r.success else None,
+                           "final_distance_m": r.place_error_m, "steps": r.steps}
+                    if name == "scripted":
+                        row["recorded_success"] = ep.recorded_success
+                    results[name].append(row)
+                if name == film_policy:
+                    r, row = rollouts[k * n], results[name][0]
+                    film = {"policy": name, "source_id": row["source_id"], "frames": r.frames,
+                            "success": r.success, "steps_to_success": row["steps_to_success"],
+                            "final_distance_m": r.place_error_m}
+            seconds["scripted" if policy is None else "learned"] = round(time.perf_counter() - start, 2)
+            log.info("%s: %s successes of %d in %.1f s", "+".join(names),
+                     ", ".join(str(sum(r["success"] for r in results[name])) for name in names), n,
+                     time.perf_counter() - start)
+    finally:
+        for scene in scenes:
+            scene.close()
+    return {name: results[name] for name in policies}, film, seconds
+
+
+def rollout_dataset(dataset: str, cfg, *, raw_dir, windows_dir, headline_dir,
+                    names=POLICIES) -> tuple[dict, dict | None, dict]:
+    """The stage's computation for a sim dataset, from its test episodes (`raw_dir`, `windows_dir`)
+    with the headline exported in `headline_dir`: ({dataset: {policy: summary}}, film, seconds)."""
+    episodes = held_out_episodes(raw_dir, windows_dir, cfg)
+    policies = load_policies(headline_dir, names)
+    results, film, seconds = run_rollouts(cfg, episodes, policies)
+    notes = {
+        "scripted": "the scene's own scripted noisy policy (the reference)",
+        "headline": "HeadlinePolicy: the fused image + state models",
+        "image_only": "the headline's image head alone",
+        "state_only": "the headline's state regressor alone",
+        "mean_action": "the train-split mean action at every step (baseline)",
+    }
+    out = {}
+    for name, rows in results.items():
+        out[name] = {"policy": notes[name], "max_steps": cfg.max_steps, **summarize(rows)}
+        if name == "scripted":
+            check_scripted(dataset, out[name])
+        else:
+            out[name]["gripper"] = f"open (1) if predicted >= {GRIPPER_THRESHOLD} else closed (0)"
+    if "headline" in results:  # the same initial conditions for every policy: paired
+        out["headline"]["paired"] = {f"vs_{other}": mcnemar(results["headline"], results[other])
+                                     for other in ("state_only", "image_only") if other in results}
+    return {dataset: out}, film, seconds
+
+
+def write_rollouts(dataset: str, result: dict, film: dict | None, json_path, png_path) -> None:
+    write_json(json_path, result)
+    plot_rollouts(dataset, result[dataset], film, png_path)
+
+
+def write_unavailable(dataset: str, source: str, json_path, png_path) -> None:
+    """What a non-sim dataset gets: files that say why there are no rollouts."""
+    reason = (f"{dataset} is a recorded ({source}) dataset: there is no simulator to close the loop in, "
+              "so closed-loop rollouts are only available for sim datasets")
+    write_json(json_path,
+               {dataset: {"available": False, "reason": reason}})
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 1.4))
+    ax.axis("off")
+    ax.text(0.5, 0.5, f"{dataset}: closed-loop rollouts not available\n(recorded {source} data, no simulator)",
+            ha="center", va="center", fontsize=10)
+    save_figure(fig, png_path)

@@ -1,0 +1,136 @@
+"""The policies a rollout compares (the scripted one is the scene's own) and how the learned
+ones are stepped together, one backbone call per control step."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from dmlram.core.errors import ContractError
+
+POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action")
+
+
+GRIPPER_THRESHOLD = 0.5  # a predicted gripper value >= this opens (1), below it closes (0)
+
+
+def gripper_command(value: float) -> float:
+    """The scene's gripper convention (1 open, 0 closed) from a continuous prediction."""
+    return 1.0 if float(value) >= GRIPPER_THRESHOLD else 0.0
+
+
+def to_command(raw: np.ndarray) -> np.ndarray:
+    """A predicted raw action as played: continuous dimensions as predicted, gripper thresholded."""
+    a = np.array(raw, dtype=np.float64).reshape(-1)
+    a[6] = gripper_command(a[6])
+    return a
+
+
+class MeanActionPolicy:
+    """The train-split mean action at every step."""
+
+    needs_images = False
+    embedder = None
+
+    def __init__(self, norm: dict):
+        self.action = to_command(np.asarray(norm["action_mean"]))
+
+    def reset(self, episodes: int) -> None:
+        pass
+
+    def __call__(self, which: list[int], rgbs, states) -> list[np.ndarray]:
+        return [self.action.copy() for _ in which]
+
+
+class ModelPolicy:
+    """The headline, or its image head or state regressor alone (a `dmlram.deploy.policy.HeadlinePolicy`
+    of that kind), as a rollout policy over several episodes stepped together
+    (`dmlram.sources.sim.run_lockstep`): its raw actions played as the scene's commands. Each
+    step embeds all episodes' new frames in one backbone call (on a CPU a batch of a few frames
+    costs about what one does); the kinds share one loaded set of models."""
+
+    def __init__(self, policy):
+        self.policy = policy
+        self.needs_images = policy.needs_images
+        self.embedder = policy.embedder if self.needs_images else None
+
+    def reset(self, episodes: int) -> None:
+        self.policy.reset(episodes)
+
+    def predict(self, which: list[int], rgbs, states, embedded=None) -> np.ndarray:
+        """(len(which), A) raw actions (`HeadlinePolicy.select_action`). `embedded`: the frames'
+        embeddings when the caller has computed them (`Together`)."""
+        return self.policy.select_action(rgbs, states, episodes=which, embedded=embedded)
+
+    def __call__(self, which: list[int], rgbs, states, embedded=None) -> list[np.ndarray]:
+        return [to_command(a) for a in self.predict(which, rgbs, states, embedded)]
+
+
+class Together:
+    """Several batched policies, `episodes` episodes each, as one policy over
+    len(policies) * episodes worlds stepped together (world j: policy j // episodes, episode
+    j % episodes), so that the backbone embeds every image policy's new frames in one call per
+    step: on a small CPU the call's fixed cost dominates, and a batch of 14 frames can cost less
+    than one of 7. (Batch composition can move bf16/fp32 rounding of an embedding; the run stays
+    deterministic for a fixed set of policies and episodes.)"""
+
+    def __init__(self, policies: list, episodes: int):
+        embedders = {id(p.embedder) for p in policies if p.embedder is not None}
+        if len(embedders) > 1:
+            raise ValueError("policies stepped together must share one embedder")
+        self.policies, self.n = policies, episodes
+        self.embedder = next((p.embedder for p in policies if p.embedder is not None), None)
+        self.needs_images = self.embedder is not None
+
+    def reset(self, episodes: int | None = None) -> None:
+        for policy in self.policies:
+            policy.reset(self.n)
+
+    def __call__(self, which: list[int], rgbs, states) -> list:
+        from dmlram.deploy.policy import embed_frames
+
+        imaged = [pos for pos, j in enumerate(which) if self.policies[j // self.n].needs_images]
+        embedded = embed_frames(self.embedder, [rgbs[pos] for pos in imaged]) if imaged else None
+        row_of = {pos: row for row, pos in enumerate(imaged)}
+        out: list = [None] * len(which)
+        for k, policy in enumerate(self.policies):
+            mine = [pos for pos, j in enumerate(which) if j // self.n == k]
+            if not mine:
+                continue
+            episodes = [which[pos] % self.n for pos in mine]
+            kwargs = {}
+            if policy.needs_images:
+                kwargs["embedded"] = embedded[[row_of[pos] for pos in mine]]
+            actions = policy(episodes, [rgbs[pos] for pos in mine], [states[pos] for pos in mine], **kwargs)
+            for pos, action in zip(mine, actions):
+                out[pos] = action
+        return out
+
+
+def load_policies(headline_dir, names=POLICIES) -> dict:
+    """{name: policy} for the learned and baseline policies among `names` (`scripted` is None:
+    the scene's own). A policy has `reset(episodes)`, `needs_images` and
+    `(which, rgbs, states) -> [raw action]`, the batched form `run_lockstep` calls."""
+    unknown = [n for n in names if n not in POLICIES]
+    if unknown:
+        raise ValueError(f"unknown policies {unknown}; expected some of {POLICIES}")
+    folder = Path(headline_dir)
+    out: dict = {}
+    loaded = None
+    for name in names:
+        if name == "scripted":
+            out[name] = None
+        elif name == "mean_action":
+            norm = folder / "norm.json"
+            if not norm.is_file():
+                raise ContractError(f"{norm}: not found; run `dvc repro` (the export stage writes it)")
+            out[name] = MeanActionPolicy(json.loads(norm.read_text()))
+        else:
+            if loaded is None:
+                from dmlram.deploy.policy import HeadlinePolicy
+
+                loaded = HeadlinePolicy.from_pretrained(folder)
+            out[name] = ModelPolicy(loaded.view(name))
+    return out

@@ -1,0 +1,257 @@
+"""Ray, the engine that fetch and featurize run on.
+
+By default `connect` starts a local Ray instance sized to this machine (Ray counts its CPUs and
+GPUs); with `RAY_ADDRESS` set (e.g. `RAY_ADDRESS=auto` after `ray start --head`, or
+`ray://head:10001`) the same stages run on that cluster with no other change, authenticating
+with that cluster's own token as Ray finds it (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or
+~/.ray/auth_token). Without RAY_ADDRESS the stages do not use Ray at all (`engine_from_env`);
+`python -m dmlram.core.cluster dvc repro` runs them on one private local head for the whole command,
+so each stage connects in about a second instead of starting Ray itself (~8 s on 2 cores).
+Tasks get absolute paths: a worker's working directory is not the project's.
+
+Token authentication (Ray's default since 2.59 for local clusters, 2.61 for all): `ray start`
+does not create a token, so a private head generates one of its own, keeps it in its temp dir
+(mode 0600) and hands it to its clients through Ray's documented variables RAY_AUTH_MODE and
+RAY_AUTH_TOKEN_PATH (`Head.env`). It never reads or writes the user's ~/.ray.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import secrets
+import shutil
+import socket
+import subprocess
+import sys
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from dmlram.core.errors import DmlramError
+from dmlram.core.progress import progress
+
+log = logging.getLogger(__name__)
+
+REACH_TIMEOUT_S = 5.0  # how long a cluster's address may take to answer before we say it does not
+
+
+ENGINE_ENV = "DMLRAM_ENGINE"
+ENGINES = ("auto", "local", "ray")
+
+
+def engine_from_env() -> str:
+    """The engine fetch and featurize run on, `local` or `ray`, from DMLRAM_ENGINE (default
+    `auto`): with `auto`, Ray when RAY_ADDRESS names a cluster, in-process otherwise. On one
+    machine Ray never measured faster here (featurize x0.76 of local's frames/s at the default
+    size, x0.93 at 8x it, 2-core Skylake), and starting it costs seconds per stage. The outputs
+    are the same either way (tests/test_scale.py); the engine used is recorded in each stage's
+    metrics/timing/ file, outside the cached data."""
+    engine = os.environ.get(ENGINE_ENV, "") or "auto"
+    if engine not in ENGINES:
+        raise DmlramError(f"{ENGINE_ENV}={engine!r}: expected one of {', '.join(ENGINES)} (unset: auto)")
+    if engine == "auto":
+        return "ray" if os.environ.get("RAY_ADDRESS") else "local"
+    return engine
+
+
+class ClusterError(DmlramError):
+    """The Ray cluster named by RAY_ADDRESS cannot be used (unreachable, or it refused us)."""
+
+
+def connect():
+    """The `ray` module, initialised once per process (local instance, or RAY_ADDRESS)."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network calls home
+    import ray
+
+    if not ray.is_initialized():
+        address = os.environ.get("RAY_ADDRESS") or None
+        if address:
+            check_reachable(address)
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
+                     configure_logging=False)
+        except Exception as exc:  # Ray's own message, often many lines: keep its first one
+            first = next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
+            first = first.split(". ", 1)[0].rstrip(".")[:300]  # Ray's first sentence says what went wrong
+            where = f"the Ray cluster at RAY_ADDRESS={address}" if address else "a local Ray instance"
+            raise ClusterError(f"could not connect to {where}: {first}; {_HINT}") from None
+        log.info("ray: %s, %s", "cluster at " + address if address else "local instance", ray.cluster_resources())
+    return ray
+
+
+_ALONE = "or unset RAY_ADDRESS to run on this machine alone"
+_HINT = ("check that the cluster is running and that this machine has its token (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH "
+         f"or ~/.ray/auth_token), {_ALONE}")
+
+
+def check_reachable(address: str, timeout: float = REACH_TIMEOUT_S) -> None:
+    """Fail fast, in one line, when nothing listens at RAY_ADDRESS's host:port (Ray itself would
+    retry for a minute and end in a traceback). `auto` is left to Ray: it names a local head."""
+    target = address.removeprefix("ray://")
+    if target == "auto" or "://" in target:
+        return
+    host, _, port = target.rpartition(":")
+    if not host or not port.isdigit():
+        raise ClusterError(f"RAY_ADDRESS={address!r}: expected host:port, ray://host:port or auto")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise ClusterError(f"RAY_ADDRESS={address}: nothing answers at {host}:{port} ({exc.strerror or exc}); "
+                           f"start the cluster (`ray start --head`) {_ALONE}") from None
+
+
+def data_context():
+    """Ray Data's context, set for stages: the user's own error raised as itself (it names the file
+    and the fix), and Ray Data's console output limited to critical lines: its error reports
+    repeat that error with a remote traceback, and its full log stays in the Ray session's
+    logs/ray-data folder."""
+    import ray.data
+
+    connect()
+    ctx = ray.data.DataContext.get_current()
+    ctx.raise_original_map_exception = True
+    ctx.enable_progress_bars = False  # the stage draws its own bar
+    ctx.print_on_execution_start = False
+    for handler in logging.getLogger("ray.data").handlers:
+        if isinstance(handler, logging.StreamHandler) and not isinstance(handler, logging.FileHandler):
+            handler.setLevel(logging.CRITICAL)
+    return ctx
+
+
+def node_cpus() -> int:
+    """CPUs of the smallest node with any (what one task or actor can count on)."""
+    ray = connect()
+    cpus = [n["Resources"].get("CPU", 0) for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) > 0]
+    return int(min(cpus)) if cpus else 1
+
+
+def unwrap(exc: BaseException) -> BaseException:
+    """The user's error inside a RayTaskError (a ContractError names the file and the fix;
+    Ray's wrapper would bury it in a remote traceback)."""
+    seen, node = set(), exc
+    while node is not None and id(node) not in seen:
+        seen.add(id(node))
+        cause = getattr(node, "cause", None)  # a RayTaskError: may itself subclass the user's error
+        if isinstance(node, DmlramError) and not isinstance(cause, BaseException):
+            return node
+        node = cause if isinstance(cause, BaseException) else node.__cause__ or node.__context__
+    return exc
+
+
+def gather(refs: Iterable, desc: str, unit: str) -> list:
+    """Results of Ray object refs in their order, with progress as they finish; the first error
+    raised as the user's error, the remaining tasks cancelled."""
+    ray = connect()
+    refs = list(refs)
+    pending, done = list(refs), 0
+    with progress(total=len(refs), desc=desc, unit=unit) as bar:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            try:
+                ray.get(ready)
+            except Exception as exc:
+                for ref in pending:
+                    ray.cancel(ref, force=True)
+                raise unwrap(exc) from None
+            done += 1
+            bar.update(1)
+    return ray.get(refs)
+
+
+@dataclass(frozen=True)
+class Head:
+    """A private Ray head: its address and the file holding its token."""
+
+    address: str
+    token_path: Path
+
+    @property
+    def env(self) -> dict[str, str]:
+        """What a client process needs to reach this head (and only it)."""
+        return {"RAY_ADDRESS": self.address, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(self.token_path)}
+
+    def environ(self, base: Mapping[str, str] | None = None) -> dict[str, str]:
+        """`base` (default os.environ) pointed at this head; a RAY_AUTH_TOKEN there would take
+        precedence over the head's token file in Ray, so it is left out."""
+        base = os.environ if base is None else base
+        return {**{k: v for k, v in base.items() if k != "RAY_AUTH_TOKEN"}, **self.env}
+
+
+@contextlib.contextmanager
+def private_head(cpus: int | None = None) -> Iterator[Head]:
+    """Start a Ray head for this machine alone (a free port, its own temp dir and token) and
+    yield it (no dashboard, no log monitor: the stages do not forward workers' logs, and its
+    polling took ~1.5% of a core for the whole run); on exit stop exactly its processes (`ray
+    stop` would stop every Ray here, a user's cluster included). `python -m dmlram.core.cluster`, the
+    tests that use Ray and `bench/scale.py --engine ray` run the stages against one."""
+    import psutil
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    temp_dir = Path(f"/tmp/ray-dmlram-{port}")  # short: Ray's socket paths must fit in 107 bytes
+    shutil.rmtree(temp_dir, ignore_errors=True)  # a killed run's leftovers under the same port
+    temp_dir.mkdir(mode=0o700, parents=True)
+    token_path = temp_dir / "auth_token"
+    token_path.touch(mode=0o600)
+    token_path.write_text(secrets.token_hex(32))  # the head's own: never the user's ~/.ray/auth_token
+    head = Head(f"127.0.0.1:{port}", token_path)
+    ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or "ray"
+    cmd = [ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--temp-dir", str(temp_dir),
+           "--include-dashboard=false", "--include-log-monitor=false", "--disable-usage-stats",
+           *(["--num-cpus", str(cpus)] if cpus else [])]
+    start_env = {**head.environ(), "RAY_USAGE_STATS_ENABLED": "0"}
+    start_env.pop("RAY_ADDRESS")  # `ray start --head` starts a head; it does not join one
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=start_env)
+    if proc.returncode:
+        shutil.rmtree(temp_dir, ignore_errors=True)
+        raise RuntimeError(f"`{' '.join(cmd)}` failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+    try:
+        yield head
+    finally:
+        mine = head_processes(head.address)
+        for p in mine:
+            with contextlib.suppress(psutil.Error):
+                p.terminate()
+        _, alive = psutil.wait_procs(mine, timeout=10)
+        for p in alive:  # gcs_server can outlive its raylet on SIGTERM: it would leak, one per run
+            with contextlib.suppress(psutil.Error):
+                p.kill()
+        psutil.wait_procs(alive, timeout=10)
+        shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def head_processes(address: str) -> list:
+    """The processes of the private head at `address`: those naming its temp dir (GCS, raylet,
+    agents) and their descendants (workers and actors, whose command line Ray replaces)."""
+    import psutil
+
+    temp_dir = f"/tmp/ray-dmlram-{address.rsplit(':', 1)[-1]}"
+    roots = [p for p in psutil.process_iter(["cmdline"]) if any(temp_dir in c for c in p.info["cmdline"] or ())]
+    found = {p.pid: p for p in roots}
+    for root in roots:
+        try:
+            found.update((c.pid, c) for c in root.children(recursive=True))
+        except psutil.Error:
+            continue
+    return list(found.values())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m dmlram.core.cluster CMD...`: run CMD with RAY_ADDRESS set to a private head, or to
+    the cluster already named by RAY_ADDRESS."""
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv:
+        print("usage: python -m dmlram.core.cluster CMD [ARGS...]  (e.g. dvc repro)", file=sys.stderr)
+        return 2
+    if os.environ.get("RAY_ADDRESS"):
+        return subprocess.call(argv)
+    with private_head() as head:
+        return subprocess.call(argv, env=head.environ())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""Where every stage reads and writes: the one place that spells the file names.
+
+dvc.yaml repeats these paths (DVC needs them literally); tests/test_dvc_deps.py checks that the
+stages' declared outputs and these functions agree.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+DATA = Path("data")
+METRICS = Path("metrics")
+PLOTS = Path("plots")
+MODELS = Path("models")
+DVCLIVE = Path("dvclive")
+
+METRICS_FULL = METRICS / "metrics.json"  # every model, every dimension: an ordinary output
+SUMMARY = METRICS / "summary.json"  # the compact top-level DVC metrics
+TABLES = METRICS / "tables.md"
+
+
+def raw_dir(dataset: str) -> Path:
+    return DATA / "raw" / dataset
+
+
+def windows_dir(dataset: str) -> Path:
+    return DATA / "windows" / dataset
+
+
+def features_dir(dataset: str, backbone: str) -> Path:
+    """One features part per steps part, same file names (dmlram.data.features)."""
+    return DATA / "features" / dataset / backbone
+
+
+def image_model(backbone: str) -> str:
+    return f"image-{backbone}"
+
+
+def state_model(regressor: str) -> str:
+    return f"state-{regressor}"
+
+
+def fusion_model(backbone: str, regressor: str) -> str:
+    return f"fusion-{backbone}+{regressor}"
+
+
+def pair(backbone: str, regressor: str) -> str:
+    return f"{backbone}+{regressor}"
+
+
+def strategy_model(strategy: str, backbone: str, regressor: str) -> str:
+    """A fusion strategy's model id: early reads no regressor's predictions, hybrid does."""
+    return f"{strategy}-{backbone}" if strategy == "early" else f"{strategy}-{pair(backbone, regressor)}"
+
+
+def image_dir(dataset: str) -> Path:
+    """Every image head of a dataset, written by one stage (train_image@D): image-B.parquet
+    (predictions) and image-B.pt (the refit head)."""
+    return DATA / "image" / dataset
+
+
+def fusion_dir(dataset: str) -> Path:
+    """Every late-fusion pair of a dataset, written by one stage (fuse@D): fusion-B+R.parquet
+    (predictions) and fusion-B+R.pt (the refit model)."""
+    return DATA / "fusion" / dataset
+
+
+# the models whose stage writes all of a dataset's models of that kind into one folder
+_ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir}
+
+
+def _kind(model: str) -> str:
+    return model.split("-", 1)[0]
+
+
+def preds_path(dataset: str, model: str) -> Path:
+    folder = _ONE_STAGE_PER_KIND.get(_kind(model), lambda d: DATA / "preds" / d)(dataset)
+    return folder / f"{model}.parquet"
+
+
+def model_path(dataset: str, model: str) -> Path:
+    """A fitted model: torch modules as .pt beside their predictions, scikit-learn estimators
+    (the state models, one stage each) as .pkl in data/models/D/."""
+    if _kind(model) in _ONE_STAGE_PER_KIND:
+        return _ONE_STAGE_PER_KIND[_kind(model)](dataset) / f"{model}.pt"
+    return DATA / "models" / dataset / f"{model}.pkl"
+
+
+def strategies_root(dataset: str) -> Path:
+    """Every fusion strategy other than late of a dataset, one folder per backbone, written by
+    one stage (fuse_strategies@D)."""
+    return DATA / "strategies" / dataset
+
+
+def strategies_dir(dataset: str, backbone: str) -> Path:
+    """The fusion strategies other than late for backbone B: <strategy>.parquet (predictions)
+    and <strategy>.pt (the refit model)."""
+    return strategies_root(dataset) / backbone
+
+
+def strategy_curves_root(dataset: str) -> Path:
+    return DVCLIVE / dataset / "strategies"
+
+
+def strategy_curves_dir(dataset: str, backbone: str) -> Path:
+    return strategy_curves_root(dataset) / backbone
+
+
+def headline_dir(dataset: str) -> Path:
+    return MODELS / dataset / "headline"
+
+
+def kind_curves_dir(dataset: str, kind: str) -> Path:
+    """The training curves of every model of one kind (image, fusion) of a dataset."""
+    return DVCLIVE / dataset / kind
+
+
+def curves_dir(dataset: str, model: str) -> Path:
+    return kind_curves_dir(dataset, _kind(model)) / model
+
+
+def plots_dir(dataset: str) -> Path:
+    return PLOTS / dataset
+
+
+def explain_path(dataset: str) -> Path:
+    """One file per dataset, so that the DVC matrix's stages never write the same output."""
+    return METRICS / "explain" / f"{dataset}.json"
+
+
+def explain_plot_paths(dataset: str) -> dict[str, Path]:
+    return {k: plots_dir(dataset) / f"explain_{k}.png" for k in ("modalities", "state", "saliency")}
+
+
+def rollouts_path(dataset: str) -> Path:
+    return METRICS / "rollouts" / f"{dataset}.json"
+
+
+def rollouts_plot_path(dataset: str) -> Path:
+    return plots_dir(dataset) / "rollouts.png"
+
+
+def timing_path(stage: str) -> Path:
+    """Wall times and throughput of one stage run: kept out of cached outputs so that a re-run
+    with identical results gives identical hashes."""
+    return METRICS / "timing" / f"{stage}.json"

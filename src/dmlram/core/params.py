@@ -1,0 +1,305 @@
+"""The one place that knows what params.yaml may contain.
+
+Every stage calls `load_params()` first; a wrong key, type or value stops it with one line that
+names the key, the value and what is allowed, before any expensive work.
+The models here hold the rules, not values: every key is required, so params.yaml is the one
+place where defaults live.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal, Optional, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from dmlram.core.errors import ParamsError
+
+# Backbone architectures (dmlram.features.backbones documents each). `<arch>_random` is the pretraining
+# ablation: the same architecture with seeded random weights, whatever image.weights says.
+ARCHITECTURES = ("vgg16", "resnet", "vit", "efficientnet", "efficientnet_lite2")
+RANDOM_SUFFIX = "_random"
+BACKBONES = ARCHITECTURES + tuple(a + RANDOM_SUFFIX for a in ARCHITECTURES)
+REGRESSORS = ("rf", "sgd")
+Backbone = Literal[BACKBONES]
+Architecture = Literal[ARCHITECTURES]
+Regressor = Literal[REGRESSORS]
+
+
+def backbone_architecture(name: str) -> tuple[str, bool]:
+    """(architecture, forced random weights) of a backbone name, e.g. 'resnet_random' -> ('resnet', True)."""
+    if name.endswith(RANDOM_SUFFIX):
+        return name[: -len(RANDOM_SUFFIX)], True
+    return name, False
+WEIGHT_KEYWORDS = ("auto", "imagenet", "random")
+PosInt = Annotated[int, Field(gt=0)]
+# Below this a frame carries too little for a pre-trained backbone to mean anything.
+MIN_IMAGE_PX = 32
+ImagePx = Annotated[int, Field(ge=MIN_IMAGE_PX)]
+Fraction = Annotated[float, Field(gt=0, lt=1)]
+DATASET_NAME = re.compile(r"^[A-Za-z0-9_]+$")
+
+
+def _unique(key: str, values: list) -> None:
+    dup = sorted({v for v in values if values.count(v) > 1})
+    if dup:
+        raise ValueError(f"{key}: each entry may appear once, {dup} repeats")
+
+
+def _member(key: str, value, allowed, where: str) -> None:
+    if value not in allowed:
+        raise ValueError(f"{key}: {value!r} is not in {where} {list(allowed)}; add it there or pick one of those")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class SimData(_Strict):
+    """A PyBullet scene (see dmlram.sources.sim)."""
+
+    source: Literal["sim"]
+    scene: Literal["kuka", "bridge"]
+    episodes: PosInt
+    max_steps: PosInt
+    image_size: ImagePx
+    action_noise: Annotated[float, Field(ge=0)]
+    seed: int
+
+
+class RldsData(_Strict):
+    """An RLDS dataset read with TFDS (see dmlram.sources.rlds)."""
+
+    source: Literal["rlds"]
+    path: str
+    layout: Literal["auto", "bridge_dataset", "oxe_bridge", "oxe_kuka"]
+    splits: Annotated[list[str], Field(min_length=1)]
+    max_episodes: PosInt
+    camera: Optional[str]
+    image_size: Optional[ImagePx]
+    resize: Literal["pad", "crop"]
+
+
+DatasetConfig = Annotated[Union[SimData, RldsData], Field(discriminator="source")]
+
+
+class DataParams(BaseModel):
+    # every key but on_bad_episode is a dataset entry, validated as DatasetConfig
+    model_config = ConfigDict(extra="allow", strict=True, frozen=True)
+    __pydantic_extra__: dict[str, DatasetConfig] = Field(init=False)
+    on_bad_episode: Literal["drop", "fail"]
+
+    @property
+    def entries(self) -> dict[str, Any]:
+        return dict(self.__pydantic_extra__ or {})
+
+
+class WindowParams(_Strict):
+    state_history: PosInt
+    val_fraction: Fraction
+    test_fraction: Fraction
+    folds: Annotated[int, Field(ge=2)]
+
+
+class HeadParams(_Strict):
+    hidden: PosInt
+    dropout: Annotated[float, Field(ge=0, lt=1)]
+    lr: Annotated[float, Field(gt=0)]
+    weight_decay: Annotated[float, Field(ge=0)]
+    epochs: PosInt
+    patience: PosInt
+    batch_size: PosInt
+
+
+class ImageParams(_Strict):
+    compare: Annotated[list[Backbone], Field(min_length=1)]
+    backbone: Backbone
+    weights: str
+    precision: Literal["auto", "fp32", "bf16"]
+    device: Literal["auto", "cpu", "cuda"]
+    compile: Literal["auto", "always", "never"]  # torch.compile (dmlram.features.inference.should_compile)
+    feature_dtype: Literal["float32", "float16"]  # how features are stored (float16 halves disk and memory)
+    buffer_parts: PosInt  # feature parts a model trained on features reads at a time (its shuffle buffer)
+    # one size for every backbone, or per architecture (a `<arch>_random` ablation uses its arch's)
+    input_size: Union[Optional[ImagePx], dict[Architecture, Optional[ImagePx]]]
+    batch_size: PosInt
+    head: HeadParams
+
+    def input_size_for(self, backbone: str) -> int | None:
+        """The crop size backbone B is fed (None: its weights' native size)."""
+        if not isinstance(self.input_size, dict):
+            return self.input_size
+        return self.input_size[backbone_architecture(backbone)[0]]
+
+    @model_validator(mode="after")
+    def _check(self):
+        _unique("image.compare", self.compare)
+        if isinstance(self.input_size, dict):
+            for b in self.compare:
+                if backbone_architecture(b)[0] not in self.input_size:
+                    arch = backbone_architecture(b)[0]
+                    raise ValueError(f"image.input_size: has no entry for {arch} (used by image.compare's {b}); "
+                                     f"add `{arch}: <pixels>` or give one size for all")
+        _member("image.backbone", self.backbone, self.compare, "image.compare")
+        if self.weights not in WEIGHT_KEYWORDS and not Path(self.weights).is_file():
+            raise ValueError(
+                f"image.weights: expected one of {', '.join(WEIGHT_KEYWORDS)} or the path of a "
+                f"state-dict file, got {self.weights!r} (no such file)"
+            )
+        return self
+
+
+class RfParams(_Strict):
+    n_estimators: PosInt
+    max_depth: Optional[PosInt]
+    min_samples_leaf: PosInt
+    max_features: Annotated[float, Field(gt=0, le=1)]
+    max_rows: Optional[PosInt]  # fit on a seeded subsample of at most this many train rows (null: all)
+
+
+class SgdParams(_Strict):
+    alpha: Annotated[float, Field(ge=0)]
+    max_iter: PosInt
+    tol: Annotated[float, Field(gt=0)]
+    eta0: Annotated[float, Field(gt=0)]
+    buffer_parts: PosInt  # window parts an epoch shuffles together (its shuffle buffer; it holds twice this many)
+
+
+class StateParams(_Strict):
+    compare: Annotated[list[Regressor], Field(min_length=1)]
+    regressor: Regressor
+    rf: RfParams
+    sgd: SgdParams
+
+    @model_validator(mode="after")
+    def _check(self):
+        _unique("state.compare", self.compare)
+        _member("state.regressor", self.regressor, self.compare, "state.compare")
+        return self
+
+
+FUSION_STRATEGIES = ("late", "early", "hybrid")  # dmlram.models.fusion documents each
+
+
+class FusionParams(_Strict):
+    compare: Annotated[list[Literal[FUSION_STRATEGIES]], Field(min_length=1)]
+    hidden: PosInt  # early fusion's layer width
+    dropout: Annotated[float, Field(ge=0, lt=1)]
+    projection: PosInt  # hybrid: width of the embedding and state projections
+    channels: PosInt
+    kernel_size: PosInt
+    lr: Annotated[float, Field(gt=0)]
+    weight_decay: Annotated[float, Field(ge=0)]
+    epochs: PosInt
+    patience: PosInt
+    batch_size: PosInt
+
+    @model_validator(mode="after")
+    def _check(self):
+        _unique("fusion.compare", self.compare)
+        if "late" not in self.compare:
+            raise ValueError("fusion.compare: must hold late, the paper's strategy (the headline and its export use it); "
+                             f"got {self.compare}")
+        return self
+
+
+class EvaluateParams(_Strict):
+    bootstrap: PosInt
+    ci: Fraction
+
+
+class Params(_Strict):
+    seed: int
+    datasets: Annotated[list[str], Field(min_length=1)]
+    data: DataParams
+    window: WindowParams
+    image: ImageParams
+    state: StateParams
+    fusion: FusionParams
+    evaluate: EvaluateParams
+
+    @model_validator(mode="after")
+    def _check(self):
+        _unique("datasets", self.datasets)
+        entries = self.data.entries
+        for name in entries:
+            if not DATASET_NAME.match(name):
+                raise ValueError(f"data.{name}: dataset names may hold only letters, digits and _")
+        for name in self.datasets:
+            _member("datasets", name, list(entries), "the entries under data")
+        return self
+
+    def dataset(self, name: str) -> SimData | RldsData:
+        entries = self.data.entries
+        if name not in entries:
+            raise ParamsError(
+                f"dataset {name!r} has no entry under data in params.yaml; "
+                f"defined: {', '.join(entries) or 'none'}"
+            )
+        return entries[name]
+
+
+def _allowed_keys(loc: tuple) -> list[str]:
+    """The keys a model at `loc` accepts, for the 'unknown key' message."""
+    model: Any = Params
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        field = getattr(model, "model_fields", {}).get(part)
+        if field is None:
+            if model is DataParams:  # a dataset entry: either kind
+                return sorted(set(SimData.model_fields) | set(RldsData.model_fields))
+            return []
+        model = field.annotation
+    return list(getattr(model, "model_fields", {}))
+
+
+def _describe(err: dict) -> str:
+    # drop the union-member tags pydantic puts in locations ("sim", "constrained-int", "dict[...]")
+    loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and (p in ("sim", "rlds") or "-" in p or "[" in p)))
+    key = ".".join(str(p) for p in loc) or "params"
+    kind, ctx, value = err["type"], err.get("ctx", {}), err.get("input")
+    if kind == "extra_forbidden":
+        allowed = _allowed_keys(loc)
+        return f"{key}: unknown key; allowed here: {', '.join(allowed)}"
+    if kind == "missing":
+        return f"{key}: required key is missing"
+    if kind == "value_error":
+        return str(ctx.get("error", err["msg"]))
+    if kind == "greater_than" and ctx.get("gt") == 0 and isinstance(value, int):
+        return f"{key}: expected a positive integer, got {value!r}"
+    if kind == "greater_than_equal" and ctx.get("ge") == MIN_IMAGE_PX and isinstance(value, int):
+        return (f"{key}: expected at least {MIN_IMAGE_PX} px, got {value!r}: smaller frames carry too little "
+                f"for a pre-trained backbone to mean anything")
+    if kind == "literal_error":
+        return f"{key}: expected one of {ctx.get('expected')}, got {value!r}"
+    if kind == "union_tag_invalid":
+        field = ctx.get("discriminator", "source").strip(chr(39))
+        return f"{key}.{field}: expected one of {ctx.get('expected_tags')}, got {ctx.get('tag')!r}"
+    if kind == "union_tag_not_found":
+        return f"{key}.source: required key is missing (one of 'sim', 'rlds')"
+    return f"{key}: {err['msg'][0].lower()}{err['msg'][1:]}, got {value!r}"
+
+
+def validate_params(raw: Any, origin: str = "params.yaml") -> Params:
+    if not isinstance(raw, dict):
+        raise ParamsError(f"{origin}: expected a mapping of keys at the top level, got {type(raw).__name__}")
+    try:
+        return Params.model_validate(raw)
+    except ValidationError as exc:
+        errors = exc.errors()
+        more = f" (and {len(errors) - 1} more problem(s))" if len(errors) > 1 else ""
+        raise ParamsError(f"{origin}: {_describe(errors[0])}{more}") from None
+
+
+def load_params(path: str | Path = "params.yaml") -> Params:
+    path = Path(path)
+    if not path.is_file():
+        raise ParamsError(f"{path}: not found; run the stage from the project root, where params.yaml is")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ParamsError(f"{path}: not valid YAML: {exc}".replace("\n", " ")) from None
+    return validate_params(raw, str(path))

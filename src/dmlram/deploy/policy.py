@@ -1,0 +1,159 @@
+"""The headline policy: the exported pair (an image head over a frozen backbone, a state
+regressor and the late-fusion CNN) as one object that is saved, loaded, reset and asked for
+actions, batched over episodes. Everything that runs the trained models outside training calls
+it: `HeadlinePredictor.step` (one episode), the rollout stage (many episodes stepped together)
+and the explain stage (its parts).
+
+    policy = HeadlinePolicy.from_pretrained("models/sim_kuka/headline")
+    policy.reset(episodes=4)
+    actions = policy.select_action(rgbs, states)        # (4, A) raw action units, float32
+
+`from_pretrained` / `save_pretrained` are the paired I/O of the folder (`models/<D>/headline/`):
+the three fitted models, the normalisation and a manifest. `view("image_only")` or
+`view("state_only")` is the same loaded models with one input model alone (the rollout's
+ablations), with its own episode histories.
+
+Per episode the policy keeps what a window holds: the embeddings of the last `frames` frames
+and the last `state_history` standardised states, an episode's first observation repeated as
+its history, as the window stage pads it. The models' forward passes are the ones training
+calls (`ImageHead.forward`, `FusionCNN.forward`).
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import shutil
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from dmlram.core.atomic import atomic_path
+from dmlram.core.errors import ContractError
+
+MANIFEST = "headline.json"
+FILES = {"image_head": "image_head.pt", "state_model": "state_model.pkl", "fusion": "fusion.pt", "norm": "norm.json"}
+KINDS = ("headline", "image_only", "state_only")
+
+
+def save_pretrained(folder, *, model_files: dict, norm: dict, manifest: dict) -> dict:
+    """Write a policy folder from the fitted models' files (`model_files`: image_head, state_model,
+    fusion -> path; copied as they are, so this needs no torch), the normalisation and the
+    manifest (what `from_pretrained` needs to rebuild the embedder and the histories)."""
+    missing = [k for k in ("image_head", "state_model", "fusion") if k not in model_files]
+    if missing:
+        raise ValueError(f"save_pretrained: model_files lacks {missing}")
+    manifest = {**manifest, "files": FILES}
+    with atomic_path(folder, is_dir=True) as tmp:
+        for key, path in model_files.items():
+            shutil.copy(path, tmp / FILES[key])
+        (tmp / FILES["norm"]).write_text(json.dumps(norm, indent=2) + "\n")
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def read_manifest(folder) -> dict:
+    path = Path(folder) / MANIFEST
+    if not path.is_file():
+        raise ContractError(f"{folder}: no {MANIFEST}; run `dvc repro` (the export stage writes it)")
+    return json.loads(path.read_text())
+
+
+def _push(queue: deque, item) -> None:
+    if not queue:  # an episode's first observation is its own history
+        queue.extend([item] * (queue.maxlen - 1))
+    queue.append(item)
+
+
+def embed_frames(embedder, rgbs):
+    """(N, dim) torch embeddings of N HxWx3 uint8 frames, in one backbone call."""
+    import torch
+
+    frames = torch.from_numpy(np.stack([np.asarray(r, np.uint8) for r in rgbs])).permute(0, 3, 1, 2)
+    return torch.from_numpy(embedder.embed(frames))
+
+
+class HeadlinePolicy:
+    """The fused image + state models (`kind="headline"`), or one of its two input models alone."""
+
+    def __init__(self, models: dict, kind: str = "headline"):
+        if kind not in KINDS:
+            raise ValueError(f"kind={kind!r}: expected one of {', '.join(KINDS)}")
+        self.models, self.kind = models, kind
+        self.manifest, self.norm = models["manifest"], models["norm"]
+        self.embedder, self.head = models["embedder"], models["image_head"]
+        self.state_model, self.fusion = models["state_model"], models["fusion"]
+        self.s_mean, self.s_std = np.asarray(self.norm["state_mean"]), np.asarray(self.norm["state_std"])
+        self.needs_images = kind != "state_only"
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, folder, kind: str = "headline") -> HeadlinePolicy:
+        from dmlram.features.embedder import Embedder
+        from dmlram.models.fusion import FusionCNN
+        from dmlram.models.image import ImageHead
+
+        folder = Path(folder)
+        manifest = read_manifest(folder)
+        state_model = pickle.loads((folder / FILES["state_model"]).read_bytes())
+        if hasattr(state_model, "n_jobs"):
+            # one row per step: worker threads cost more than they save, and a forest's sums
+            # differ in the last bits between thread counts
+            state_model.n_jobs = 1
+        features = manifest["features"]
+        models = {
+            "manifest": manifest,
+            "norm": json.loads((folder / FILES["norm"]).read_text()),
+            "embedder": Embedder.from_description(features, device="cpu" if features["device"] == "cpu" else "auto"),
+            "image_head": ImageHead.load(folder / FILES["image_head"])[0],
+            "state_model": state_model,
+            "fusion": FusionCNN.load(folder / FILES["fusion"])[0],
+        }
+        return cls(models, kind)
+
+    def view(self, kind: str) -> HeadlinePolicy:
+        """The same loaded models as a policy of another kind, with histories of its own."""
+        return type(self)(self.models, kind)
+
+    def reset(self, episodes: int = 1) -> None:
+        """Start `episodes` new episodes: every history is emptied."""
+        self.embeddings = [deque(maxlen=self.manifest["frames"]) for _ in range(episodes)]
+        self.states = [deque(maxlen=self.manifest["state_history"]) for _ in range(episodes)]
+
+    def select_action(self, images, states, episodes: list[int] | None = None, embedded=None) -> np.ndarray:
+        """(N, A) raw actions (float32) for the new observations of N episodes: `images` N HxWx3
+        uint8 frames (ignored by state_only), `states` N raw state vectors, `episodes` which
+        episode (0..reset's count - 1) each belongs to (default 0..N-1). `embedded`: the frames'
+        (N, dim) embeddings when the caller has computed them (several policies sharing one
+        backbone call)."""
+        import torch
+
+        from dmlram.data.windows import state_features
+        from dmlram.models.fusion import stack_inputs
+
+        which = list(range(len(states))) if episodes is None else list(episodes)
+        with torch.inference_mode():
+            image_pred = state_pred = None
+            if self.kind != "state_only":
+                if embedded is None:
+                    embedded = embed_frames(self.embedder, images)
+                for row, i in enumerate(which):
+                    _push(self.embeddings[i], embedded[row])
+                image_pred = self.head(torch.stack([torch.stack(list(self.embeddings[i])) for i in which])).numpy()
+            if self.kind != "image_only":
+                for state, i in zip(states, which):
+                    _push(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
+                window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
+                state_pred = self.state_model.predict(state_features(window, self.manifest["state_history"]))
+            if self.kind == "headline":
+                z = self.fusion(torch.from_numpy(stack_inputs(image_pred, state_pred))).numpy()
+            else:
+                z = image_pred if self.kind == "image_only" else state_pred
+        return self.to_raw(z)
+
+    def to_raw(self, standardised) -> np.ndarray:
+        """Actions in raw units (float32) from the models' standardised scale."""
+        from dmlram.data.windows import raw_actions
+
+        return raw_actions(standardised, self.norm).astype(np.float32)

@@ -1,0 +1,82 @@
+"""The paper's Figures 2-4 (bar charts per model) and the predicted-vs-actual plot."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dmlram.core.figures import pyplot, save_figure
+
+
+def embedded_with_line(labels: dict[str, str]) -> str:
+    """One line naming what each backbone was embedded with (one label when all agree)."""
+    unique = sorted(set(labels.values()))
+    if len(unique) == 1:
+        return f"embedded in {unique[0]}"
+    return "embedded in " + "; ".join(f"{b}: {label}" for b, label in labels.items())
+
+
+METRICS = ("mse", "mae", "rmse")
+FIGURES = {"image": ("fig2_image_models.png", "Figure 2: image models"),
+           "state": ("fig3_state_models.png", "Figure 3: state models"),
+           "fusion": ("fig4_fusion_models.png", "Figure 4: late-fusion pairs"),
+           "strategies": ("fig5_fusion_strategies.png", "Fusion strategies of the headline pair")}
+
+
+def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str | None = None) -> None:
+    """MSE, MAE, RMSE per model of `group` with 95% intervals; the baselines as dashed lines."""
+    plt = pyplot()
+    models = list(result[group])
+    fig, axes = plt.subplots(1, 3, figsize=(4.2 * 3, 3.8))
+    colours = plt.get_cmap("tab10")
+    for ax, metric in zip(axes, METRICS):
+        values = np.array([result[group][m][metric] for m in models])
+        ci = np.array([result[group][m]["ci95"][metric] for m in models])
+        yerr = np.abs(np.vstack([values - ci[:, 0], ci[:, 1] - values]))
+        bars = ax.bar(range(len(models)), values, yerr=yerr, capsize=3,
+                      color=[colours(i % 10) for i in range(len(models))])
+        weights = result.get("weights", {})
+        for bar, model in zip(bars, models):
+            if weights.get(model.split("+", 1)[0]) == "random":  # random-weight features (an ablation twin, or no ImageNet file)
+                bar.set_hatch("//")
+        if headline in models:
+            bars[models.index(headline)].set_edgecolor("black")
+            bars[models.index(headline)].set_linewidth(2)
+        for style, (name, base) in zip(("--", ":"), result["baseline"].items()):
+            ax.axhline(base[metric], color="dimgray", linestyle=style, linewidth=1.2,
+                       label=f"baseline: {name.replace('_', ' ')}")
+        ax.set_xticks(range(len(models)))
+        ax.set_xticklabels(models, rotation=30 if len(models) > 3 else 0, ha="right" if len(models) > 3 else "center", fontsize=8)
+        ax.set_title(metric.upper())
+        ax.set_ylabel(f"{metric.upper()} (standardised action units)", fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=7, loc="upper left")
+    weights = ", ".join(f"{b}: {w}" for b, w in result.get("weights", {}).items())
+    title = f"{FIGURES[group][1]} on {dataset} (test episodes, 95% bootstrap CI)"
+    if weights and group in ("image", "fusion"):
+        title += f"\nbackbone weights: {weights}; hatched = random-weight features"
+    if result.get("precision") and group != "state":
+        title += f"\n{embedded_with_line(result['precision'])}"
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, out_png)
+
+
+def pred_vs_actual(actual: np.ndarray, predicted: np.ndarray, names: list[str], title: str, out_png) -> None:
+    cols = min(4, len(names))
+    plt = pyplot()
+    rows = int(np.ceil(len(names) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.8 * rows), squeeze=False)
+    for i, name in enumerate(names):
+        ax = axes[i // cols][i % cols]
+        ax.scatter(actual[:, i], predicted[:, i], s=4, alpha=0.5)
+        lo, hi = float(min(actual[:, i].min(), predicted[:, i].min())), float(max(actual[:, i].max(), predicted[:, i].max()))
+        ax.plot([lo, hi], [lo, hi], color="gray", linewidth=1)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("actual (raw units)", fontsize=7)
+        ax.set_ylabel("predicted", fontsize=7)
+        ax.tick_params(labelsize=6)
+    for j in range(len(names), rows * cols):
+        axes[j // cols][j % cols].axis("off")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, out_png)

@@ -1,0 +1,256 @@
+"""Everything `evaluate` writes: metrics.json, summary.json and the paper's tables (tables.md)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from dmlram.core import layout
+from dmlram.core.params import RANDOM_SUFFIX, backbone_architecture
+from dmlram.evaluation.metrics import Scored, bootstrap_draws, paired, score_errors
+
+PAPER_TABLES = Path("reference/paper_tables.json")
+BASELINES = ("mean", "previous_action")
+GROUPS = ("image", "state", "fusion", "baseline")
+
+
+def paper_counterpart(meta: dict) -> str:
+    """Which of the paper's two datasets a dataset mirrors, for the side-by-side tables."""
+    if meta.get("scene") == "kuka" or meta.get("layout") == "oxe_kuka":
+        return "kuka"
+    return "bridge"
+
+
+def baseline_predictions(windows) -> dict[str, np.ndarray]:
+    return {
+        "mean": np.zeros_like(windows.target),  # the train mean action, on the standardised scale
+        "previous_action": windows.prev_action,
+    }
+
+
+def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline: tuple[str, str],
+                     n_boot: int, ci: float, seed: int, embedded_with: dict | None = None) -> dict:
+    """preds: {group: {model: predictions}}, each (N, A) standardised for every row of `windows`
+    (which may hold the test rows only), or a function returning them: then each model's are
+    loaded when it is scored and dropped once reduced (metrics.Scored), so the predictions of
+    one model are held at a time.
+    weights / embedded_with: per backbone, the weights used and the precision and hardware its
+    frames were embedded with (hardware is an input: bf16 and fp32 differ slightly).
+
+    Returns the full result for metrics.json: every model's scores, and under `headline` the
+    headline pair's paired comparisons (the compact summary is `compact_summary` of it)."""
+    test = windows.mask("test")
+    target, episodes = windows.target[test], windows.episode[test]
+    std = np.asarray(windows.norm["action_std"])
+    names = windows.norm["action_names"]
+    draws = bootstrap_draws(len(np.unique(episodes)), n_boot, seed)
+
+    def reduce(pred) -> Scored:
+        pred = pred() if callable(pred) else pred
+        return score_errors(pred[test], target, episodes, std, names, draws, ci)
+
+    preds = {**preds, "baseline": baseline_predictions(windows)}
+    scored = {g: {m: reduce(p) for m, p in preds[g].items()} for g in GROUPS if g in preds}
+    if "strategies" in preds:  # {backbone: {strategy: predictions}}, late comes from the fusion group
+        scored["strategies"] = {b: {s: reduce(p) for s, p in by.items()} for b, by in preds["strategies"].items()}
+    result = {g: {m: s.scores for m, s in scored[g].items()} for g in GROUPS if g in scored}
+    result["weights"] = weights
+    if embedded_with:
+        result["precision"] = embedded_with
+    result["test"] = {"episodes": int(len(np.unique(episodes))), "rows": int(test.sum())}
+    constant = windows.norm.get("constant_action_dims", [])
+    result["action_dims"] = {
+        "averaged_over": names,
+        "constant_on_train": constant,
+        "note": (f"{', '.join(constant)} never vary on the train split yet are in every average"
+                 if constant else "every action dimension varies on the train split"),
+    }
+
+    b, r = headline
+    pair = layout.pair(b, r)
+    head = scored["fusion"][pair]
+    best_base = min(BASELINES, key=lambda k: result["baseline"][k]["mse"])
+    inputs = {layout.image_model(b): scored["image"][b], layout.state_model(r): scored["state"][r]}
+    best_input = min(inputs, key=lambda m: inputs[m].scores["mse"])
+    result["headline"] = {
+        "pair": pair,
+        "weights": weights.get(b),
+        **({"embedded_with": embedded_with[b]} if embedded_with else {}),
+        "vs_best_baseline": {"baseline": best_base, **paired(head, scored["baseline"][best_base], draws, ci)},
+        "vs_best_input": {"model": best_input, **paired(head, inputs[best_input], draws, ci)},
+    }
+    result["pretraining"] = pretraining_ablation(scored, draws, ci, regressor=r)
+    if "strategies" in scored:
+        result["strategies"], result["strategy_comparison"] = compare_strategies(scored, headline, draws, ci)
+    return result
+
+
+def compare_strategies(scored: dict[str, dict[str, Scored]], headline, draws, ci):
+    """The headline pair's fusion strategies: late (the paper's, `fusion` group), early (over
+    the backbone's features and the state window) and hybrid, scored, and each paired against
+    late and against the better of the pair's two single models."""
+    b, r = headline
+    by_strategy = {"late": scored["fusion"][layout.pair(b, r)], **scored["strategies"].get(b, {})}
+    singles = {layout.image_model(b): scored["image"][b], layout.state_model(r): scored["state"][r]}
+    best_single = min(singles, key=lambda m: singles[m].scores["mse"])
+    comparison = {}
+    for s, x in by_strategy.items():
+        comparison[s] = {
+            "vs_late": paired(x, by_strategy["late"], draws, ci),
+            "vs_best_single": {"model": best_single, **paired(x, singles[best_single], draws, ci)},
+        }
+    return {s: x.scores for s, x in by_strategy.items()}, comparison
+
+
+def pretraining_ablation(scored: dict[str, dict[str, Scored]], draws, ci, *, regressor: str) -> dict:
+    """For each architecture compared both pre-trained (`arch`) and with random weights
+    (`arch_random`): the paired test-MSE difference pre-trained minus random (negative = the
+    pre-training helps), for the image model alone and fused with the headline regressor."""
+    out = {}
+    for name in scored["image"]:
+        arch, forced_random = backbone_architecture(name)
+        random_name = arch + RANDOM_SUFFIX
+        if forced_random or random_name not in scored["image"]:
+            continue
+        rows = {"image": (scored["image"][name], scored["image"][random_name])}
+        pretrained, random_twin = layout.pair(name, regressor), layout.pair(random_name, regressor)
+        if pretrained in scored["fusion"] and random_twin in scored["fusion"]:
+            rows[f"fusion with {regressor}"] = (scored["fusion"][pretrained], scored["fusion"][random_twin])
+        out[arch] = {}
+        for label, (pre, rnd) in rows.items():
+            diff = paired(pre, rnd, draws, ci)
+            out[arch][label] = {"mse_pretrained": float(pre.mse), "mse_random": float(rnd.mse),
+                                "pretrained_minus_random": diff["mse_difference"], "ci95": diff["ci95"],
+                                "pretraining_helps": diff["a_better"], "pretraining_hurts": diff["b_better"]}
+    return out
+
+
+def _best(models: dict, prefix: str = "") -> dict:
+    name = min(models, key=lambda m: models[m]["mse"])
+    return {"name": f"{prefix}{name}", "mse": models[name]["mse"]}
+
+
+def compact_summary(result: dict) -> dict:
+    """The handful of numbers per dataset that `dvc metrics diff` / `dvc exp show` compare:
+    the headline pair's scores, the best baseline, single model and pair, and the headline's
+    paired differences (negative = the headline is better) with their intervals."""
+    h = result["headline"]
+    fused = result["fusion"][h["pair"]]
+    singles = ({layout.image_model(m): v for m, v in result["image"].items()}
+               | {layout.state_model(m): v for m, v in result["state"].items()})
+
+    def diff(d: dict, label: str) -> dict:
+        return {"vs": d[label], "mse_diff": d["mse_difference"], "lo": d["ci95"][0], "hi": d["ci95"][1]}
+
+    return {
+        "headline": {"pair": h["pair"], "mse": fused["mse"], "mse_lo": fused["ci95"]["mse"][0],
+                     "mse_hi": fused["ci95"]["mse"][1], "mae": fused["mae"], "rmse": fused["rmse"],
+                     "weights": h["weights"],
+                     **({"embedded_with": h["embedded_with"]} if "embedded_with" in h else {})},
+        "best_baseline": _best(result["baseline"]),
+        "best_single": _best(singles),
+        "best_pair": _best(result["fusion"]),
+        "headline_vs_baseline": diff(h["vs_best_baseline"], "baseline"),
+        "headline_vs_input": diff(h["vs_best_input"], "model"),
+    }
+
+
+def random_features(model: str, weights: dict) -> bool:
+    """Whether a table row's model (a backbone B, or a pair B+R) sees random-weight features."""
+    return weights.get(model.split("+", 1)[0]) == "random"
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.4g}"
+
+
+def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) -> str:
+    lines = [
+        "# DML-RAM tables: ours beside the paper's",
+        "",
+        "Test-episode MSE / MAE / RMSE. **Ours are on the standardised action scale** (each action",
+        "dimension divided by its train-split standard deviation) with 95% bootstrap intervals over",
+        "test episodes; raw-unit numbers are in metrics/metrics.json. **The paper does not state its",
+        "units or action scaling**, so its numbers are shown for orientation, not as a like-for-like",
+        "comparison. Baselines (train-mean action, previous action) are in every table.",
+        "",
+    ]
+    numbering = {v: k for k, v in paper["tables"].items()}
+    titles = {"image": "image models (Model 1)", "state": "state models (Model 2)", "fusion": "late fusion (Model 3)"}
+    for dataset, result in metrics.items():
+        twin = counterparts[dataset]
+        lines.append(f"## {dataset} (mirrors the paper's {twin} data)")
+        lines.append("")
+        weights = ", ".join(f"{b}: {w}" for b, w in result["weights"].items())
+        lines.append(f"Backbone weights used: {weights}. Test set: {result['test']['episodes']} episodes, "
+                     f"{result['test']['rows']} steps.")
+        if result.get("precision"):
+            lines.append("Frames embedded with (precision on hardware; another CPU or precision moves the metrics within "
+                         "their intervals, pin image.precision: fp32 to compare across machines): "
+                         + ", ".join(f"{b}: {p}" for b, p in result["precision"].items()) + ".")
+        lines.append("")
+        for group in ("image", "state", "fusion"):
+            table_no = numbering.get(f"{twin}.{group}", "?")
+            lines.append(f"### Table {table_no}: {twin}, {titles[group]}")
+            lines.append("")
+            lines.append("| model | MSE | 95% CI | MAE | RMSE | paper MSE | paper MAE | paper RMSE |")
+            lines.append("|---|---|---|---|---|---|---|---|")
+            rows = list(result[group].items()) + [(f"baseline: {k}", v) for k, v in result["baseline"].items()]
+            for model, m in rows:
+                ref = paper.get(twin, {}).get(group, {}).get(model)
+                ref_cells = [_fmt(v) for v in ref] if ref else ["-", "-", "-"]
+                ci = m["ci95"]["mse"]
+                label = f"{model} (random weights)" if random_features(model, result["weights"]) else model
+                lines.append(f"| {label} | {_fmt(m['mse'])} | [{_fmt(ci[0])}, {_fmt(ci[1])}] | {_fmt(m['mae'])} | "
+                             f"{_fmt(m['rmse'])} | " + " | ".join(ref_cells) + " |")
+            lines.append("")
+        lines += pretraining_markdown(result.get("pretraining", {}))
+        lines += strategies_markdown(result)
+        dims = result.get("action_dims")
+        if dims:
+            lines += [f"Averages are over all {len(dims['averaged_over'])} action dimensions; {dims['note']}.", ""]
+    return "\n".join(lines) + "\n"
+
+
+def strategies_markdown(result: dict) -> list[str]:
+    if not result.get("strategies"):
+        return []
+    pair = result["headline"]["pair"]
+    lines = [f"### Fusion strategies ({pair})", "",
+             "late = the paper's CNN over the two models' predictions; early = one network over the frame embeddings",
+             "and the state window; hybrid = the late CNN also seeing low-dimensional projections of both (fusion.py).",
+             "Differences are paired test-MSE differences with 95% episode-bootstrap intervals (negative: better).", "",
+             "| strategy | MSE | 95% CI | MAE | RMSE | minus late | 95% CI | minus best single | 95% CI |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s, m in result["strategies"].items():
+        c = result["strategy_comparison"][s]
+        late, single = c["vs_late"], c["vs_best_single"]
+        ci = m["ci95"]["mse"]
+        lines.append(f"| {s} | {_fmt(m['mse'])} | [{_fmt(ci[0])}, {_fmt(ci[1])}] | {_fmt(m['mae'])} | {_fmt(m['rmse'])} | "
+                     f"{_fmt(late['mse_difference'])} | [{_fmt(late['ci95'][0])}, {_fmt(late['ci95'][1])}] | "
+                     f"{_fmt(single['mse_difference'])} ({single['model']}) | "
+                     f"[{_fmt(single['ci95'][0])}, {_fmt(single['ci95'][1])}] |")
+    return lines + [""]
+
+
+def pretraining_markdown(ablation: dict) -> list[str]:
+    if not ablation:
+        return []
+    lines = ["### Does pre-training help?", "",
+             "The same architecture with ImageNet weights and with seeded random weights; test MSE, and the paired",
+             "difference pre-trained minus random with its 95% episode-bootstrap interval (negative: pre-training helps).",
+             "", "| architecture | model | MSE pre-trained | MSE random | difference | 95% CI | verdict |",
+             "|---|---|---|---|---|---|---|"]
+    for arch, rows in ablation.items():
+        for label, r in rows.items():
+            verdict = ("helps" if r["pretraining_helps"] else "hurts" if r["pretraining_hurts"]
+                       else "no clear difference")
+            lines.append(f"| {arch} | {label} | {_fmt(r['mse_pretrained'])} | {_fmt(r['mse_random'])} | "
+                         f"{_fmt(r['pretrained_minus_random'])} | [{_fmt(r['ci95'][0])}, {_fmt(r['ci95'][1])}] | {verdict} |")
+    return lines + [""]
+
+
+def load_paper_tables() -> dict:
+    return json.loads(PAPER_TABLES.read_text())

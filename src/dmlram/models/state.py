@@ -1,0 +1,122 @@
+"""Model 2: classical regressors from the state window to the standardised action.
+
+Input: the window's last `window.state_history` states (standardised with train statistics,
+oldest first), plus their step-to-step differences (a velocity-like feature a tree cannot form
+from the raw values on its own). Both are documented in README.
+  rf  -> RandomForestRegressor, multi-output, on at most `state.rf.max_rows` train rows (a seeded
+         subsample: a forest's memory and time grow with its rows, and past a few hundred
+         thousand rows more of them barely change it)
+  sgd -> StandardScaler + SGDRegressor per action dimension (the paper's "gradient descent"),
+         streamed: the scaler and the regressors learn with `partial_fit` over batches of rows
+         read from the window parts (`state.sgd.buffer_parts` parts shuffled together per epoch),
+         so their memory does not grow with the dataset
+
+The rows come from a windows.WindowStore (or windows held in memory, which serve rows the same way).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.base import clone
+from sklearn.ensemble import RandomForestRegressor
+from sklearn.linear_model import SGDRegressor
+from sklearn.multioutput import MultiOutputRegressor
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+
+from dmlram.data.parts import part_buffered_order
+from dmlram.data.windows import state_features
+
+BATCH_ROWS = 8192  # rows per partial_fit / predict call: what is held of the windows at a time besides the cache
+STATE_COLUMNS = ["state", "target"]
+
+
+def make_regressor(name: str, state_params, seed: int):
+    if name == "rf":
+        p = state_params.rf
+        return RandomForestRegressor(n_estimators=p.n_estimators, max_depth=p.max_depth,
+                                     min_samples_leaf=p.min_samples_leaf, max_features=p.max_features,
+                                     n_jobs=-1, random_state=seed)
+    p = state_params.sgd
+    return SGDRegressor(alpha=p.alpha, max_iter=p.max_iter, tol=p.tol, eta0=p.eta0, random_state=seed)
+
+
+def cache_parts(name: str, state_params) -> int:
+    """Window parts a regressor's store should hold: an SGD epoch reads its shuffle buffer's parts
+    and the next group's; the forest reads its subsample and predicts in row order, a part at a time."""
+    return 2 * state_params.sgd.buffer_parts if name == "sgd" else 2
+
+
+def _batches(rows: np.ndarray):
+    for i in range(0, len(rows), BATCH_ROWS):
+        yield rows[i:i + BATCH_ROWS]
+
+
+class StateModel:
+    def __init__(self, name: str, store, state_params):
+        self.name = name
+        self.store = store  # take(rows) -> {"state", "target", ...}; part_of(rows)
+        self.history = store.norm["state_history"]
+        self.params = state_params
+        self.fit_rows: list[dict] = []  # per fit: rows available and used (and SGD's epochs per action dimension)
+
+    def xy(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        taken = self.store.take(rows)
+        return state_features(taken["state"], self.history), taken["target"]
+
+    def rows_for_fit(self, train_rows: np.ndarray, seed: int) -> np.ndarray:
+        limit = self.params.rf.max_rows if self.name == "rf" else None
+        if limit is None or len(train_rows) <= limit:
+            return train_rows
+        return np.sort(np.random.default_rng(seed).choice(train_rows, limit, replace=False))
+
+    def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int):
+        rows = self.rows_for_fit(train_rows, seed)
+        record = {"available": int(len(train_rows)), "used": int(len(rows))}
+        self.fit_rows.append(record)
+        if self.name == "rf":  # no early stopping: val is unused
+            return make_regressor(self.name, self.params, seed).fit(*self.xy(rows))
+        model, record["epochs"] = self._fit_sgd(rows, seed)
+        return model
+
+    def _fit_sgd(self, rows: np.ndarray, seed: int):
+        """SGDRegressor.fit's algorithm over batches: one pass for the scaler, then epochs of
+        partial_fit in a seeded shuffle-buffer order, each action dimension stopping as `fit`
+        does (its mean loss, measured on each batch before learning from it, not better than the
+        best by `tol` for n_iter_no_change epochs) or at max_iter epochs."""
+        p = self.params.sgd
+        scaler = StandardScaler()
+        for batch in _batches(rows):
+            scaler.partial_fit(self.xy(batch)[0])
+        base = make_regressor("sgd", self.params, seed)
+        dims = len(self.store.norm["action_mean"])
+        regs = [clone(base) for _ in range(dims)]
+        active = np.ones(dims, bool)
+        best, stale, epochs = np.full(dims, np.inf), np.zeros(dims, int), np.zeros(dims, int)
+        rng, part = np.random.default_rng(seed), self.store.part_of(rows)
+        position = np.arange(len(rows))
+        for _ in range(p.max_iter):
+            loss = np.zeros(dims)
+            for batch in _batches(part_buffered_order(rng, position, part, p.buffer_parts)):
+                x, y = self.xy(rows[batch])
+                x = scaler.transform(x)
+                for j in np.flatnonzero(active):
+                    seen = hasattr(regs[j], "coef_")
+                    loss[j] += 0.5 * float(np.sum((y[:, j] - (regs[j].predict(x) if seen else 0.0)) ** 2))
+                    regs[j].partial_fit(x, y[:, j])
+            for j in np.flatnonzero(active):
+                epochs[j] += 1
+                mean = loss[j] / len(rows)
+                stale[j] = stale[j] + 1 if mean > best[j] - p.tol else 0
+                best[j] = min(best[j], mean)
+                active[j] = stale[j] < base.n_iter_no_change
+            if not active.any():
+                break
+        regressor = MultiOutputRegressor(base)
+        regressor.estimators_ = regs
+        regressor.n_features_in_ = scaler.n_features_in_
+        return make_pipeline(scaler, regressor), epochs.tolist()
+
+    def predict(self, model, rows: np.ndarray) -> np.ndarray:
+        out = [model.predict(self.xy(batch)[0]).astype(np.float32) for batch in _batches(np.asarray(rows))]
+        return np.concatenate(out) if out else np.zeros((0, len(self.store.norm["action_mean"])), np.float32)
