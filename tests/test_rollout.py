@@ -186,3 +186,53 @@ def test_rollouts_in_chunks_bound_the_worlds_and_give_the_same_results(monkeypat
     chunked, _, _ = closed_loop.run_rollouts(cfg, episodes, {"scripted": None}, chunk=2)
     assert most[0] == 2 and alive[0] == 0
     assert chunked == together and len(chunked["scripted"]) == 3
+
+
+class _Replay:
+    """Plays each episode's recorded actions back, step by step: through the lockstep path it must
+    reach the recorded outcome, success included."""
+
+    needs_images, embedder = False, None
+
+    def __init__(self, actions: list[np.ndarray]):
+        self.actions = actions
+
+    def reset(self, episodes: int) -> None:
+        self.step = [0] * episodes
+
+    def __call__(self, which, rgbs, states):
+        out = []
+        for e in which:
+            out.append(self.actions[e][self.step[e]] if self.step[e] < len(self.actions[e]) else None)
+            self.step[e] += 1
+        return out
+
+
+class _Still(_Replay):
+    """Holds the arm still with the gripper open: never lifts anything."""
+
+    def __call__(self, which, rgbs, states):
+        return [np.array([0, 0, 0, 0, 0, 0, 1.0]) for _ in which]
+
+
+def test_the_multi_world_path_reaches_successes_where_they_occur():
+    """Policies stepped together in one lockstep (two learned-style policies, four episodes
+    each) keep every world with its own policy and episode: replaying the recorded actions
+    succeeds exactly where the scripted run did (successes do occur here), a still arm never.
+    (The replay's final distances differ from the recorded ones by millimetres to centimetres:
+    an episode records its actions as float32 after playing them in float64, and contact physics
+    amplifies the rounding; success is what is compared.)"""
+    from dmlram.analysis.rollout.closed_loop import run_rollouts
+    from dmlram.analysis.rollout.conditions import HeldOutEpisode
+    from dmlram.sources.sim import iter_sim_episodes
+
+    cfg = sim_cfg("kuka", 4)
+    recorded = list(iter_sim_episodes(cfg))
+    episodes = [HeldOutEpisode(i, f"kuka-3-{i}", i, 3, bool(ep.info["success"])) for i, ep in enumerate(recorded)]
+    replay = _Replay([ep.action for ep in recorded])
+    results, _, _ = run_rollouts(cfg, episodes, {"scripted": None, "still": _Still([]), "replay": replay}, chunk=4)
+    expected = [bool(ep.info["success"]) for ep in recorded]
+    assert any(expected) and not all(expected)  # both outcomes occur among these episodes
+    assert [r["success"] for r in results["scripted"]] == expected
+    assert [r["success"] for r in results["replay"]] == expected
+    assert not any(r["success"] for r in results["still"])
