@@ -12,6 +12,11 @@ def test_the_results_table_is_what_the_committed_metrics_say():
     assert proc.returncode == 0, proc.stderr
 
 
+def test_the_design_pages_registry_tables_are_the_registries():
+    proc = subprocess.run([sys.executable, "tools/registry_docs.py", "--check"], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_every_file_readme_and_docs_link_to_exists():
     for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
         links = re.findall(r"\]\(([^)#\s]+)\)", page.read_text())
