@@ -297,6 +297,7 @@ stages:
       - models/${item.dataset}/headline
     params:
       - data.${item.dataset}
+      - rollout
     outs:
       # closed-loop success of the headline and baseline policies from the test episodes' starts
       - metrics/rollouts/${item.dataset}.json:

@@ -121,3 +121,6 @@ fusion:
 evaluate:
   bootstrap: 1000               # resamples of test episodes for the 95% intervals
   ci: 0.95
+
+rollout:                        # closed-loop rollouts of sim datasets (the rollout stage)
+  fresh_conditions: 30          # besides the test episodes' own: initial conditions no episode used, the same for every policy

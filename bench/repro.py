@@ -1,6 +1,6 @@
 """Cold `dvc repro` of the default pipeline, and each stage's fixed cost, on this machine.
 
-    python bench/repro.py [--rev HEAD] [--json bench/results/repro.json]
+    python bench/repro.py [--rev HEAD] [--json bench/results/repro.json] [--outputs DIR]
     python bench/repro.py --startup-only [--project PATH]
 
 Clones `--rev` of this repository into a scratch folder (no DVC cache: everything runs), runs
@@ -64,7 +64,10 @@ def startup(project: Path, repeats: int = 3) -> dict:
     return out
 
 
-def cold_repro(rev: str, keep_home: bool = False) -> dict:
+OUTPUTS = ("dvc.lock", "metrics", "plots", "dvclive")  # what a revision commits of its outputs
+
+
+def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="dmlram-bench-") as tmp:
         clone = Path(tmp) / "project"
         subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
@@ -81,6 +84,14 @@ def cold_repro(rev: str, keep_home: bool = False) -> dict:
         if run.returncode:
             raise SystemExit(f"`{' '.join(cmd)}` failed at {rev}:\n{run.stderr[-3000:]}")
         wall = time.perf_counter() - start
+        if outputs is not None:  # the run's committed outputs, e.g. to commit them
+            import shutil
+
+            outputs.mkdir(parents=True, exist_ok=True)
+            for name in OUTPUTS:
+                source, target = clone / name, outputs / name
+                shutil.rmtree(target, ignore_errors=True)
+                (shutil.copytree if source.is_dir() else shutil.copy2)(source, target)
         stages = {}
         for path in sorted((clone / "metrics" / "timing").glob("*.json")):
             t = json.loads(path.read_text())
@@ -96,6 +107,7 @@ def main() -> None:
     parser.add_argument("--keep-home", action="store_true", help="run with your HOME (default: a new empty one)")
     parser.add_argument("--project", type=Path, default=ROOT)
     parser.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "repro.json")
+    parser.add_argument("--outputs", type=Path, help="copy the run's dvc.lock, metrics/, plots/ and dvclive/ here")
     args = parser.parse_args()
     result = {"cpu": cpu_name(), "rev": args.rev}
     print(f"CPU: {result['cpu']}")
@@ -104,7 +116,7 @@ def main() -> None:
         for stage, seconds in result["startup_s"].items():
             print(f"  {stage:12s} {seconds:5.2f} s  (python stages/{stage}.py --help)")
     else:
-        result.update(cold_repro(args.rev, args.keep_home))
+        result.update(cold_repro(args.rev, args.keep_home, args.outputs))
         total = sum(t.get("total_s", 0) for t in result["stages"].values())
         result["stages_sum_s"] = round(total, 1)
         print(f"cold dvc repro: {result['wall_s']} s wall, {total:.1f} s inside the stages ({result['command']}, "

@@ -43,6 +43,7 @@ def tiny_params(**overrides) -> dict:
     p["state"]["rf"]["n_estimators"] = 5
     p["fusion"].update({"channels": 4, "epochs": 5, "patience": 2})
     p["evaluate"]["bootstrap"] = 50
+    p["rollout"]["fresh_conditions"] = 3
     for key, value in overrides.items():
         target = p
         *path, last = key.split(".")

@@ -222,7 +222,9 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
 
 def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(project):
     repo, _ = project
-    out = json.loads((repo / "metrics/rollouts/tiny.json").read_text())["tiny"]
+    result = json.loads((repo / "metrics/rollouts/tiny.json").read_text())["tiny"]
+    assert set(result["sets"]) == {"test_episodes", "fresh_conditions"}
+    out = result["test_episodes"]
     windows = read_window_columns(repo / "data/windows/tiny", ["episode", "split"]).to_pandas()
     test_eps = sorted(windows.loc[windows["split"] == "test", "episode"].unique())
     meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
@@ -239,9 +241,17 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert all(r["steps"] == 12 for r in out["headline"]["per_episode"])  # a learned policy plays the budget
     paired = out["headline"]["paired"]  # McNemar on the same initial conditions
     assert set(paired) == {"vs_state_only", "vs_image_only"} and all(c["episodes"] == len(test_eps) for c in paired.values())
+    # fresh conditions: rollout.fresh_conditions of them, none a fetched episode's, the same for every policy
+    fresh = result["fresh_conditions"]
+    n_fresh = yaml.safe_load((repo / "params.yaml").read_text())["rollout"]["fresh_conditions"]
+    ids = [r["source_id"] for r in fresh["scripted"]["per_episode"]]
+    assert len(ids) == n_fresh > 0 and not set(ids) & {e["source_id"] for e in meta["episode_info"]}
+    assert all([r["source_id"] for r in block["per_episode"]] == ids for block in fresh.values())
+    assert "reproduces_recorded" not in fresh["scripted"] and set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only"}
     assert (repo / "plots/tiny/rollouts.png").stat().st_size > 5000
     timing = json.loads((repo / "metrics/timing/rollout@tiny.json").read_text())
-    assert set(timing["rollout_s"]) == {"scripted", "learned"} and timing["episodes"] == len(test_eps)
+    assert all(set(seconds) == {"scripted", "learned"} for seconds in timing["rollout_s"].values())
+    assert timing["episodes"] == {"test_episodes": len(test_eps), "fresh_conditions": n_fresh}
 
 
 def test_batched_policies_predict_what_the_headline_predictor_does(project, monkeypatch):

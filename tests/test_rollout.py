@@ -161,11 +161,11 @@ def test_rollouts_in_chunks_bound_the_worlds_and_give_the_same_results(monkeypat
     """Memory holds (policies x chunk) PyBullet worlds, not one per test episode: the results
     do not depend on how many run together."""
     from dmlram.analysis.rollout import closed_loop
-    from dmlram.analysis.rollout.conditions import HeldOutEpisode
+    from dmlram.analysis.rollout.conditions import InitialCondition
     from dmlram.sources import sim
 
     cfg = sim_cfg("bridge", 3, max_steps=20)
-    episodes = [HeldOutEpisode(i, f"bridge-3-{i}", i, 3, True) for i in range(3)]
+    episodes = [InitialCondition(i, f"bridge-3-{i}", i, 3, True) for i in range(3)]
     alive, most = [0], [0]
     original_init, original_close = sim.Scene.__init__, sim.Scene.close
 
@@ -180,12 +180,16 @@ def test_rollouts_in_chunks_bound_the_worlds_and_give_the_same_results(monkeypat
 
     monkeypatch.setattr(sim.Scene, "__init__", counted_init)
     monkeypatch.setattr(sim.Scene, "close", counted_close)
-    together, _, _ = closed_loop.run_rollouts(cfg, episodes, {"scripted": None}, chunk=3)
+    together, _, _ = closed_loop.run_rollouts(cfg, episodes, {"scripted": None}, chunk=3, workers=1)
     assert most[0] == 3
     most[0] = 0
-    chunked, _, _ = closed_loop.run_rollouts(cfg, episodes, {"scripted": None}, chunk=2)
+    chunked, _, _ = closed_loop.run_rollouts(cfg, episodes, {"scripted": None}, chunk=2, workers=1)
     assert most[0] == 2 and alive[0] == 0
     assert chunked == together and len(chunked["scripted"]) == 3
+    # the chunks in two forked workers (the worlds are counted there, not here): the same results
+    most[0] = 0
+    in_workers, _, _ = closed_loop.run_rollouts(cfg, episodes, {"scripted": None}, chunk=2, workers=2)
+    assert in_workers == together and most[0] == 0
 
 
 class _Replay:
@@ -223,12 +227,12 @@ def test_the_multi_world_path_reaches_successes_where_they_occur():
     an episode records its actions as float32 after playing them in float64, and contact physics
     amplifies the rounding; success is what is compared.)"""
     from dmlram.analysis.rollout.closed_loop import run_rollouts
-    from dmlram.analysis.rollout.conditions import HeldOutEpisode
+    from dmlram.analysis.rollout.conditions import InitialCondition
     from dmlram.sources.sim import iter_sim_episodes
 
     cfg = sim_cfg("kuka", 4)
     recorded = list(iter_sim_episodes(cfg))
-    episodes = [HeldOutEpisode(i, f"kuka-3-{i}", i, 3, bool(ep.info["success"])) for i, ep in enumerate(recorded)]
+    episodes = [InitialCondition(i, f"kuka-3-{i}", i, 3, bool(ep.info["success"])) for i, ep in enumerate(recorded)]
     replay = _Replay([ep.action for ep in recorded])
     results, _, _ = run_rollouts(cfg, episodes, {"scripted": None, "still": _Still([]), "replay": replay}, chunk=4)
     expected = [bool(ep.info["success"]) for ep in recorded]

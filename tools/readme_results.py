@@ -60,12 +60,16 @@ def table(root: Path = ROOT) -> str:
             lo, hi = ablation["ci95"]
             add(f"{backbone} image model, ImageNet minus random weights (paired)",
                 f"{ablation['pretrained_minus_random']:+.3f} [{lo:+.3f}, {hi:+.3f}]")
-        policies = ("scripted", "headline", "state_only")
-        add("closed loop: successes of scripted / headline / state only",
-            " / ".join(str(rollouts[p]["successes"]) for p in policies) + f" of {rollouts['headline']['episodes']} episodes")
-        paired = rollouts["headline"].get("paired", {}).get("vs_state_only")
-        if paired:
-            add("closed loop: headline vs state only, McNemar exact p", f"{paired['mcnemar_exact_p']:.2f}")
+        policies = ("scripted", "headline", "image_only", "state_only", "mean_action")
+        for key, label in (("test_episodes", "test episodes"), ("fresh_conditions", "fresh conditions")):
+            block = rollouts.get(key)
+            if not block:
+                continue
+            add(f"closed loop, {label}: successes of scripted / headline / image only / state only / mean action",
+                " / ".join(str(block[p]["successes"]) for p in policies) + f" of {block['headline']['episodes']}")
+            paired = block["headline"].get("paired", {}).get("vs_state_only")
+            if paired:
+                add(f"closed loop, {label}: headline vs state only, McNemar exact p", f"{paired['mcnemar_exact_p']:.2f}")
     lines = [f"| test MSE (standardised actions), 95% interval over test episodes | {' | '.join(datasets)} |",
              "|---|" + "---|" * len(datasets)]
     lines += [f"| {label} | {' | '.join(cells)} |" for label, cells in rows.items()]

@@ -210,6 +210,12 @@ class EvaluateParams(_Strict):
     ci: Fraction
 
 
+class RolloutParams(_Strict):
+    # initial conditions no episode of any split used (sim episode indices from
+    # dmlram.analysis.rollout.conditions.FRESH_OFFSET on), every policy on the same ones; 0: none
+    fresh_conditions: Annotated[int, Field(ge=0, le=10_000)]
+
+
 class Params(_Strict):
     seed: int
     datasets: Annotated[list[str], Field(min_length=1)]
@@ -219,6 +225,7 @@ class Params(_Strict):
     state: StateParams
     fusion: FusionParams
     evaluate: EvaluateParams
+    rollout: RolloutParams
 
     @model_validator(mode="after")
     def _check(self):

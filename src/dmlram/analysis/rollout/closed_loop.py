@@ -5,12 +5,13 @@ from __future__ import annotations
 import logging
 import time
 
-from dmlram.analysis.rollout.conditions import HeldOutEpisode, held_out_episodes
+from dmlram.analysis.rollout.conditions import FRESH_OFFSET, InitialCondition, fresh_conditions, held_out_episodes
 from dmlram.analysis.rollout.figures import plot_rollouts
 from dmlram.analysis.rollout.policies import GRIPPER_THRESHOLD, POLICIES, Together, load_policies
 from dmlram.analysis.rollout.stats import check_scripted, mcnemar, summarize
 from dmlram.core.atomic import write_json
 from dmlram.core.figures import pyplot, save_figure
+from dmlram.models.parallel import fork_map
 
 log = logging.getLogger(__name__)
 
@@ -23,19 +24,21 @@ FILM_POLICY = "headline"
 EPISODES_TOGETHER = 4
 
 
-def run_rollouts(cfg, episodes: list[HeldOutEpisode], policies: dict, *, film_policy: str = FILM_POLICY,
-                 chunk: int = EPISODES_TOGETHER):
+def run_rollouts(cfg, episodes: list[InitialCondition], policies: dict, *, film_policy: str = FILM_POLICY,
+                 chunk: int = EPISODES_TOGETHER, workers: int | None = None):
     """Every policy from every episode's initial conditions, `chunk` episodes at a time (each
     (policy, episode) holds a PyBullet world, ~0.1 GB: memory stays bounded whatever the number
-    of test episodes). Returns ({policy: [per-episode result]}, film, {"scripted"/"learned":
-    seconds}), film being the frames and result of `film_policy`'s rollout of the first episode
-    (None when that policy is not run)."""
+    of test episodes), the chunks in forked workers, one per core (`fork_map`, one thread each;
+    a chunk's results do not depend on where it runs). Returns ({policy: [per-episode result]},
+    film, {"scripted"/"learned": seconds, summed over the chunks}), film being the frames and
+    result of `film_policy`'s rollout of the first episode (None when that policy is not run)."""
+    starts = list(range(0, len(episodes), chunk))
+    parts = fork_map(lambda start: _run_together(cfg, episodes[start:start + chunk], policies,
+                                                 film_policy if start == 0 else None), starts, workers)
     results: dict = {name: [] for name in policies}
     seconds: dict = {}
     film = None
-    for start in range(0, len(episodes), chunk):
-        part, part_film, part_seconds = _run_together(cfg, episodes[start:start + chunk], policies,
-                                                      film_policy if film is None else None)
+    for part, part_film, part_seconds in parts:
         for name, rows in part.items():
             results[name] += rows
         film = film or part_film  # the first episode's: later chunks keep no frames
@@ -44,7 +47,7 @@ def run_rollouts(cfg, episodes: list[HeldOutEpisode], policies: dict, *, film_po
     return results, film, seconds
 
 
-def _run_together(cfg, episodes: list[HeldOutEpisode], policies: dict, film_policy: str):
+def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_policy: str):
     """`episodes` in one PyBullet world per (policy, episode): the scripted episodes together,
     then every other policy's together (`Together`, one backbone call per step)."""
     from dmlram.sources.sim import Scene, episode_rng, run_lockstep
@@ -75,7 +78,7 @@ def _run_together(cfg, episodes: list[HeldOutEpisode], policies: dict, film_poli
                     row = {"episode": ep.episode, "source_id": ep.source_id, "success": r.success,
                            "lift_m": r.lift_m, "steps_to_success": r.steps_to_lift if r.success else None,
                            "final_distance_m": r.place_error_m, "steps": r.steps}
-                    if name == "scripted":
+                    if name == "scripted" and ep.recorded_success is not None:
                         row["recorded_success"] = ep.recorded_success
                     results[name].append(row)
                 if name == film_policy:
@@ -93,31 +96,53 @@ def _run_together(cfg, episodes: list[HeldOutEpisode], policies: dict, film_poli
     return {name: results[name] for name in policies}, film, seconds
 
 
-def rollout_dataset(dataset: str, cfg, *, raw_dir, windows_dir, headline_dir,
-                    names=POLICIES) -> tuple[dict, dict | None, dict]:
-    """The stage's computation for a sim dataset, from its test episodes (`raw_dir`, `windows_dir`)
-    with the headline exported in `headline_dir`: ({dataset: {policy: summary}}, film, seconds)."""
-    episodes = held_out_episodes(raw_dir, windows_dir, cfg)
-    policies = load_policies(headline_dir, names)
-    results, film, seconds = run_rollouts(cfg, episodes, policies)
-    notes = {
-        "scripted": "the scene's own scripted noisy policy (the reference)",
-        "headline": "HeadlinePolicy: the fused image + state models",
-        "image_only": "the headline's image head alone",
-        "state_only": "the headline's state regressor alone",
-        "mean_action": "the train-split mean action at every step (baseline)",
-    }
+NOTES = {
+    "scripted": "the scene's own scripted noisy policy (the reference)",
+    "headline": "HeadlinePolicy: the fused image + state models",
+    "image_only": "the headline's image head alone",
+    "state_only": "the headline's state regressor alone",
+    "mean_action": "the train-split mean action at every step (baseline)",
+}
+SETS = {"test_episodes": "the initial conditions of the held-out test episodes (scripted: must reproduce fetch's "
+                         "recorded outcome)",
+        "fresh_conditions": "initial conditions no episode of any split used (sim episode indices from "
+                            f"{FRESH_OFFSET}), the same for every policy"}
+
+
+def summarize_set(dataset: str, cfg, results: dict) -> dict:
+    """{policy: summary} of one set of initial conditions, with the headline's paired McNemar
+    tests against state_only and image_only (the same conditions for every policy)."""
     out = {}
     for name, rows in results.items():
-        out[name] = {"policy": notes[name], "max_steps": cfg.max_steps, **summarize(rows)}
+        out[name] = {"policy": NOTES[name], "max_steps": cfg.max_steps, **summarize(rows)}
         if name == "scripted":
             check_scripted(dataset, out[name])
         else:
             out[name]["gripper"] = f"open (1) if predicted >= {GRIPPER_THRESHOLD} else closed (0)"
-    if "headline" in results:  # the same initial conditions for every policy: paired
+    if "headline" in results:
         out["headline"]["paired"] = {f"vs_{other}": mcnemar(results["headline"], results[other])
                                      for other in ("state_only", "image_only") if other in results}
-    return {dataset: out}, film, seconds
+    return out
+
+
+def rollout_dataset(dataset: str, cfg, *, raw_dir, windows_dir, headline_dir, fresh: int = 0,
+                    names=POLICIES) -> tuple[dict, dict | None, dict]:
+    """The stage's computation for a sim dataset, with the headline exported in `headline_dir`:
+    every policy from the test episodes' initial conditions (`raw_dir`, `windows_dir`) and from
+    `fresh` fresh ones. Returns ({dataset: {"test_episodes": {policy: summary}, "fresh_conditions":
+    {...}}}, film, {set: seconds}). The two sets run separately (each in chunks of its own), so
+    the test episodes' results do not depend on `fresh`."""
+    policies = load_policies(headline_dir, names)
+    sets = {"test_episodes": held_out_episodes(raw_dir, windows_dir, cfg), "fresh_conditions": fresh_conditions(cfg, fresh)}
+    out, seconds, film = {}, {}, None
+    for key, conditions in sets.items():
+        if not conditions:
+            continue
+        results, set_film, seconds[key] = run_rollouts(cfg, conditions, policies,
+                                                       film_policy=FILM_POLICY if key == "test_episodes" else None)
+        film = film or set_film
+        out[key] = summarize_set(dataset, cfg, results)
+    return {dataset: {"sets": {key: SETS[key] for key in out}, **out}}, film, seconds
 
 
 def write_rollouts(dataset: str, result: dict, film: dict | None, json_path, png_path) -> None:

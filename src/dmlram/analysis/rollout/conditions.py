@@ -1,5 +1,7 @@
-"""Which initial conditions a rollout starts from: the held-out test episodes, mapped through
-fetch's meta.json to the sim episode index that seeded them."""
+"""Which initial conditions a rollout starts from: the held-out test episodes (mapped through
+fetch's meta.json to the sim episode index that seeded them), and fresh conditions that no
+episode of any split used (sim episode indices from FRESH_OFFSET on: fetch draws indices below
+`episodes`), the same for every policy."""
 
 from __future__ import annotations
 
@@ -9,17 +11,32 @@ from pathlib import Path
 
 from dmlram.core.errors import ContractError
 
+# the first sim episode index of the fresh conditions: far above any dataset's `episodes`, so that
+# they stay the same conditions when a dataset grows
+FRESH_OFFSET = 1_000_000
+
 
 @dataclass(frozen=True)
-class HeldOutEpisode:
-    episode: int  # the id in the raw and window parts (renumbered past dropped episodes)
+class InitialCondition:
+    episode: int | None  # a test episode's id in the raw and window parts; None: a fresh condition
     source_id: str  # f"{scene}-{seed}-{index}"
-    index: int  # fetch's episode index: what seeds its initial conditions
+    index: int  # the sim episode index: what seeds its initial conditions (object, target, camera, factors)
     seed: int
-    recorded_success: bool
+    recorded_success: bool | None  # what fetch recorded for a test episode; None: a fresh condition
 
 
-def held_out_episodes(raw_dir, windows_dir, cfg) -> list[HeldOutEpisode]:
+def fresh_conditions(cfg, n: int) -> list[InitialCondition]:
+    """`n` initial conditions of `cfg`'s scene and seed that no fetched episode used."""
+    from dmlram.sources.sim import source_id
+
+    if cfg.episodes > FRESH_OFFSET:
+        raise ContractError(f"{cfg.episodes} episodes reach the fresh rollout conditions' indices ({FRESH_OFFSET}...); "
+                            f"use fewer episodes or raise FRESH_OFFSET in dmlram.analysis.rollout.conditions")
+    return [InitialCondition(None, source_id(cfg.scene, cfg.seed, FRESH_OFFSET + k), FRESH_OFFSET + k, cfg.seed, None)
+            for k in range(n)]
+
+
+def held_out_episodes(raw_dir, windows_dir, cfg) -> list[InitialCondition]:
     """The held-out test episodes of the windows in `windows_dir`, mapped through `raw_dir`'s
     meta.json `source_id` to the sim episode index that seeded them; checks that the data were
     fetched with `cfg`'s scene and seed."""
@@ -47,7 +64,7 @@ def held_out_episodes(raw_dir, windows_dir, cfg) -> list[HeldOutEpisode]:
         if (scene, seed) != (cfg.scene, cfg.seed):
             raise ContractError(f"{meta_path}: episode {e} is {info[e]['source_id']}, but params say scene "
                                 f"{cfg.scene!r} and seed {cfg.seed}; run `dvc repro`")
-        out.append(HeldOutEpisode(e, info[e]["source_id"], index, seed, bool(info[e]["success"])))
+        out.append(InitialCondition(e, info[e]["source_id"], index, seed, bool(info[e]["success"])))
     if not out:
         raise ContractError(f"{windows_dir}: no test episodes")
     return out

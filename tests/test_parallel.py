@@ -1,0 +1,51 @@
+"""fork_map: the training stages' fits on every core, each exactly as alone."""
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from dmlram.core.errors import ContractError
+from dmlram.models.parallel import fork_map
+
+
+def test_results_come_in_order_from_other_processes_and_closures_work():
+    offset = 10  # a closure: the workers inherit it by fork
+
+    def job(i):
+        return i + offset, os.getpid(), torch.get_num_threads()
+
+    out = fork_map(job, list(range(6)), workers=2)
+    assert [v for v, _, _ in out] == list(range(10, 16))
+    assert os.getpid() not in {pid for _, pid, _ in out} and all(t == 1 for _, _, t in out)
+    assert [v for v, _, _ in fork_map(job, [0, 1], workers=1)] == [10, 11]  # in this process
+    assert {pid for _, pid, _ in fork_map(job, [0], workers=4)} == {os.getpid()}
+
+
+def test_a_fit_gives_the_same_bits_in_a_worker_as_here():
+    def fit(seed):
+        torch.manual_seed(seed)
+        net = torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.ReLU(), torch.nn.Linear(16, 2))
+        opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+        x, y = torch.randn(64, 8), torch.randn(64, 2)
+        for _ in range(20):
+            opt.zero_grad()
+            torch.nn.functional.mse_loss(net(x), y).backward()
+            opt.step()
+        return net(x).detach().numpy()
+
+    torch.set_num_threads(1)
+    here = [fit(s) for s in (0, 1, 2)]
+    there = fork_map(fit, [0, 1, 2], workers=2)
+    assert all(np.array_equal(a, b) for a, b in zip(here, there))
+
+
+def test_an_error_in_a_worker_is_raised_here():
+    def job(i):
+        if i == 2:
+            raise ContractError(f"item {i} is bad")
+        return i
+
+    with pytest.raises(ContractError, match="item 2 is bad"):
+        fork_map(job, [0, 1, 2, 3], workers=2)
