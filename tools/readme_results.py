@@ -5,10 +5,11 @@ README is always what `dvc repro` wrote.
     python tools/readme_results.py --check    # exit 1 if README's table differs (tests run this)
 """
 
-import argparse
 import json
 import sys
 from pathlib import Path
+
+import generated_block
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -76,28 +77,5 @@ def table(root: Path = ROOT) -> str:
     return "\n".join(lines)
 
 
-def replaced(readme: str, new_table: str) -> str:
-    if START not in readme or END not in readme:
-        raise SystemExit(f"{README}: the markers {START} ... {END} are missing; put them where the table goes")
-    head, rest = readme.split(START, 1)
-    _, tail = rest.split(END, 1)
-    return f"{head}{START}\n{new_table}\n{END}{tail}"
-
-
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--check", action="store_true", help="only check that README's table is up to date")
-    args = parser.parse_args()
-    readme = README.read_text()
-    want = replaced(readme, table())
-    if args.check:
-        if want != readme:
-            print(f"{README}: the results table differs from metrics/; run `python tools/readme_results.py`", file=sys.stderr)
-            return 1
-        return 0
-    README.write_text(want)
-    return 0
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(generated_block.main(__doc__, README, START, END, table, "tools/readme_results.py"))

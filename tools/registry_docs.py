@@ -6,9 +6,10 @@ that the page lists exactly what params accept.
     python tools/registry_docs.py --check    # exit 1 if they differ (tests run this)
 """
 
-import argparse
 import sys
 from pathlib import Path
+
+import generated_block
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGE = ROOT / "docs" / "design.md"
@@ -31,25 +32,5 @@ def tables() -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--check", action="store_true")
-    args = parser.parse_args()
-    text = PAGE.read_text()
-    if START not in text or END not in text:
-        print(f"{PAGE}: no {START} ... {END} block", file=sys.stderr)
-        return 1
-    head, rest = text.split(START, 1)
-    _, tail = rest.split(END, 1)
-    new = f"{head}{START}\n{tables()}\n{END}{tail}"
-    if args.check:
-        if new != text:
-            print(f"{PAGE}: the registry tables are stale; run python tools/registry_docs.py", file=sys.stderr)
-            return 1
-        return 0
-    PAGE.write_text(new)
-    return 0
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(generated_block.main(__doc__, PAGE, START, END, tables, "tools/registry_docs.py"))
