@@ -18,9 +18,9 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -30,6 +30,9 @@ from dmlram.core.atomic import atomic_path
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import part_paths, read_meta, read_part, vectors
 from dmlram.data.parts import PartCache
+
+if TYPE_CHECKING:  # pandas only for the window stage's splits: imported there (~0.5 s every other stage saves)
+    import pandas as pd
 
 FRAMES = 3  # the paper's image history: t-2, t-1, t
 SOURCE_TEST_SPLITS = ("test",)  # a source's own held-out split stays held out
@@ -60,6 +63,8 @@ def assign_splits(episodes: pd.DataFrame, window, seed: int, dataset: str) -> pd
     rest, test = (pool, np.array([], int)) if n_test == 0 else train_test_split(
         pool, test_size=n_test, random_state=seed)
     train, val = train_test_split(rest, test_size=n_val, random_state=seed + 1)
+    import pandas as pd
+
     split = pd.Series("test", index=eps["episode"])
     split[train] = "train"
     split[val] = "val"
@@ -119,6 +124,8 @@ def dataset_splits(meta: dict, window, seed: int) -> pd.DataFrame:
     """Split and fold of every episode, from the raw index alone (episode ids, source splits,
     lengths): no step is read."""
     dataset = meta["dataset"]
+    import pandas as pd
+
     eps = pd.DataFrame(meta["episode_info"])[["episode", "source_split", "steps"]]
     if window.state_history > eps["steps"].max():
         raise ContractError(
