@@ -1,8 +1,9 @@
 """fork_map: the training stages' fits on every core, each exactly as alone."""
 
 import os
+import subprocess
+import sys
 
-import numpy as np
 import pytest
 import torch
 
@@ -23,22 +24,35 @@ def test_results_come_in_order_from_other_processes_and_closures_work():
     assert {pid for _, pid, _ in fork_map(job, [0], workers=4)} == {os.getpid()}
 
 
-def test_a_fit_gives_the_same_bits_in_a_worker_as_here():
-    def fit(seed):
-        torch.manual_seed(seed)
-        net = torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.ReLU(), torch.nn.Linear(16, 2))
-        opt = torch.optim.Adam(net.parameters(), lr=1e-2)
-        x, y = torch.randn(64, 8), torch.randn(64, 2)
-        for _ in range(20):
-            opt.zero_grad()
-            torch.nn.functional.mse_loss(net(x), y).backward()
-            opt.step()
-        return net(x).detach().numpy()
+FIT_HERE_AND_THERE = """
+import numpy as np, torch
+from dmlram.models.parallel import fork_map
 
-    torch.set_num_threads(1)
-    here = [fit(s) for s in (0, 1, 2)]
-    there = fork_map(fit, [0, 1, 2], workers=2)
-    assert all(np.array_equal(a, b) for a, b in zip(here, there))
+def fit(seed):
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.ReLU(), torch.nn.Linear(16, 2))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    x, y = torch.randn(64, 8), torch.randn(64, 2)
+    for _ in range(20):
+        opt.zero_grad()
+        torch.nn.functional.mse_loss(net(x), y).backward()
+        opt.step()
+    return net(x).detach().numpy()
+
+torch.set_num_threads(1)
+there = fork_map(fit, [0, 1, 2], workers=2)  # first: a child cannot run autograd once its parent has
+here = [fit(s) for s in (0, 1, 2)]
+assert all(np.array_equal(a, b) for a, b in zip(here, there))
+assert not np.array_equal(here[0], here[1])
+print("same bits")
+"""
+
+
+def test_a_fit_gives_the_same_bits_in_a_worker_as_here():
+    """In a fresh interpreter: torch refuses autograd in a process forked after its parent ran a
+    backward pass (the stages fork before any fit; this test process may have trained already)."""
+    proc = subprocess.run([sys.executable, "-c", FIT_HERE_AND_THERE], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "same bits" in proc.stdout, proc.stderr[-2000:]
 
 
 def test_an_error_in_a_worker_is_raised_here():

@@ -35,7 +35,8 @@ def fork_map(fn: Callable, items: Sequence, workers: int | None = None) -> list:
     """[fn(item) for item in items], in up to `workers` (default: this machine's CPUs) forked
     processes, results in the order of `items`. With one worker or one item, in this process.
     `fn` may be a closure: the workers inherit it by fork, only the results are pickled. An
-    exception in a worker is raised here."""
+    exception in a worker is raised here. Call it before this process runs any backward pass:
+    torch refuses autograd in a child forked after that (the stages fork before their first fit)."""
     global _job, _items
     workers = min(len(items), workers or available_cpus())
     if workers <= 1:
