@@ -28,7 +28,8 @@ def main() -> None:
                                             headline_dir=layout.headline_dir(d), fresh=params.rollout.fresh_conditions)
     write_rollouts(d, result, film, out_json, out_png)
     sets = {key: result[d][key]["scripted"]["episodes"] for key in result[d]["sets"]}
-    timing.record(episodes=sets, rollout_s=seconds, workers=available_cpus())
+    # rollout_s: per set, seconds summed over its chunks (which ran on up to `cores` workers at once)
+    timing.record(episodes=sets, rollout_s=seconds, cores=available_cpus())
 
 
 if __name__ == "__main__":
