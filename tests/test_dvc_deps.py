@@ -2,7 +2,11 @@
 functions included) is covered by that stage's deps, so changing it re-runs the stage."""
 
 import ast
+import json
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import yaml
@@ -202,3 +206,23 @@ def test_every_stage_declares_the_params_its_code_reads():
         if gaps:
             missing[name] = gaps
     assert not missing, f"dvc.yaml params miss keys the stages read: {missing}"
+
+
+def test_the_committed_dvc_lock_is_current_for_the_code():
+    """dvc.lock records the code every committed output was made with: after an edit to a stage's
+    code (a docstring included) the outputs must be re-made and the lock committed, or a user's
+    `dvc repro` re-runs those stages and README's numbers may not be what the code gives. The data
+    are not in this clone's cache; only code deps are compared."""
+    dvc = [sys.executable, "-m", "dvc", "status", "--json"]
+    proc = subprocess.run(dvc, cwd=ROOT, capture_output=True, text=True, env={**os.environ, "DVC_NO_ANALYTICS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    stale = {}
+    for stage, changes in json.loads(proc.stdout or "{}").items():
+        for change in changes:
+            if not isinstance(change, dict):
+                continue
+            code = [p for p, how in change.get("changed deps", {}).items()
+                    if how == "modified" and p.startswith(("src/", "stages/"))]
+            if code:
+                stale[stage] = code
+    assert not stale, f"dvc.lock is stale for {stale}: run `dvc repro` and commit dvc.lock with the outputs"
