@@ -90,6 +90,7 @@ stages:
       - data/features/${item.dataset}
     params:
       - seed
+      - seeds
       - image.compare
       - image.head
       - image.buffer_parts
@@ -114,6 +115,7 @@ stages:
       - data/windows/${item.dataset}
     params:
       - seed
+      - seeds
       - state.${item.regressor}
     outs:
       - data/preds/${item.dataset}/state-${item.regressor}.parquet
@@ -138,6 +140,7 @@ stages:
       - data/preds/${item.dataset}
     params:
       - seed
+      - seeds
       - fusion
       - image.compare
       - state.compare
@@ -149,7 +152,7 @@ stages:
           cache: false
 
   fuse_strategies:
-    # one process for every backbone of the dataset, as train_image
+    # the headline pair's strategies only (the strategy table's), every replicate in one process
     matrix:
       dataset: ${datasets}
     cmd: python stages/fuse_strategies.py ${item.dataset}
@@ -160,13 +163,14 @@ stages:
       - src/dmlram/data
       - src/dmlram/models
       - data/windows/${item.dataset}
-      - data/features/${item.dataset}
-      - data/image/${item.dataset}
+      - data/features/${item.dataset}/${image.backbone}
+      - data/image/${item.dataset}/image-${image.backbone}.parquet
       - data/preds/${item.dataset}/state-${state.regressor}.parquet
     params:
       - seed
+      - seeds
       - fusion
-      - image.compare
+      - image.backbone
       - state.regressor
       - image.buffer_parts
     outs:
@@ -194,6 +198,7 @@ stages:
       - data/strategies
     params:
       - seed
+      - seeds
       - datasets
       - fusion.compare
       - image.compare

@@ -1,5 +1,9 @@
 # Every key is validated by src/dmlram/params.py at the start of each stage.
 seed: 0
+# Every trained model (image heads, state regressors, fusions, strategies) is trained this many
+# times with different seeds; tables give the mean over them and intervals that resample test
+# episodes and seeds together (a two-level bootstrap). Replicate 0 is the model exported.
+seeds: 3
 
 # Datasets the pipeline runs on; each must have an entry under `data`.
 datasets: [sim_kuka, sim_bridge]
@@ -9,7 +13,7 @@ data:
   sim_kuka:                     # PyBullet KUKA iiwa picking a block out of a tray (like OXE kuka)
     source: sim
     scene: kuka
-    episodes: 36
+    episodes: 60                # with window.test_fraction 0.34: 20 held-out test episodes
     max_steps: 40
     image_size: 128
     action_noise: 0.1
@@ -17,7 +21,7 @@ data:
   sim_bridge:                   # PyBullet Franka Panda tabletop pick-and-place (like BridgeData)
     source: sim
     scene: bridge
-    episodes: 36
+    episodes: 60                # with window.test_fraction 0.34: 20 held-out test episodes
     max_steps: 40
     image_size: 128
     action_noise: 0.1
@@ -52,16 +56,22 @@ data:
 
 window:
   state_history: 3              # states t-2..t fed to the state models
-  val_fraction: 0.15
-  test_fraction: 0.2
+  val_fraction: 0.15            # 9 of the sims' 60 episodes: what early stopping watches
+  test_fraction: 0.34           # 20 of 60: enough held-out episodes for intervals that mean something
   folds: 4                      # K-fold by episode on train, for out-of-fold predictions
 
 image:
   # backbones featurized and trained (Tables II and V). efficientnet_lite2 (EfficientNet-Lite2;
   # `efficientnet` is Lite0) has ImageNet weights bundled in its wheel, so it is pre-trained
   # offline, unlike vgg16, resnet and vit without torchvision's files; <arch>_random is the
-  # pretraining ablation: the same architecture with random weights ("Does pre-training help?")
-  compare: [vgg16, resnet, vit, efficientnet_lite2, efficientnet_lite2_random]
+  # pretraining ablation: the same architecture with random weights ("Does pre-training help?").
+  # The default compares the headline backbone with its random twin, which keeps the cold default
+  # within 10 minutes on 2 cores with 3 seeds and 60 episodes per scene. The paper's vgg16, resnet
+  # and vit are random-weight offline (they took over half the default's time and answer nothing
+  # without their weights; tables.md still prints the paper's numbers for them); efficientnet
+  # (Lite0, pre-trained too) scored like Lite2 (bench/results). With torchvision's files:
+  # -S 'image.compare=[vgg16,resnet,vit,efficientnet,efficientnet_lite2,efficientnet_lite2_random]'
+  compare: [efficientnet_lite2, efficientnet_lite2_random]
   backbone: efficientnet_lite2  # the headline pair's backbone (must be in compare): pre-trained offline
   weights: auto                 # auto | imagenet | random | path/to/state_dict.pth
   precision: auto               # auto | fp32 | bf16 (auto: bf16 where the hardware has it)

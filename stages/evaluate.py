@@ -15,10 +15,11 @@ def weights_label(features: dict) -> str:
     return features["weights_used"] if features["weights_used"] != "file" else f"file {features['weights_detail']}"
 
 
-def preds_on_test(path, windows):
-    """(a function reading the test rows' predictions of a predictions file, the model's info):
-    the file and its metadata are checked now, before any work; the predictions read when scored."""
-    return (lambda: read_preds(path, windows, split="test")[0]), read_preds_info(path)
+def preds_on_test(path, windows, replicates: int):
+    """(a function reading the test rows' predictions (R, N, A) of a predictions file, the
+    model's info): the file and its metadata (`replicates` training replicates) are checked now,
+    before any work; the predictions read when scored."""
+    return (lambda: read_preds(path, windows, split="test")[0]), read_preds_info(path, replicates)
 
 
 @stage_main
@@ -26,6 +27,7 @@ def main() -> None:
     _, params = stage_setup(__doc__)
     paper = load_paper_tables()
     headline = (params.image.backbone, params.state.regressor)
+    seeds = params.seeds
     metrics, summary, twins = {}, {"headline": layout.pair(*headline)}, {}
     for d in params.datasets:
         # the test rows only; each model's test predictions are read when it is scored, then
@@ -33,22 +35,23 @@ def main() -> None:
         windows = read_windows(layout.windows_dir(d), split="test")
         preds, weights, precision = {"image": {}, "state": {}, "fusion": {}}, {}, {}
         for b in params.image.compare:
-            preds["image"][b], info = preds_on_test(layout.preds_path(d, layout.image_model(b)), windows)
+            preds["image"][b], info = preds_on_test(layout.preds_path(d, layout.image_model(b)), windows, seeds)
             weights[b] = weights_label(info["features"])
             precision[b] = embedded_with(info["features"])
         fit_rows = {}
         for r in params.state.compare:
-            preds["state"][r], info = preds_on_test(layout.preds_path(d, layout.state_model(r)), windows)
+            preds["state"][r], info = preds_on_test(layout.preds_path(d, layout.state_model(r)), windows, seeds)
             fit_rows[r] = info.get("fit_rows")
         for b in params.image.compare:
             for r in params.state.compare:
-                preds["fusion"][layout.pair(b, r)], _ = preds_on_test(layout.preds_path(d, layout.fusion_model(b, r)), windows)
-        preds["strategies"] = {
-            b: {s: preds_on_test(layout.strategies_dir(d, b) / f"{s}.parquet", windows)[0]
-                for s in params.fusion.compare if s != "late"}
-            for b in params.image.compare}
+                preds["fusion"][layout.pair(b, r)], _ = preds_on_test(layout.preds_path(d, layout.fusion_model(b, r)),
+                                                                 windows, seeds)
+        b = params.image.backbone  # the strategies are fitted for the headline pair only (fuse_strategies)
+        preds["strategies"] = {b: {s: preds_on_test(layout.strategies_dir(d, b) / f"{s}.parquet", windows, seeds)[0]
+                                   for s in params.fusion.compare if s != "late"}}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, embedded_with=precision, headline=headline,
-                                      n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed)
+                                      n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed,
+                                      replicates=seeds)
         metrics[d]["state_fit_rows"] = fit_rows  # rows each state-model fit used (state.rf.max_rows)
         summary[d] = compact_summary(metrics[d])
         twins[d] = paper_counterpart(read_meta(layout.raw_dir(d)))

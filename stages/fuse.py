@@ -1,9 +1,10 @@
-"""fuse@D: the late-fusion CNN over image-B and state-R predictions, for every compared pair (B, R).
+"""fuse@D: the late-fusion CNN over image-B and state-R predictions, for every compared pair (B, R),
+`seeds` times: replicate r is fitted on replicate r of both models' predictions.
 
 One process fits every pair: each fit takes about a second and a half here, less than a process
 importing torch (one fuse stage per pair spent ~5 s of its ~6 s before its first epoch); the
-pairs are fitted in forked workers, one per core (`fork_map`). A pair is trained exactly as
-alone (same seed, one thread), so its files do not depend on the others.
+(pair, replicate) fits run in forked workers, one per core (`fit_replicates`). A fit is trained
+exactly as alone (same seed, one thread), so its files do not depend on the others.
 """
 
 import time
@@ -15,9 +16,9 @@ from dmlram.core.arrow import from_fixed_list
 from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.windows import read_window_columns, read_window_index
-from dmlram.models.crossfit import crossfit, read_preds, write_preds
+from dmlram.models.crossfit import crossfit, fit_replicates, lean, read_preds, replicate_seed, write_preds
 from dmlram.models.fusion import FusionModel
-from dmlram.models.parallel import available_cpus, fork_map
+from dmlram.models.parallel import available_cpus
 from dmlram.models.training import log_curves
 
 
@@ -31,28 +32,37 @@ def main() -> None:
     # late fusion reads predictions only: it holds them, the rows' targets and their index (a WindowIndex)
     index = read_window_index(layout.windows_dir(d))
     target = from_fixed_list(read_window_columns(layout.windows_dir(d), ["target"])["target"])
-    image = {b: read_preds(layout.preds_path(d, layout.image_model(b)), index) for b in params.image.compare}
-    state = {r: read_preds(layout.preds_path(d, layout.state_model(r)), index)[0] for r in params.state.compare}
+    image = {b: read_preds(layout.preds_path(d, layout.image_model(b)), index, replicates=params.seeds)
+             for b in params.image.compare}
+    state = {r: read_preds(layout.preds_path(d, layout.state_model(r)), index, replicates=params.seeds)[0]
+             for r in params.state.compare}
 
-    def fit_pair(pair: tuple[str, str]) -> float:
+    def info(b: str, r: str, refit) -> dict:
+        return {"model": layout.fusion_model(b, r), "dataset": d, "inputs": [layout.image_model(b), layout.state_model(r)],
+                "trained_on": "out-of-fold predictions of the train episodes", "features": image[b][1]["features"],
+                "fusion": params.fusion.model_dump(), "refit": refit}
+
+    def fit_pair(pair: tuple[str, str], replicate: int):
         b, r = pair
-        (image_pred, image_info), state_pred = image[b], state[r]
         start = time.perf_counter()
         name = layout.fusion_model(b, r)
-        model = FusionModel(image_pred, state_pred, target, params.fusion)
-        result = crossfit(index, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
-        info = {"model": name, "dataset": d, "inputs": [layout.image_model(b), layout.state_model(r)],
-                "trained_on": "out-of-fold predictions of the train episodes", "features": image_info["features"],
-                "fusion": params.fusion.model_dump(), "refit": result.final.summary()}
-        write_preds(out / layout.preds_path(d, name).name, index, result, info)
-        result.final.model.save(out / layout.model_path(d, name).name, info)
-        log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
-        return round(time.perf_counter() - start, 3)
+        model = FusionModel(image[b][0][replicate], state[r][replicate], target, params.fusion)
+        result = crossfit(index, model.fit, model.predict, seed=replicate_seed(params.seed, replicate),
+                          label=f"{d}/{name} replicate {replicate}")
+        if replicate == 0:
+            result.final.model.save(out / layout.model_path(d, name).name, info(b, r, result.final.summary()))
+            log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
+        return lean(result), round(time.perf_counter() - start, 3)
 
     pairs = [(b, r) for b in image for r in state]
     with atomic_path(layout.fusion_dir(d), is_dir=True) as out:  # all pairs appear together or not at all
-        seconds = {layout.pair(b, r): s for (b, r), s in zip(pairs, fork_map(fit_pair, pairs))}
-    timing.record(pairs=len(seconds), pair_s=seconds, workers=min(len(pairs), available_cpus()))
+        results, seconds = fit_replicates(pairs, params.seeds, fit_pair)
+        for (b, r), replicates in results.items():
+            pair_info = {**info(b, r, replicates[0].final), "refit_replicates": [x.final for x in replicates]}
+            write_preds(out / layout.preds_path(d, layout.fusion_model(b, r)).name, index, replicates, pair_info)
+    timing.record(pairs=len(pairs), replicates=params.seeds, pair_s={layout.pair(*p): s for p, s in seconds.items()},
+                  workers=min(len(pairs) * params.seeds, available_cpus()))
+
 
 
 if __name__ == "__main__":

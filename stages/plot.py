@@ -30,10 +30,12 @@ def main() -> None:
         if group in metrics[d]:
             metric_bars(metrics[d], group, d, out / name, headlines[group])
     windows = read_windows(layout.windows_dir(d), split="test")  # the test rows only
+    # replicate 0: the model exported and rolled out (the tables average every replicate)
     preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows, split="test")
-    actual, predicted = windows.action, windows.to_raw(preds)
+    actual, predicted = windows.action, windows.to_raw(preds[0])
     names = windows.norm["action_names"]
-    title = f"{d}: headline {layout.pair(b, r)}, test episodes\n{embedded_with_line({b: metrics[d]['precision'][b]})}"
+    title = (f"{d}: headline {layout.pair(b, r)} (replicate 0, the exported model), test episodes\n"
+             f"{embedded_with_line({b: metrics[d]['precision'][b]})}")
     pred_vs_actual(actual, predicted, names, title, out / "headline_pred_vs_actual.png")
     rows = pd.DataFrame({
         "dimension": np.repeat(np.array(names)[None], len(windows), 0).ravel(),

@@ -1,10 +1,11 @@
 """train_image@D: for every backbone B of `image.compare`, the image head on B's features,
-out-of-fold on train, refit for val/test.
+out-of-fold on train, refit for val/test, `seeds` times (training replicates).
 
 One process for every backbone: a head's fit (a few seconds here) costs about what starting a
-process that imports torch does; the heads are fitted in forked workers, one per core
-(`fork_map`). Each head is trained exactly as alone (its own seeded fits, one thread), so its
-files do not depend on which other backbones are compared, nor on the number of cores.
+process that imports torch does; the (backbone, replicate) fits run in forked workers, one per
+core (`fit_replicates`). Each is trained exactly as alone (its own seeded fits, one thread), so
+the files do not depend on which other backbones are compared, nor on the number of cores.
+Replicate 0's refit is the head saved (and exported); every replicate's predictions are kept.
 """
 
 import time
@@ -16,9 +17,9 @@ from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.features import FrameStore
 from dmlram.data.windows import WindowStore, read_window_index
-from dmlram.models.crossfit import crossfit, write_preds
+from dmlram.models.crossfit import crossfit, fit_replicates, lean, replicate_seed, write_preds
 from dmlram.models.image import ImageModel
-from dmlram.models.parallel import available_cpus, fork_map
+from dmlram.models.parallel import available_cpus
 from dmlram.models.training import log_curves
 
 
@@ -34,23 +35,34 @@ def main() -> None:
     index = read_window_index(layout.windows_dir(d))
     buffer = params.image.buffer_parts
 
-    def fit_head(backbone: str) -> float:
+    def stores(backbone: str):
+        store = WindowStore(layout.windows_dir(d), ["frame_rows", "target"], cache_parts=2 * buffer)
+        return store, FrameStore(layout.features_dir(d, backbone), store, cache_parts=2 * buffer)
+
+    def fit_head(backbone: str, replicate: int):
         start = time.perf_counter()
         name = layout.image_model(backbone)
-        store = WindowStore(layout.windows_dir(d), ["frame_rows", "target"], cache_parts=2 * buffer)
-        frames = FrameStore(layout.features_dir(d, backbone), store, cache_parts=2 * buffer)
+        store, frames = stores(backbone)
         model = ImageModel(frames, store, params.image.head, buffer)
-        result = crossfit(index, model.fit, model.predict, seed=params.seed, label=f"{d}/{name}")
-        info = {"model": name, "dataset": d, "features": frames.info, "head": params.image.head.model_dump(),
-                "refit": result.final.summary()}
-        write_preds(out / layout.preds_path(d, name).name, index, result, info)
-        result.final.model.save(out / layout.model_path(d, name).name, info)
-        log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
-        return round(time.perf_counter() - start, 3)
+        result = crossfit(index, model.fit, model.predict, seed=replicate_seed(params.seed, replicate),
+                          label=f"{d}/{name} replicate {replicate}")
+        if replicate == 0:
+            result.final.model.save(out / layout.model_path(d, name).name, info(backbone, frames, result.final.summary()))
+            log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
+        return lean(result), round(time.perf_counter() - start, 3)
+
+    def info(backbone: str, frames, refit: dict) -> dict:
+        return {"model": layout.image_model(backbone), "dataset": d, "features": frames.info,
+                "head": params.image.head.model_dump(), "refit": refit}
 
     with atomic_path(layout.image_dir(d), is_dir=True) as out:  # every head appears, or none
-        seconds = dict(zip(params.image.compare, fork_map(fit_head, params.image.compare)))
-    timing.record(backbones=len(seconds), backbone_s=seconds, workers=min(len(seconds), available_cpus()))
+        results, seconds = fit_replicates(params.image.compare, params.seeds, fit_head)
+        for backbone, replicates in results.items():
+            model_info = info(backbone, stores(backbone)[1], replicates[0].final)
+            model_info["refit_replicates"] = [r.final for r in replicates]
+            write_preds(out / layout.preds_path(d, layout.image_model(backbone)).name, index, replicates, model_info)
+    timing.record(backbones=len(seconds), replicates=params.seeds, backbone_s=seconds,
+                  workers=min(len(seconds) * params.seeds, available_cpus()))
 
 
 if __name__ == "__main__":

@@ -12,8 +12,16 @@ os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 
+# the default holds out a third of its 60 episodes; the tests' few episodes keep a fifth out, as
+# their sizes were chosen for (tiny: 2 test episodes of 8; the real slice: 5 of 25)
+TEST_FRACTION = 0.2
+
+
 def base_params() -> dict:
-    return yaml.safe_load((ROOT / "params.yaml").read_text())
+    """The project's params.yaml, with the tests' held-out fraction."""
+    p = yaml.safe_load((ROOT / "params.yaml").read_text())
+    p["window"]["test_fraction"] = TEST_FRACTION
+    return p
 
 
 def section(key: str, **changes):
@@ -42,6 +50,7 @@ def tiny_params(**overrides) -> dict:
     p["state"].update({"compare": ["rf"], "regressor": "rf"})
     p["state"]["rf"]["n_estimators"] = 5
     p["fusion"].update({"channels": 4, "epochs": 5, "patience": 2})
+    p["seeds"] = 2  # two replicates: every replicate path runs, at twice one's training time
     p["evaluate"]["bootstrap"] = 50
     p["rollout"]["fresh_conditions"] = 3
     for key, value in overrides.items():

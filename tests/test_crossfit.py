@@ -63,3 +63,32 @@ def test_forest_fits_on_a_bounded_seeded_subsample_of_train_rows(tiny_steps):
     assert bounded.fit_rows == [{"available": len(train), "used": limit}]
     unbounded = StateModel("sgd", w, state)  # the bound is the forest's only
     assert np.array_equal(unbounded.rows_for_fit(train, seed=3), train)
+
+
+def test_replicates_differ_only_in_their_seeds_and_a_forest_predicts_a_few_rows_bit_for_bit(tiny_steps):
+    """Replicate r's fits use their own seeds (replicate_seed), never another replicate's; and
+    predict_few (the closed loop's per-step path) gives a forest's own predict to the bit."""
+    from sklearn.ensemble import RandomForestRegressor
+
+    from dmlram.models.crossfit import replicate_seed
+    from dmlram.models.state import predict_few
+
+    seeds_used = []
+    w = windows(tiny_steps)
+
+    def fit(rows, val_rows, seed):
+        seeds_used.append(seed)
+        return seed
+
+    for r in range(3):
+        crossfit(w, fit, lambda m, rows: np.zeros((len(rows), w.target.shape[1]), np.float32), seed=replicate_seed(7, r))
+    assert len(set(seeds_used)) == len(seeds_used) == 3 * 4  # 3 folds + the refit, per replicate
+    assert replicate_seed(7, 0) == 7  # replicate 0 is the model the seed alone gave
+
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(200, 6)), rng.normal(size=(200, 3))
+    for forest in (RandomForestRegressor(n_estimators=20, random_state=0, n_jobs=1).fit(x, y),
+                   RandomForestRegressor(n_estimators=20, random_state=0, n_jobs=1).fit(x, y[:, 0])):
+        few = x[:4].astype(np.float64)
+        assert np.array_equal(predict_few(forest, few), forest.predict(few))
+        assert predict_few(forest, few).dtype == forest.predict(few).dtype

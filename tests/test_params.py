@@ -15,10 +15,12 @@ def message(**overrides) -> str:
 
 
 def test_the_project_params_are_valid():
-    from conftest import base_params
+    from dmlram.core.params import load_params
 
-    p = validate_params(base_params())
-    assert p.datasets == ["sim_kuka", "sim_bridge"]
+    from conftest import ROOT
+
+    p = load_params(ROOT / "params.yaml")  # the file itself, not the tests' variant
+    assert p.datasets == ["sim_kuka", "sim_bridge"] and p.seeds >= 3
     assert p.dataset("sim_kuka").scene == "kuka"
 
 

@@ -110,7 +110,7 @@ def test_repro_writes_every_output(project):
         # curves: one dvclive custom plot per trained model, nothing else in its folder
         curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
         models = ["fusion/fusion-resnet+rf", "fusion/fusion-vit+rf", "image/image-resnet", "image/image-vit"] + [
-            f"strategies/{b}/{s}" for b in ("resnet", "vit") for s in ("early", "hybrid")]
+            f"strategies/resnet/{s}" for s in ("early", "hybrid")]  # the headline backbone's only
         assert curves == sorted(f"{m}/plots/custom/loss.json" for m in models)
         # the fusion strategies of the headline pair, each against late and the best single model
         assert set(m["strategies"]) == {"late", "early", "hybrid"}
@@ -118,13 +118,26 @@ def test_repro_writes_every_output(project):
         assert (repo / "plots" / d / "fig5_fusion_strategies.png").stat().st_size > 1000
     import pyarrow.parquet as pq
 
-    for path in ("data/image/tiny/image-resnet.parquet", "data/preds/tiny/state-rf.parquet", "data/fusion/tiny/fusion-vit+rf.parquet"):
+    windows = read_window_columns(repo / "data/windows/tiny", ["split", "fold"]).to_pandas()
+    train = windows["split"] == "train"
+    for path in ("data/image/tiny/image-resnet.parquet", "data/preds/tiny/state-rf.parquet",
+                 "data/fusion/tiny/fusion-vit+rf.parquet", "data/strategies/tiny/resnet/early.parquet"):
         preds = pq.read_table(repo / path).to_pandas()
-        windows = read_window_columns(repo / "data/windows/tiny", ["split", "fold"]).to_pandas()
-        train = windows["split"] == "train"
-        # every train prediction, the fusion's inputs included, is out of fold
-        assert (preds.loc[train, "produced_by_fold"] == windows.loc[train, "fold"]).all()
-        assert (preds.loc[~train, "produced_by_fold"] == -1).all()
+        # seeds: 2 training replicates, each predicting every row; every train prediction of
+        # each, the fusion's inputs included, is out of fold
+        assert sorted(preds["replicate"].unique()) == [0, 1], path
+        by_replicate = [p.reset_index(drop=True) for _, p in preds.groupby("replicate")]
+        for p in by_replicate:
+            assert (p["row"] == windows.index).all()
+            assert (p.loc[train, "produced_by_fold"] == windows.loc[train, "fold"]).all()
+            assert (p.loc[~train, "produced_by_fold"] == -1).all()
+        # the replicates are trained with other seeds: their predictions differ
+        assert not np.allclose(np.stack(by_replicate[0]["pred"]), np.stack(by_replicate[1]["pred"])), path
+    fused = metrics["tiny"]["fusion"]["resnet+rf"]
+    assert fused["seeds"]["replicates"] == 2 and fused["seeds"]["mse_sd"] > 0
+    assert np.isclose(np.mean(fused["seeds"]["mse"]), fused["mse"])
+    assert metrics["tiny"]["baseline"]["mean"]["seeds"] == {"replicates": 1, "mse": [metrics["tiny"]["baseline"]["mean"]["mse"]],
+                                                           "mse_sd": 0.0}
     summary = json.loads((repo / "metrics/summary.json").read_text())
     assert summary["headline"] == "resnet+rf" and summary["tiny"]["headline"]["mse"] == metrics["tiny"]["fusion"]["resnet+rf"]["mse"]
     assert summary["tiny"]["best_pair"]["name"] in ("resnet+rf", "vit+rf")
@@ -208,7 +221,7 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
     os.chdir(repo)
     try:
         windows = read_windows("data/windows/tiny")
-        preds, _ = read_preds("data/fusion/tiny/fusion-resnet+rf.parquet", windows)
+        preds = read_preds("data/fusion/tiny/fusion-resnet+rf.parquet", windows)[0][0]  # replicate 0: exported
         steps, _ = read_steps("data/raw/tiny", columns=["episode", "image", "state"])
         policy = HeadlinePredictor.load("models/tiny/headline")
         start = int(np.flatnonzero((windows.split == "test") & (windows.step == 0))[0])
@@ -356,7 +369,8 @@ def test_forced_refeaturize_with_identical_numbers_keeps_every_hash(project):
 def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(own_project):
     repo, _ = own_project
     ran, diff = repro_with(repo, **{"image.backbone": "vit"})
-    assert ran == {"evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
+    # fuse_strategies too: the strategies are fitted for the headline pair only
+    assert ran == {"fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
     assert "summary.json" in diff and "tiny.headline.pair" in diff
     assert len(diff.strip().splitlines()) <= 40, diff
 

@@ -61,7 +61,8 @@ def test_compact_summary_names_best_models_and_stays_small():
     assert summary["best_single"]["name"] == "image-vit" and summary["best_baseline"]["name"] == "mean"
     assert summary["headline_vs_input"]["vs"] == "state-rf"  # the better of the headline's own two inputs
     assert summary["headline"]["weights"] == "random"  # what `dvc metrics show` prints beside the headline
-    leaves = [v for group in summary.values() for v in group.values()]
+    assert summary["headline"]["seeds"] == 1 and summary["headline"]["mse_seed_sd"] == 0.0  # one replicate each here
+    leaves = [v for group in summary.values() for k, v in group.items() if k != "seeds"]
     assert len(leaves) <= 25 and all(isinstance(v, (str, float)) for v in leaves)
 
 
@@ -78,6 +79,12 @@ def test_every_table_row_of_a_random_weight_model_says_so():
     assert any(r.startswith("| vgg16+rf (random weights) |") for r in rows)
     assert any(r.startswith("| efficientnet |") for r in rows) and any(r.startswith("| efficientnet+rf |") for r in rows)
     assert not any(r.startswith(("| vgg16 |", "| vgg16+rf |")) for r in rows)
+    # a paper model this run did not compare keeps its row, with the paper's numbers only
+    paper = {"tables": {}, "bridge": {"image": {"vit": [0.0099, 0.0312, 0.0995], "vgg16": [0.0134, 0.0351, 0.1159]}}}
+    rows = [line for line in tables_markdown({"d": result}, {"d": "bridge"}, paper).splitlines() if line.startswith("| ")]
+    assert "| vit (paper only: not in this run's compare) | - | - | - | - | - | 0.0099 | 0.0312 | 0.0995 |" in rows
+    assert not any(r.startswith("| vgg16 (paper only") for r in rows)  # compared: its own row has the paper's numbers
+    assert any(r.startswith("| vgg16 (random weights) |") and r.endswith("| 0.0134 | 0.0351 | 0.1159 |") for r in rows)
 
 
 def test_scoring_the_test_rows_one_model_at_a_time_gives_the_same_numbers():
@@ -105,3 +112,41 @@ def test_scoring_the_test_rows_one_model_at_a_time_gives_the_same_numbers():
     assert streamed == held
     assert sorted(loaded) == sorted(["vgg16", "vgg16_random", "rf", "vgg16+rf", "vgg16_random+rf", "early"])
     assert held["pretraining"]["vgg16"]["image"]["pretraining_helps"]  # the comparison was really made
+
+
+def test_the_intervals_resample_training_seeds_as_well_as_test_episodes():
+    """A model's scores are means over its replicates; its interval resamples episodes and
+    replicates together, so a spread between seeds widens it, and one replicate (or identical
+    ones) gives the episode-only bootstrap back."""
+    from dmlram.evaluation.metrics import bootstrap_draws, paired, score_errors
+
+    w = synthetic_windows(episodes=40)
+    test = w.mask("test")
+    t, episodes = w.target[test], w.episode[test]
+    std, draws = np.ones(7), bootstrap_draws(len(np.unique(episodes)), 400, seed=0, max_replicates=3)
+    one = noisy(t, 0.5, 1)
+    single = score_errors(one, t, episodes, std, NAMES, draws, 0.95)
+    same = score_errors(np.stack([one] * 3), t, episodes, std, NAMES, draws, 0.95)
+    assert same.scores["ci95"] == single.scores["ci95"] and same.scores["mse"] == single.scores["mse"]
+    assert same.scores["seeds"]["mse_sd"] == 0.0 and same.scores["seeds"]["replicates"] == 3
+    # the episode-only bootstrap, written out: each resample's MSE over its drawn episodes
+    err = ((one - t) ** 2).sum(1)
+    sums = np.array([err[episodes == e].sum() for e in np.unique(episodes)])
+    rows = np.array([(episodes == e).sum() * 7 for e in np.unique(episodes)])
+    by_hand = np.quantile(sums[draws.episodes].sum(1) / rows[draws.episodes].sum(1), [0.025, 0.975])
+    assert np.allclose(single.scores["ci95"]["mse"], by_hand)
+
+    spread = np.stack([noisy(t, s, k) for k, s in enumerate((0.3, 0.6, 0.9))])
+    seeds = score_errors(spread, t, episodes, std, NAMES, draws, 0.95)
+    per_seed = seeds.scores["seeds"]["mse"]
+    assert np.isclose(seeds.scores["mse"], np.mean(per_seed)) and seeds.scores["seeds"]["mse_sd"] > 0.2
+    width = lambda s: np.diff(s.scores["ci95"]["mse"])[0]  # noqa: E731
+    fixed = score_errors(np.stack([np.mean(spread, 0)] * 3), t, episodes, std, NAMES, draws, 0.95)
+    assert width(seeds) > 3 * width(fixed)  # the seed spread is in the interval
+    assert min(per_seed) < seeds.scores["ci95"]["mse"][0] < seeds.scores["mse"] < seeds.scores["ci95"]["mse"][1] < max(per_seed)
+    # paired with itself: replicate r against replicate r on the same episodes, exactly 0
+    assert paired(seeds, seeds, draws, 0.95)["ci95"] == [0.0, 0.0]
+    # a deterministic baseline (one replicate) against the replicates: the seeds' spread remains
+    base = score_errors(noisy(t, 0.6, 9), t, episodes, std, NAMES, draws, 0.95)
+    diff = paired(seeds, base, draws, 0.95)
+    assert diff["ci95"][1] - diff["ci95"][0] > 2 * width(fixed)

@@ -51,7 +51,14 @@ def test_one_split_is_read_alone_from_windows_and_predictions(parted, tmp_path):
     index = read_window_index(parted)
     preds = np.random.default_rng(0).normal(size=(len(whole), 7)).astype(np.float32)
     write_preds(tmp_path / "p.parquet", index, CrossFitResult(preds, np.full(len(whole), -1, np.int32), None, {}), {})
-    assert np.array_equal(read_preds(tmp_path / "p.parquet", only, split="test")[0], preds[test])
+    assert np.array_equal(read_preds(tmp_path / "p.parquet", only, split="test")[0], preds[test][None])
+    # several replicates: (R, N, A), each in row order
+    results = [CrossFitResult(preds + k, np.full(len(whole), -1, np.int32), None, {}) for k in range(3)]
+    write_preds(tmp_path / "r.parquet", index, results, {})
+    read, info = read_preds(tmp_path / "r.parquet", only, split="test", replicates=3)
+    assert info["replicates"] == 3 and np.array_equal(read, np.stack([preds[test] + k for k in range(3)]))
+    with pytest.raises(ContractError, match="r.parquet: holds 3 training replicate.*seeds: 2"):
+        read_preds(tmp_path / "r.parquet", only, split="test", replicates=2)
     # the val rows are not the test rows: refused, naming the file
     with pytest.raises(ContractError, match="p.parquet: .* do not match the .* window val rows"):
         read_preds(tmp_path / "p.parquet", only, split="val")

@@ -53,6 +53,7 @@ def table(root: Path = ROOT) -> str:
         add("best image model", f"{image} ({weights(m, image)}): {interval(m['image'][image])}")
         add(f"state: {regressor}", interval(m["state"][regressor]))
         add(f"**headline {summary['headline']}** ({backbone}: {weights(m, backbone)})", f"**{interval(m['fusion'][summary['headline']])}**")
+        add("headline: test MSE's standard deviation over the seeds", f"{s['headline']['mse_seed_sd']:.3f}")
         add(f"headline minus {s['headline_vs_input']['vs']} (paired)", diff(s["headline_vs_input"]))
         pair = best(m["fusion"])
         add("best pair", f"{pair}: {interval(m['fusion'][pair])}")
@@ -71,7 +72,9 @@ def table(root: Path = ROOT) -> str:
             paired = block["headline"].get("paired", {}).get("vs_state_only")
             if paired:
                 add(f"closed loop, {label}: headline vs state only, McNemar exact p", f"{paired['mcnemar_exact_p']:.2f}")
-    lines = [f"| test MSE (standardised actions), 95% interval over test episodes | {' | '.join(datasets)} |",
+    seeds = m["fusion"][summary["headline"]]["seeds"]["replicates"]
+    lines = [f"| test MSE (standardised actions), mean over {seeds} training seeds, 95% interval over test episodes "
+             f"and seeds | {' | '.join(datasets)} |",
              "|---|" + "---|" * len(datasets)]
     lines += [f"| {label} | {' | '.join(cells)} |" for label, cells in rows.items()]
     return "\n".join(lines)

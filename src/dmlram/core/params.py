@@ -218,6 +218,9 @@ class RolloutParams(_Strict):
 
 class Params(_Strict):
     seed: int
+    # training replicates of every trained model (dmlram.models.crossfit.replicate_seed); the
+    # intervals resample them with the test episodes
+    seeds: Annotated[int, Field(gt=0, le=100)]
     datasets: Annotated[list[str], Field(min_length=1)]
     data: DataParams
     window: WindowParams

@@ -131,6 +131,7 @@ class HeadlinePolicy:
 
         from dmlram.data.windows import state_features
         from dmlram.models.fusion import stack_inputs
+        from dmlram.models.state import predict_few
 
         which = list(range(len(states))) if episodes is None else list(episodes)
         with torch.inference_mode():
@@ -145,7 +146,7 @@ class HeadlinePolicy:
                 for state, i in zip(states, which):
                     _push(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
                 window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
-                state_pred = self.state_model.predict(state_features(window, self.manifest["state_history"]))
+                state_pred = predict_few(self.state_model, state_features(window, self.manifest["state_history"]))
             if self.kind == "headline":
                 z = self.fusion(torch.from_numpy(stack_inputs(image_pred, state_pred))).numpy()
             else:

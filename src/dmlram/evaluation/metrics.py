@@ -1,5 +1,9 @@
-"""MSE, MAE and RMSE on the test episodes, per action dimension, with bootstrap intervals over
-episodes (rows of one episode are not independent, so episodes are the resampling unit)."""
+"""MSE, MAE and RMSE on the test episodes, per action dimension, averaged over a model's training
+replicates (the `seeds` parameter), with two-level bootstrap intervals: each resample draws test
+episodes with replacement (rows of one episode are not independent, so episodes are the unit)
+and, independently, the model's replicates with replacement, and averages the drawn replicates'
+scores on the drawn episodes. The interval so holds both the test set's sampling noise and the
+training noise (initial weights, dropout, the forest's bootstrap) of the seeds."""
 
 from __future__ import annotations
 
@@ -17,16 +21,42 @@ def _per_episode(err: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, np.
     return se, ae, n
 
 
-def bootstrap_draws(n_episodes: int, n_boot: int, seed: int) -> np.ndarray:
-    """(n_boot, n_episodes) episode indices drawn with replacement; shared by every model so
-    differences between models are paired."""
-    return np.random.default_rng(seed).integers(0, n_episodes, size=(n_boot, n_episodes))
+@dataclass(frozen=True)
+class Draws:
+    """The resamples every model shares, so that differences between models are paired (the
+    same episodes, and replicate r of one model beside replicate r of the other: replicate r of
+    a fusion is trained on replicate r of its inputs).
+    episodes: (n_boot, n_episodes) episode indices drawn with replacement;
+    seeds: (n_boot, max_replicates) uniforms in [0, 1): a model with R replicates draws
+    floor(u * R) from the first R columns (a deterministic baseline, R = 1, always its one)."""
+
+    episodes: np.ndarray
+    seeds: np.ndarray
+
+    def replicates(self, n: int) -> np.ndarray:
+        if n > self.seeds.shape[1]:
+            raise ValueError(f"{n} replicates, but the draws were made for at most {self.seeds.shape[1]}")
+        return np.minimum((self.seeds[:, :n] * n).astype(np.int64), n - 1)
 
 
-def _boot(se, ae, n, draws):
-    mse = se[draws].sum(1) / n[draws].sum(1)
-    mae = ae[draws].sum(1) / n[draws].sum(1)
-    return {"mse": mse, "mae": mae, "rmse": np.sqrt(mse)}
+def bootstrap_draws(n_episodes: int, n_boot: int, seed: int, max_replicates: int = 1) -> Draws:
+    """The episode draws (as before seeds were resampled: the same for a given seed) and,
+    from a stream of their own, the replicate draws."""
+    episodes = np.random.default_rng(seed).integers(0, n_episodes, size=(n_boot, n_episodes))
+    seeds = np.random.default_rng([seed, 1]).random((n_boot, max_replicates))
+    return Draws(episodes, seeds)
+
+
+def _boot(per_episode: np.ndarray, n: np.ndarray, draws: Draws) -> np.ndarray:
+    """(n_boot, R): replicate r's error mean over each resample's episodes; per_episode (R, E)."""
+    e = draws.episodes
+    return (per_episode[:, e].sum(-1) / n[e].sum(-1)).T
+
+
+def _over_drawn_replicates(values: np.ndarray, draws: Draws) -> np.ndarray:
+    """(n_boot,): each resample's mean over its drawn replicates of `values` (n_boot, R)."""
+    idx = draws.replicates(values.shape[1])
+    return np.take_along_axis(values, idx, axis=1).mean(1)
 
 
 def _interval(values: np.ndarray, ci: float) -> list[float]:
@@ -39,48 +69,67 @@ def _summary(err: np.ndarray) -> dict:
     return {"mse": mse, "mae": float(np.abs(err).mean()), "rmse": float(np.sqrt(mse))}
 
 
+def _mean_of(summaries: list[dict]) -> dict:
+    return {k: float(np.mean([s[k] for s in summaries])) for k in summaries[0]}
+
+
 @dataclass
 class Scored:
     """One model's test predictions reduced to its scores and to what pairing it with another
-    model needs (per-episode sums of squared errors and counts, its MSE): evaluate keeps these
-    and drops the predictions, so it holds one model's predictions at a time."""
+    model needs (its resampled MSEs and its MSE): evaluate keeps these and drops the
+    predictions, so it holds one model's predictions at a time."""
 
     scores: dict
-    se: np.ndarray  # per test episode (in np.unique order): sum of squared errors
-    n: np.ndarray  # per test episode: errors summed (rows x action dimensions)
-    mse: np.floating  # as computed (float32 for float32 predictions), so differences round as before
+    boot_mse: np.ndarray  # (n_boot,): the MSE of each two-level resample
+    mse: np.floating  # mean over replicates, as computed (float32 for float32 predictions)
+
+
+def as_replicates(pred: np.ndarray) -> np.ndarray:
+    """(R, N, A) from one model's predictions, (N, A) being one replicate."""
+    pred = np.asarray(pred)
+    return pred[None] if pred.ndim == 2 else pred
 
 
 def score_errors(pred: np.ndarray, target: np.ndarray, episodes: np.ndarray, action_std: np.ndarray,
-                 names: list[str], draws: np.ndarray, ci: float) -> Scored:
-    """pred and target on the standardised scale; raw-unit errors are err * action_std."""
-    err = pred - target
-    raw = err * action_std
-    out = _summary(err)
-    se, ae, n = _per_episode(err, episodes)
-    boot = _boot(se, ae, n, draws)
+                 names: list[str], draws: Draws, ci: float) -> Scored:
+    """pred ((R, N, A) replicates, or (N, A)) and target (N, A) on the standardised scale;
+    raw-unit errors are err * action_std. Every score is the mean over the replicates."""
+    errs = as_replicates(pred) - target
+    sums = [_per_episode(err, episodes) for err in errs]
+    se, ae, n = np.stack([s[0] for s in sums]), np.stack([s[1] for s in sums]), sums[0][2]
+    mse_boot = _boot(se, n, draws)
+    boot = {"mse": _over_drawn_replicates(mse_boot, draws), "mae": _over_drawn_replicates(_boot(ae, n, draws), draws),
+            "rmse": _over_drawn_replicates(np.sqrt(mse_boot), draws)}
+    per_replicate = [_summary(err) for err in errs]
+    out = _mean_of(per_replicate)
     out["ci95"] = {k: _interval(v, ci) for k, v in boot.items()}
-    out["raw"] = _summary(raw)
+    out["seeds"] = {"replicates": len(errs), "mse": [s["mse"] for s in per_replicate],
+                    "mse_sd": float(np.std([s["mse"] for s in per_replicate], ddof=1)) if len(errs) > 1 else 0.0}
+    out["raw"] = _mean_of([_summary(err * action_std) for err in errs])
     out["per_dimension"] = {
-        name: {**_summary(err[:, i : i + 1]), "raw": _summary(raw[:, i : i + 1])} for i, name in enumerate(names)
+        name: {**_mean_of([_summary(err[:, i : i + 1]) for err in errs]),
+               "raw": _mean_of([_summary(err[:, i : i + 1] * action_std[i]) for err in errs])}
+        for i, name in enumerate(names)
     }
-    return Scored(out, se, n, (err ** 2).mean())
+    mse = np.mean([(err ** 2).mean() for err in errs], dtype=errs.dtype)
+    return Scored(out, boot["mse"], mse)
 
 
-def paired(a: Scored, b: Scored, draws: np.ndarray, ci: float) -> dict:
-    """MSE(a) - MSE(b) on the standardised scale, with a paired bootstrap interval (the same
-    episode draws for both). Negative means a is better; `a_better` is True when the whole
-    interval is below 0."""
+def paired(a: Scored, b: Scored, draws: Draws, ci: float) -> dict:
+    """MSE(a) - MSE(b) on the standardised scale (each the mean over its replicates), with a
+    paired two-level bootstrap interval (the same episode and replicate draws for both).
+    Negative means a is better; `a_better` is True when the whole interval is below 0."""
     diff = float(a.mse - b.mse)
-    lo, hi = _interval(a.se[draws].sum(1) / a.n[draws].sum(1) - b.se[draws].sum(1) / b.n[draws].sum(1), ci)
+    lo, hi = _interval(a.boot_mse - b.boot_mse, ci)
     return {"mse_difference": diff, "ci95": [lo, hi], "a_better": bool(hi < 0), "b_better": bool(lo > 0)}
 
 
-def paired_difference(pred_a, pred_b, target, episodes, draws, ci) -> dict:
-    """`paired` of two models' predictions of the same rows."""
+def paired_difference(pred_a, pred_b, target, episodes, draws: Draws, ci) -> dict:
+    """`paired` of two models' predictions ((R, N, A) or (N, A)) of the same rows."""
     def reduce(pred):
-        err = pred - target
-        se, _, n = _per_episode(err, episodes)
-        return Scored({}, se, n, (err ** 2).mean())
+        errs = as_replicates(pred) - target
+        se, n = np.stack([_per_episode(err, episodes)[0] for err in errs]), _per_episode(errs[0], episodes)[2]
+        mse = np.mean([(err ** 2).mean() for err in errs], dtype=errs.dtype)
+        return Scored({}, _over_drawn_replicates(_boot(se, n, draws), draws), mse)
 
     return paired(reduce(pred_a), reduce(pred_b), draws, ci)

@@ -9,7 +9,7 @@ import numpy as np
 
 from dmlram.core import layout
 from dmlram.core.params import RANDOM_SUFFIX, backbone_architecture
-from dmlram.evaluation.metrics import Scored, bootstrap_draws, paired, score_errors
+from dmlram.evaluation.metrics import Scored, as_replicates, bootstrap_draws, paired, score_errors
 
 PAPER_TABLES = Path("reference/paper_tables.json")
 BASELINES = ("mean", "previous_action")
@@ -31,11 +31,12 @@ def baseline_predictions(windows) -> dict[str, np.ndarray]:
 
 
 def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline: tuple[str, str],
-                     n_boot: int, ci: float, seed: int, embedded_with: dict | None = None) -> dict:
-    """preds: {group: {model: predictions}}, each (N, A) standardised for every row of `windows`
-    (which may hold the test rows only), or a function returning them: then each model's are
-    loaded when it is scored and dropped once reduced (metrics.Scored), so the predictions of
-    one model are held at a time.
+                     n_boot: int, ci: float, seed: int, embedded_with: dict | None = None,
+                     replicates: int = 1) -> dict:
+    """preds: {group: {model: predictions}}, each (R, N, A) (R training replicates, at most
+    `replicates`) or (N, A), standardised, for every row of `windows` (which may hold the test
+    rows only), or a function returning them: then each model's are loaded when it is scored and
+    dropped once reduced (metrics.Scored), so the predictions of one model are held at a time.
     weights / embedded_with: per backbone, the weights used and the precision and hardware its
     frames were embedded with (hardware is an input: bf16 and fp32 differ slightly).
 
@@ -45,11 +46,11 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
     target, episodes = windows.target[test], windows.episode[test]
     std = np.asarray(windows.norm["action_std"])
     names = windows.norm["action_names"]
-    draws = bootstrap_draws(len(np.unique(episodes)), n_boot, seed)
+    draws = bootstrap_draws(len(np.unique(episodes)), n_boot, seed, max_replicates=replicates)
 
     def reduce(pred) -> Scored:
-        pred = pred() if callable(pred) else pred
-        return score_errors(pred[test], target, episodes, std, names, draws, ci)
+        pred = as_replicates(pred() if callable(pred) else pred)
+        return score_errors(pred[:, test], target, episodes, std, names, draws, ci)
 
     preds = {**preds, "baseline": baseline_predictions(windows)}
     scored = {g: {m: reduce(p) for m, p in preds[g].items()} for g in GROUPS if g in preds}
@@ -60,6 +61,9 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
     if embedded_with:
         result["precision"] = embedded_with
     result["test"] = {"episodes": int(len(np.unique(episodes))), "rows": int(test.sum())}
+    result["intervals"] = (f"{ci:.0%} two-level bootstrap ({n_boot} resamples): test episodes drawn with replacement "
+                           f"and, independently, each model's {replicates} training replicate(s) (seeds); scores are "
+                           "means over the replicates; paired differences use the same draws for both models")
     constant = windows.norm.get("constant_action_dims", [])
     result["action_dims"] = {
         "averaged_over": names,
@@ -147,6 +151,7 @@ def compact_summary(result: dict) -> dict:
     return {
         "headline": {"pair": h["pair"], "mse": fused["mse"], "mse_lo": fused["ci95"]["mse"][0],
                      "mse_hi": fused["ci95"]["mse"][1], "mae": fused["mae"], "rmse": fused["rmse"],
+                     "seeds": fused["seeds"]["replicates"], "mse_seed_sd": fused["seeds"]["mse_sd"],
                      "weights": h["weights"],
                      **({"embedded_with": h["embedded_with"]} if "embedded_with" in h else {})},
         "best_baseline": _best(result["baseline"]),
@@ -171,10 +176,13 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) ->
         "# DML-RAM tables: ours beside the paper's",
         "",
         "Test-episode MSE / MAE / RMSE. **Ours are on the standardised action scale** (each action",
-        "dimension divided by its train-split standard deviation) with 95% bootstrap intervals over",
-        "test episodes; raw-unit numbers are in metrics/metrics.json. **The paper does not state its",
+        "dimension divided by its train-split standard deviation), each the mean over the model's",
+        "training replicates (seeds), with 95% two-level bootstrap intervals (test episodes and seeds",
+        "resampled together, so they include training noise); raw-unit numbers, every replicate's MSE",
+        "and its spread are in metrics/metrics.json. **The paper does not state its",
         "units or action scaling**, so its numbers are shown for orientation, not as a like-for-like",
-        "comparison. Baselines (train-mean action, previous action) are in every table.",
+        "comparison. Baselines (train-mean action, previous action) are in every table. seed SD: the",
+        "standard deviation of a model's test MSE over its replicates (deterministic baselines: -).",
         "",
     ]
     numbering = {v: k for k, v in paper["tables"].items()}
@@ -184,27 +192,34 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) ->
         lines.append(f"## {dataset} (mirrors the paper's {twin} data)")
         lines.append("")
         weights = ", ".join(f"{b}: {w}" for b, w in result["weights"].items())
+        seeds = next(iter(result["fusion"].values()))["seeds"]["replicates"]
         lines.append(f"Backbone weights used: {weights}. Test set: {result['test']['episodes']} episodes, "
-                     f"{result['test']['rows']} steps.")
+                     f"{result['test']['rows']} steps. Training replicates (seeds) per model: {seeds}.")
         if result.get("precision"):
-            lines.append("Frames embedded with (precision on hardware; another CPU or precision moves the metrics within "
-                         "their intervals, pin image.precision: fp32 to compare across machines): "
+            lines.append("Frames embedded with (precision on hardware; another CPU or precision can move the metrics slightly, "
+                         "pin image.precision: fp32 to compare across machines): "
                          + ", ".join(f"{b}: {p}" for b, p in result["precision"].items()) + ".")
         lines.append("")
         for group in ("image", "state", "fusion"):
             table_no = numbering.get(f"{twin}.{group}", "?")
             lines.append(f"### Table {table_no}: {twin}, {titles[group]}")
             lines.append("")
-            lines.append("| model | MSE | 95% CI | MAE | RMSE | paper MSE | paper MAE | paper RMSE |")
-            lines.append("|---|---|---|---|---|---|---|---|")
+            lines.append("| model | MSE | 95% CI | seed SD | MAE | RMSE | paper MSE | paper MAE | paper RMSE |")
+            lines.append("|---|---|---|---|---|---|---|---|---|")
             rows = list(result[group].items()) + [(f"baseline: {k}", v) for k, v in result["baseline"].items()]
             for model, m in rows:
                 ref = paper.get(twin, {}).get(group, {}).get(model)
                 ref_cells = [_fmt(v) for v in ref] if ref else ["-", "-", "-"]
                 ci = m["ci95"]["mse"]
                 label = f"{model} (random weights)" if random_features(model, result["weights"]) else model
-                lines.append(f"| {label} | {_fmt(m['mse'])} | [{_fmt(ci[0])}, {_fmt(ci[1])}] | {_fmt(m['mae'])} | "
+                sd = _fmt(m["seeds"]["mse_sd"]) if m["seeds"]["replicates"] > 1 else "-"
+                lines.append(f"| {label} | {_fmt(m['mse'])} | [{_fmt(ci[0])}, {_fmt(ci[1])}] | {sd} | {_fmt(m['mae'])} | "
                              f"{_fmt(m['rmse'])} | " + " | ".join(ref_cells) + " |")
+            # the paper's models this run did not compare: their numbers still stand beside ours
+            for model, ref in paper.get(twin, {}).get(group, {}).items():
+                if model not in result[group]:
+                    lines.append(f"| {model} (paper only: not in this run's compare) | - | - | - | - | - | "
+                                 + " | ".join(_fmt(v) for v in ref) + " |")
             lines.append("")
         lines += pretraining_markdown(result.get("pretraining", {}))
         lines += strategies_markdown(result)
@@ -221,7 +236,8 @@ def strategies_markdown(result: dict) -> list[str]:
     lines = [f"### Fusion strategies ({pair})", "",
              "late = the paper's CNN over the two models' predictions; early = one network over the frame embeddings",
              "and the state window; hybrid = the late CNN also seeing low-dimensional projections of both (fusion.py).",
-             "Differences are paired test-MSE differences with 95% episode-bootstrap intervals (negative: better).", "",
+             "Differences are paired test-MSE differences with 95% two-level (episodes x seeds) bootstrap intervals",
+             "(negative: better).", "",
              "| strategy | MSE | 95% CI | MAE | RMSE | minus late | 95% CI | minus best single | 95% CI |",
              "|---|---|---|---|---|---|---|---|---|"]
     for s, m in result["strategies"].items():
@@ -240,7 +256,8 @@ def pretraining_markdown(ablation: dict) -> list[str]:
         return []
     lines = ["### Does pre-training help?", "",
              "The same architecture with ImageNet weights and with seeded random weights; test MSE, and the paired",
-             "difference pre-trained minus random with its 95% episode-bootstrap interval (negative: pre-training helps).",
+             "difference pre-trained minus random with its 95% two-level (episodes x seeds) bootstrap interval",
+             "(negative: pre-training helps).",
              "", "| architecture | model | MSE pre-trained | MSE random | difference | 95% CI | verdict |",
              "|---|---|---|---|---|---|---|"]
     for arch, rows in ablation.items():

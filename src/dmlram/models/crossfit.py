@@ -1,8 +1,15 @@
-"""Out-of-fold predictions on train, and a refit on all of train for val and test.
+"""Out-of-fold predictions on train, and a refit on all of train for val and test, for each of a
+model's training replicates.
 
 Every prediction for a train row comes from a model fitted without that row's episode (its fold
 held out); val and test rows are predicted by the model refitted on all train episodes. The
 fusion stage learns only from the train rows' out-of-fold predictions.
+
+A model is trained `seeds` times (params), replicate r with the seeds of `replicate_seed(seed,
+r)`: its folds and refit differ from the other replicates' only in their seeds (initial weights,
+dropout, data order, the forest's bootstrap), so the spread between replicates is the training
+noise that evaluation's intervals include. A fusion's replicate r is fitted on replicate r of its
+inputs. Replicate 0 is the model saved, exported and rolled out.
 """
 
 from __future__ import annotations
@@ -26,6 +33,13 @@ from dmlram.data.windows import WindowIndex, Windows
 
 log = logging.getLogger(__name__)
 META_KEY = b"dmlram.preds"
+# replicate r's base seed is seed + r * REPLICATE_SEED_STRIDE; its folds use base + 1 + k, so the
+# stride keeps every (replicate, fold) seed distinct for any realistic number of folds
+REPLICATE_SEED_STRIDE = 1000
+
+
+def replicate_seed(seed: int, replicate: int) -> int:
+    return seed + replicate * REPLICATE_SEED_STRIDE
 
 # fit(train_rows, val_rows, seed) -> fitted; predict(fitted, rows) -> (len(rows), A) standardised.
 # `fitted` is whatever the model kind returns (an estimator, or training.Fitted with its curves).
@@ -66,42 +80,82 @@ def crossfit(windows: Windows | WindowIndex, fit: FitFn[Fitted], predict: Predic
     return CrossFitResult(preds, source, final, per_fold)
 
 
-def write_preds(path, windows: Windows | WindowIndex, result: CrossFitResult, info: dict) -> None:
-    """`info` describes the model (deterministic facts only: no timings, which would change the
-    file's hash on every run)."""
+def lean(result: CrossFitResult) -> CrossFitResult:
+    """The result without its fitted models (what a forked worker sends back to the stage):
+    `final` becomes its summary() where it has one, the folds' models are dropped."""
+    summary = result.final.summary() if hasattr(result.final, "summary") else None
+    return CrossFitResult(result.preds, result.produced_by, summary, {})
+
+
+Key = TypeVar("Key")
+
+
+def fit_replicates(keys: list[Key], seeds: int, fit_one: Callable[[Key, int], tuple[CrossFitResult, float]]
+                   ) -> tuple[dict[Key, list[CrossFitResult]], dict[Key, list[float]]]:
+    """fit_one(key, replicate) -> (lean result, seconds) for every model key and replicate, in
+    forked workers, one per core (`fork_map`; each fit is what it is alone, so the outputs do not
+    depend on the number of workers). Returns ({key: results by replicate}, {key: seconds})."""
+    from dmlram.models.parallel import fork_map
+
+    jobs = [(key, r) for key in keys for r in range(seeds)]
+    results: dict = {key: [None] * seeds for key in keys}
+    seconds: dict = {key: [None] * seeds for key in keys}
+    for (key, r), (result, s) in zip(jobs, fork_map(lambda job: fit_one(*job), jobs)):
+        results[key][r], seconds[key][r] = result, s
+    return results, seconds
+
+
+def write_preds(path, windows: Windows | WindowIndex, results: list[CrossFitResult] | CrossFitResult,
+                info: dict) -> None:
+    """Every replicate's predictions of every row, in one file (a row per replicate and window
+    row, replicate-major). `info` describes the model (deterministic facts only: no timings,
+    which would change the file's hash on every run); `replicates` is added."""
+    results = results if isinstance(results, list) else [results]
+    n = len(windows)
     table = pa.table({
-        "row": pa.array(np.arange(len(windows), dtype=np.int64)),
-        "episode": pa.array(windows.episode),
-        "split": pa.array(windows.split),
-        "produced_by_fold": pa.array(result.produced_by),
-        "pred": to_fixed_list(result.preds, np.float32),
+        "replicate": pa.array(np.repeat(np.arange(len(results), dtype=np.int32), n)),
+        "row": pa.array(np.tile(np.arange(n, dtype=np.int64), len(results))),
+        "episode": pa.array(np.tile(windows.episode, len(results))),
+        "split": pa.array(np.tile(np.asarray(windows.split), len(results))),
+        "produced_by_fold": pa.array(np.concatenate([r.produced_by for r in results])),
+        "pred": to_fixed_list(np.concatenate([r.preds for r in results]), np.float32),
     })
-    table = table.replace_schema_metadata({META_KEY: json.dumps(info)})
+    table = table.replace_schema_metadata({META_KEY: json.dumps({**info, "replicates": len(results)})})
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
 
 
-def read_preds_info(path) -> dict:
-    """The model's info a predictions file carries (no predictions read)."""
+def read_preds_info(path, replicates: int | None = None) -> dict:
+    """The model's info a predictions file carries (no predictions read); with `replicates`,
+    checked to hold that many training replicates."""
     path = Path(path)
     if not path.is_file():
         raise ContractError(f"{path}: not found; run `dvc repro` (a train stage writes it)")
     info = file_metadata(path, META_KEY)
-    if info is None:
-        raise ContractError(f"{path}: has no prediction metadata (not written by a train stage); re-run `dvc repro`")
+    if info is None or "replicates" not in info:
+        raise ContractError(f"{path}: has no prediction metadata of this version (not written by a train stage, "
+                            "or before training replicates); re-run `dvc repro`")
+    if replicates is not None and info["replicates"] != replicates:
+        raise ContractError(f"{path}: holds {info['replicates']} training replicate(s), params say seeds: {replicates}; "
+                            "run `dvc repro` (its train stage re-runs)")
     return info
 
 
-def read_preds(path, windows: Windows | WindowIndex | None = None, split: str | None = None) -> tuple[np.ndarray, dict]:
-    """(predictions, the model's info). With `split`, only that split's rows (in row order; then
-    `windows` holds that split's rows, as read_windows(..., split) gives them), read without
-    the others."""
-    info = read_preds_info(path)
+def read_preds(path, windows: Windows | WindowIndex | None = None, split: str | None = None,
+               replicates: int | None = None) -> tuple[np.ndarray, dict]:
+    """(predictions (R, N, A), one (N, A) per training replicate; the model's info). With
+    `split`, only that split's rows (in row order; then `windows` holds that split's rows, as
+    read_windows(..., split) gives them), read without the others. With `replicates`, the file
+    must hold that many (params `seeds`)."""
+    info = read_preds_info(path, replicates)
     table = pq.read_table(path, columns=["pred", "episode"], filters=[("split", "==", split)] if split else None)
+    replicates = info["replicates"]
     preds = from_fixed_list(table["pred"])
-    if windows is not None and (len(preds) != len(windows) or
-                                not np.array_equal(table["episode"].to_numpy(), windows.episode)):
+    preds = preds.reshape(replicates, len(preds) // replicates, preds.shape[1])
+    episodes = table["episode"].to_numpy().reshape(replicates, -1)
+    if windows is not None and (preds.shape[1] != len(windows) or
+                                not all(np.array_equal(e, windows.episode) for e in episodes)):
         what = f"{split} rows" if split else "rows"
-        raise ContractError(f"{path}: {len(preds)} predictions do not match the {len(windows)} window {what} "
-                            "(other episodes or another count); re-run its stage (`dvc repro`)")
+        raise ContractError(f"{path}: {preds.shape[1]} predictions per replicate do not match the {len(windows)} "
+                            f"window {what} (other episodes or another count); re-run its stage (`dvc repro`)")
     return preds, info

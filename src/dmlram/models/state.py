@@ -52,6 +52,21 @@ def _batches(rows: np.ndarray):
         yield rows[i:i + BATCH_ROWS]
 
 
+def predict_few(model, x: np.ndarray) -> np.ndarray:
+    """model.predict(x) for a few rows (a closed loop's step): a forest's trees are summed here
+    in their order and divided by their number, as RandomForestRegressor.predict does with
+    n_jobs=1 (the same bits), without joblib's dispatch per tree (~0.3 ms each, 100 trees: most
+    of a step's state prediction). Any other model: its own predict."""
+    if not isinstance(model, RandomForestRegressor):
+        return model.predict(x)
+    x = np.ascontiguousarray(x, dtype=np.float32)  # the trees' dtype, as predict converts it
+    y = np.zeros((len(x), model.n_outputs_) if model.n_outputs_ > 1 else len(x), np.float64)
+    for tree in model.estimators_:
+        y += tree.predict(x, check_input=False)
+    y /= len(model.estimators_)
+    return y
+
+
 class StateModel:
     def __init__(self, name: str, store, state_params):
         self.name = name

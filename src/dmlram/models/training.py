@@ -63,6 +63,42 @@ def project_windows(model: nn.Module, store, frame_rows: np.ndarray) -> torch.Te
     return model.project_frames(frames)[torch.from_numpy(inverse.reshape(frame_rows.shape))]
 
 
+class AdamW:
+    """torch.optim.AdamW's update as it runs on CPU tensors (its single-tensor path: decoupled
+    weight decay, no amsgrad, betas 0.9/0.999, eps 1e-8), written out because torch's optimizers
+    import torch._dynamo on their first call (3.6 s on a 2-core AMD EPYC, in every process and
+    forked worker that trains) only to mark themselves as not compilable. The same operations in
+    the same order: tests/test_training.py checks it against torch.optim.AdamW bit for bit."""
+
+    def __init__(self, params, *, lr: float, weight_decay: float, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params = [p for p in params if p.requires_grad]
+        self.lr, self.weight_decay, (self.beta1, self.beta2), self.eps = lr, weight_decay, betas, eps
+        self.exp_avg = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+        self.steps = [0] * len(self.params)  # per parameter, as torch counts (a parameter without a gradient waits)
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        for i, p in enumerate(self.params):
+            if p.grad is None:
+                continue
+            grad, exp_avg, exp_avg_sq = p.grad, self.exp_avg[i], self.exp_avg_sq[i]
+            self.steps[i] += 1
+            step = float(self.steps[i])
+            p.mul_(1 - self.lr * self.weight_decay)
+            exp_avg.lerp_(grad, 1 - self.beta1)
+            exp_avg_sq.mul_(self.beta2).addcmul_(grad, grad, value=1 - self.beta2)
+            bias_correction1 = 1 - self.beta1 ** step
+            bias_correction2 = 1 - self.beta2 ** step
+            step_size = self.lr / bias_correction1
+            denom = (exp_avg_sq.sqrt() / bias_correction2 ** 0.5).add_(self.eps)
+            p.addcdiv_(exp_avg, denom, value=-step_size)
+
+
 @dataclass
 class Fitted:
     model: nn.Module
@@ -98,7 +134,7 @@ def fit(
     parts.buffered_order for data read part by part)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    opt = torch.optim.AdamW(model.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
+    opt = AdamW(model.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
     loss_fn = nn.MSELoss()
     best, best_epoch, best_state, history, waited = float("inf"), 0, None, [], 0
     for epoch in range(hp.epochs):
@@ -108,7 +144,7 @@ def fit(
         for start in range(0, len(epoch_rows), hp.batch_size):
             idx = epoch_rows[start:start + hp.batch_size]
             batch = take(idx)
-            opt.zero_grad(set_to_none=True)
+            opt.zero_grad()
             loss = loss_fn(forward(model, batch), torch.from_numpy(batch["target"]))
             loss.backward()
             opt.step()

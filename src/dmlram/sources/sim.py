@@ -4,7 +4,11 @@
   pybullet's KukaGymEnv) picks a block out of a tray and drops it at another spot in the tray,
   from a fixed camera, like the Kuka/QT-Opt data.
 - `bridge`: a Franka Panda does tabletop pick-and-place; object colour, size and pose, the
-  place target and the camera pose vary per episode, like BridgeData's many scenes.
+  place target and the camera pose vary per episode, like BridgeData's many scenes. The Panda is
+  drawn with its collision meshes (`panda_urdf`): its visual meshes hold ~20x the triangles,
+  which made each 128 px frame cost ~33 ms instead of ~5.5 ms and each world build 0.4 s, for a
+  look that differs only in fine detail at these sizes (the physics uses the collision meshes
+  either way).
 
 Real physics does the grasp (friction between fingers and object; no constraint is attached).
 Control runs at `CONTROL_HZ`; each step records the observation *before* the action, then the
@@ -108,6 +112,27 @@ PANDA = Robot(
 )
 
 
+def panda_urdf() -> str:
+    """pybullet_data's panda.urdf drawn with its collision meshes (see the module docstring),
+    written once per machine and version of pybullet_data (the path names its content)."""
+    import hashlib
+    import os
+    import tempfile
+
+    folder = os.path.join(pybullet_data.getDataPath(), "franka_panda")
+    with open(os.path.join(folder, "panda.urdf")) as f:
+        text = f.read()
+    text = (text.replace("package://meshes/visual/", "package://meshes/collision/")
+            .replace("package://meshes/", folder + "/meshes/"))
+    path = os.path.join(tempfile.gettempdir(), f"dmlram-panda-{hashlib.sha256(text.encode()).hexdigest()[:12]}.urdf")
+    if not os.path.exists(path):
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)  # atomic: processes building worlds at once each see a whole file
+    return path
+
+
 def state_names(robot: Robot) -> list[str]:
     joints = [f"j{i}" for i in range(len(robot.arm_joints))]
     return (
@@ -156,7 +181,7 @@ class Scene:
             target = np.array([0.62, 0.12]) + rng.uniform(-0.04, 0.04, 2)
             self.camera = dict(target=[0.6, 0.05, -0.15], distance=0.95, yaw=90.0, pitch=-55.0)
         else:
-            self.arm = c.loadURDF("franka_panda/panda.urdf", [0.0, 0.0, self.table_z], useFixedBase=True)
+            self.arm = c.loadURDF(panda_urdf(), [0.0, 0.0, self.table_z], useFixedBase=True)
             self.surface_z = self.table_z
             size = float(rng.uniform(0.8, 1.1))
             xy = np.array([0.5, 0.0]) + rng.uniform([-0.08, -0.15], [0.08, 0.15])

@@ -21,7 +21,9 @@ FILM_POLICY = "headline"
 # Episodes stepped together: a learned policy's backbone call per step batches this many frames
 # per image policy, and memory holds (learned policies x this) PyBullet worlds of ~0.1 GB each
 # (bench/scale.py measured rollout's peak PSS at 1.7 GiB for 2 test episodes, 4.9 GiB for 10).
-EPISODES_TOGETHER = 4
+# 5: the default's 20 test episodes and 30 fresh conditions are 4 and 6 chunks, whole rounds on
+# 2 cores (with 4, 5 and 8 chunks left a core idle in two of seven rounds).
+EPISODES_TOGETHER = 5
 
 
 def run_rollouts(cfg, episodes: list[InitialCondition], policies: dict, *, film_policy: str = FILM_POLICY,
