@@ -92,12 +92,22 @@ def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None) -
                 source, target = clone / name, outputs / name
                 shutil.rmtree(target, ignore_errors=True)
                 (shutil.copytree if source.is_dir() else shutil.copy2)(source, target)
-        stages = {}
-        for path in sorted((clone / "metrics" / "timing").glob("*.json")):
-            t = json.loads(path.read_text())
-            stages[t["stage"]] = {k: t[k] for k in ("startup_s", "total_s") if k in t}
         return {"wall_s": round(wall, 1), "command": " ".join(Path(c).name for c in cmd), "fresh_home": home is not None,
-                "stages": stages}
+                "stages": stage_timings(clone)}
+
+
+def stage_timings(project: Path) -> dict:
+    """{stage: its fixed cost and total} from metrics/timing/, for the stages of the project's
+    pipeline only (`dvc stage list`): a timing file of a stage the pipeline no longer has (say a
+    backbone dropped from image.compare) is still in git, and would be counted as if it had run."""
+    listed = subprocess.run(["dvc", "stage", "list", "--name-only"], cwd=project, env=env(project),
+                            capture_output=True, text=True, check=True).stdout.split()
+    stages = {}
+    for path in sorted((project / "metrics" / "timing").glob("*.json")):
+        t = json.loads(path.read_text())
+        if t["stage"] in listed:
+            stages[t["stage"]] = {k: t[k] for k in ("startup_s", "total_s") if k in t}
+    return stages
 
 
 def main() -> None:
