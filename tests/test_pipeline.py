@@ -203,7 +203,7 @@ def test_dvc_metrics_and_plots_commands_work(project):
     assert "WARNING" not in plots.stdout + plots.stderr and "error" not in (plots.stdout + plots.stderr).lower()
     charts = json.loads(run(["dvc", "plots", "show", "--json"], repo).stdout)["data"]
     curves = {k: v for k, v in charts.items() if k.startswith("dvclive/")}
-    assert len(curves) == 8  # one chart per model (4 late-pipeline, 4 strategies), train and val loss together
+    assert len(curves) == 6  # one chart per model (4 late-pipeline, the headline's 2 strategies), train and val loss together
     for chart in curves.values():
         fields = {row["field"] for row in chart[0]["content"]["data"]["values"]}
         assert fields == {"train_loss", "val_loss"}
@@ -313,7 +313,8 @@ def test_explanations_of_the_headline_are_deterministic_and_consistent(own_proje
     assert (repo / "metrics/explain/tiny.json").read_text() == written  # same seed, same bytes
     out = json.loads(written)
     fused = json.loads((repo / "metrics/metrics.json").read_text())["tiny"]["fusion"]["resnet+rf"]
-    assert out["modalities"]["mse"]["intact"]["mean"] == pytest.approx(fused["mse"], rel=1e-3)
+    # the exported headline is replicate 0 (the metrics' mse is the mean over the replicates)
+    assert out["modalities"]["mse"]["intact"]["mean"] == pytest.approx(fused["seeds"]["mse"][0], rel=1e-3)
     assert out["modalities"]["max_abs_diff_vs_fusion_preds"] < 1e-4
     assert set(out["state_importance"]["groups"]) == {"joint positions", "joint velocities", "joint efforts",
                                                       "end-effector pose", "gripper"}
