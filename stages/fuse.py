@@ -7,8 +7,6 @@ importing torch (one fuse stage per pair spent ~5 s of its ~6 s before its first
 exactly as alone (same seed, one thread), so its files do not depend on the others.
 """
 
-import time
-
 import torch
 
 from dmlram.core import layout, timing
@@ -16,7 +14,7 @@ from dmlram.core.arrow import from_fixed_list
 from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.windows import read_window_columns, read_window_index
-from dmlram.models.crossfit import crossfit, fit_replicates, lean, read_preds, replicate_seed, write_preds
+from dmlram.models.crossfit import crossfit_replicate, fit_replicates, read_preds, write_preds
 from dmlram.models.fusion import FusionModel
 from dmlram.models.parallel import available_cpus
 from dmlram.models.training import log_curves
@@ -44,15 +42,14 @@ def main() -> None:
 
     def fit_pair(pair: tuple[str, str], replicate: int):
         b, r = pair
-        start = time.perf_counter()
         name = layout.fusion_model(b, r)
+
+        def keep(final) -> None:
+            final.model.save(out / layout.model_path(d, name).name, info(b, r, final.summary()))
+            log_curves(layout.curves_dir(d, name), final, f"{d}/{name}")
+
         model = FusionModel(image[b][0][replicate], state[r][replicate], target, params.fusion)
-        result = crossfit(index, model.fit, model.predict, seed=replicate_seed(params.seed, replicate),
-                          label=f"{d}/{name} replicate {replicate}")
-        if replicate == 0:
-            result.final.model.save(out / layout.model_path(d, name).name, info(b, r, result.final.summary()))
-            log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
-        return lean(result), round(time.perf_counter() - start, 3)
+        return crossfit_replicate(index, model, seed=params.seed, replicate=replicate, label=f"{d}/{name}", keep=keep)
 
     pairs = [(b, r) for b in image for r in state]
     with atomic_path(layout.fusion_dir(d), is_dir=True) as out:  # all pairs appear together or not at all

@@ -8,8 +8,6 @@ other backbones' (four fifths of this stage's time) were fitted and never report
 trained exactly as alone (its own seeded fits, one thread).
 """
 
-import time
-
 import torch
 
 from dmlram.core import layout, timing
@@ -17,7 +15,7 @@ from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.features import FrameStore
 from dmlram.data.windows import WindowStore, read_window_index
-from dmlram.models.crossfit import crossfit, fit_replicates, lean, read_preds, replicate_seed, write_preds
+from dmlram.models.crossfit import crossfit_replicate, fit_replicates, read_preds, write_preds
 from dmlram.models.fusion import STRATEGIES
 from dmlram.models.parallel import available_cpus
 from dmlram.models.training import log_curves
@@ -48,20 +46,18 @@ def main() -> None:
                 "fusion": params.fusion.model_dump(), "refit": refit}
 
     def fit_strategy(strategy: str, replicate: int):
-        start = time.perf_counter()
         store, frames = stores()
-        cls = STRATEGIES[strategy]
         available = {"image_pred": None if image_pred is None else image_pred[replicate],
                      "state_pred": None if state_pred is None else state_pred[replicate],
                      "frames": frames, "windows": store}
-        model = cls.build(available, params.fusion, buffer)
         name = layout.strategy_model(strategy, b, r)
-        result = crossfit(index, model.fit, model.predict, seed=replicate_seed(params.seed, replicate),
-                          label=f"{d}/{name} replicate {replicate}")
-        if replicate == 0:
-            result.final.model.save(folder / f"{strategy}.pt", info(strategy, frames, result.final.summary()))
-            log_curves(layout.strategy_curves_dir(d, b) / strategy, result.final, f"{d}/{name}")
-        return lean(result), round(time.perf_counter() - start, 3)
+
+        def keep(final) -> None:
+            final.model.save(folder / f"{strategy}.pt", info(strategy, frames, final.summary()))
+            log_curves(layout.strategy_curves_dir(d, b) / strategy, final, f"{d}/{name}")
+
+        model = STRATEGIES[strategy].build(available, params.fusion, buffer)
+        return crossfit_replicate(index, model, seed=params.seed, replicate=replicate, label=f"{d}/{name}", keep=keep)
 
     # with fusion.compare: [late] there is nothing to fit, but DVC still expects both outputs
     layout.strategy_curves_root(d).mkdir(parents=True, exist_ok=True)

@@ -8,8 +8,6 @@ the files do not depend on which other backbones are compared, nor on the number
 Replicate 0's refit is the head saved (and exported); every replicate's predictions are kept.
 """
 
-import time
-
 import torch
 
 from dmlram.core import layout, timing
@@ -17,7 +15,7 @@ from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.features import FrameStore
 from dmlram.data.windows import WindowStore, read_window_index
-from dmlram.models.crossfit import crossfit, fit_replicates, lean, replicate_seed, write_preds
+from dmlram.models.crossfit import crossfit_replicate, fit_replicates, write_preds
 from dmlram.models.image import ImageModel
 from dmlram.models.parallel import available_cpus
 from dmlram.models.training import log_curves
@@ -40,16 +38,15 @@ def main() -> None:
         return store, FrameStore(layout.features_dir(d, backbone), store, cache_parts=2 * buffer)
 
     def fit_head(backbone: str, replicate: int):
-        start = time.perf_counter()
         name = layout.image_model(backbone)
         store, frames = stores(backbone)
-        model = ImageModel(frames, store, params.image.head, buffer)
-        result = crossfit(index, model.fit, model.predict, seed=replicate_seed(params.seed, replicate),
-                          label=f"{d}/{name} replicate {replicate}")
-        if replicate == 0:
-            result.final.model.save(out / layout.model_path(d, name).name, info(backbone, frames, result.final.summary()))
-            log_curves(layout.curves_dir(d, name), result.final, f"{d}/{name}")
-        return lean(result), round(time.perf_counter() - start, 3)
+
+        def keep(final) -> None:
+            final.model.save(out / layout.model_path(d, name).name, info(backbone, frames, final.summary()))
+            log_curves(layout.curves_dir(d, name), final, f"{d}/{name}")
+
+        return crossfit_replicate(index, ImageModel(frames, store, params.image.head, buffer), seed=params.seed,
+                                  replicate=replicate, label=f"{d}/{name}", keep=keep)
 
     def info(backbone: str, frames, refit: dict) -> dict:
         return {"model": layout.image_model(backbone), "dataset": d, "features": frames.info,

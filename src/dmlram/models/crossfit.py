@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,6 +86,19 @@ def lean(result: CrossFitResult) -> CrossFitResult:
     `final` becomes its summary() where it has one, the folds' models are dropped."""
     summary = result.final.summary() if hasattr(result.final, "summary") else None
     return CrossFitResult(result.preds, result.produced_by, summary, {})
+
+
+def crossfit_replicate(windows: Windows | WindowIndex, model, *, seed: int, replicate: int, label: str,
+                       keep: Callable[[Fitted], None]) -> tuple[CrossFitResult, float]:
+    """`crossfit` of `model` (its fit and predict) for one training replicate, timed: (the lean
+    result, seconds). Replicate 0's refit is handed to `keep` first (the stage saves it and its
+    curves: the model it exports); the other replicates only give their predictions."""
+    start = time.perf_counter()
+    result = crossfit(windows, model.fit, model.predict, seed=replicate_seed(seed, replicate),
+                      label=f"{label} replicate {replicate}")
+    if replicate == 0:
+        keep(result.final)
+    return lean(result), round(time.perf_counter() - start, 3)
 
 
 Key = TypeVar("Key")
