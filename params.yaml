@@ -57,7 +57,8 @@ data:
 window:
   state_history: 3              # states t-2..t fed to the state models
   val_fraction: 0.15            # 9 of the sims' 60 episodes: what early stopping watches
-  test_fraction: 0.34           # 20 of 60: enough held-out episodes for intervals that mean something
+  test_fraction: 0.34           # 20 of the sims' 60: enough held-out episodes for intervals that mean something
+                                # (a dataset with its own test split keeps that instead; bridge_debug: 8 of 25)
   folds: 4                      # K-fold by episode on train, for out-of-fold predictions
 
 image:
@@ -129,7 +130,7 @@ fusion:
   batch_size: 512
 
 evaluate:
-  bootstrap: 1000               # resamples of test episodes for the 95% intervals
+  bootstrap: 1000               # two-level resamples (test episodes, then seeds) for the 95% intervals
   ci: 0.95
 
 rollout:                        # closed-loop rollouts of sim datasets (the rollout stage)

@@ -31,8 +31,8 @@ def main() -> None:
             metric_bars(metrics[d], group, d, out / name, headlines[group])
     windows = read_windows(layout.windows_dir(d), split="test")  # the test rows only
     # replicate 0: the model exported and rolled out (the tables average every replicate)
-    preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows, split="test")
-    actual, predicted = windows.action, windows.to_raw(preds[0])
+    preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows, split="test", replicate=0)
+    actual, predicted = windows.action, windows.to_raw(preds)
     names = windows.norm["action_names"]
     title = (f"{d}: headline {layout.pair(b, r)} (replicate 0, the exported model), test episodes\n"
              f"{embedded_with_line({b: metrics[d]['precision'][b]})}")

@@ -221,7 +221,7 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
     os.chdir(repo)
     try:
         windows = read_windows("data/windows/tiny")
-        preds = read_preds("data/fusion/tiny/fusion-resnet+rf.parquet", windows)[0][0]  # replicate 0: exported
+        preds = read_preds("data/fusion/tiny/fusion-resnet+rf.parquet", windows, replicate=0)[0]  # the exported one
         steps, _ = read_steps("data/raw/tiny", columns=["episode", "image", "state"])
         policy = HeadlinePredictor.load("models/tiny/headline")
         start = int(np.flatnonzero((windows.split == "test") & (windows.step == 0))[0])

@@ -91,3 +91,19 @@ def test_scripted_policy_tilts_the_wrist_and_grasps_level():
             cos += list((lean[sel] * move[sel]).sum(1) / np.linalg.norm(lean[sel], axis=1)
                         / np.linalg.norm(move[sel], axis=1))
         assert len(cos) >= 3 and np.mean(cos) > 0.8, f"{scene}: lean vs motion cosines {np.round(cos, 2)}"
+
+
+def test_the_panda_is_drawn_with_its_collision_meshes_and_a_wrong_copy_is_rewritten(tmp_path, monkeypatch):
+    """sim_bridge's Panda URDF points its visuals at the collision meshes (~20x fewer triangles);
+    a file at its path that is not exactly that (half-written, planted, older) is replaced."""
+    import tempfile
+
+    from dmlram.sources.sim import panda_urdf
+
+    monkeypatch.setattr(tempfile, "gettempdir", lambda: str(tmp_path))  # not the other tests' copy
+    path = panda_urdf()
+    text = open(path).read()
+    assert "meshes/visual/" not in text and text.count("meshes/collision/") >= 10 and path.startswith(str(tmp_path))
+    with open(path, "w") as f:
+        f.write("<robot/>")
+    assert panda_urdf() == path and open(path).read() == text

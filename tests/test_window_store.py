@@ -57,6 +57,10 @@ def test_one_split_is_read_alone_from_windows_and_predictions(parted, tmp_path):
     write_preds(tmp_path / "r.parquet", index, results, {})
     read, info = read_preds(tmp_path / "r.parquet", only, split="test", replicates=3)
     assert info["replicates"] == 3 and np.array_equal(read, np.stack([preds[test] + k for k in range(3)]))
+    one, _ = read_preds(tmp_path / "r.parquet", only, split="test", replicate=2)  # one replicate, read alone
+    assert np.array_equal(one, preds[test] + 2)
+    with pytest.raises(ContractError, match="r.parquet: has replicates 0..2, not 3"):
+        read_preds(tmp_path / "r.parquet", only, replicate=3)
     with pytest.raises(ContractError, match="r.parquet: holds 3 training replicate.*seeds: 2"):
         read_preds(tmp_path / "r.parquet", only, split="test", replicates=2)
     # the val rows are not the test rows: refused, naming the file

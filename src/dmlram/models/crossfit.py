@@ -156,14 +156,17 @@ def read_preds_info(path, replicates: int | None = None) -> dict:
 
 
 def read_preds(path, windows: Windows | WindowIndex | None = None, split: str | None = None,
-               replicates: int | None = None) -> tuple[np.ndarray, dict]:
+               replicates: int | None = None, replicate: int | None = None) -> tuple[np.ndarray, dict]:
     """(predictions (R, N, A), one (N, A) per training replicate; the model's info). With
     `split`, only that split's rows (in row order; then `windows` holds that split's rows, as
     read_windows(..., split) gives them), read without the others. With `replicates`, the file
-    must hold that many (params `seeds`)."""
+    must hold that many (params `seeds`). With `replicate`, only that one is read: (N, A)."""
     info = read_preds_info(path, replicates)
-    table = pq.read_table(path, columns=["pred", "episode"], filters=[("split", "==", split)] if split else None)
-    replicates = info["replicates"]
+    if replicate is not None and not 0 <= replicate < info["replicates"]:
+        raise ContractError(f"{path}: has replicates 0..{info['replicates'] - 1}, not {replicate}")
+    filters = ([("split", "==", split)] if split else []) + ([("replicate", "==", replicate)] if replicate is not None else [])
+    table = pq.read_table(path, columns=["pred", "episode"], filters=filters or None)
+    replicates = 1 if replicate is not None else info["replicates"]
     preds = from_fixed_list(table["pred"])
     preds = preds.reshape(replicates, len(preds) // replicates, preds.shape[1])
     episodes = table["episode"].to_numpy().reshape(replicates, -1)
@@ -172,4 +175,4 @@ def read_preds(path, windows: Windows | WindowIndex | None = None, split: str | 
         what = f"{split} rows" if split else "rows"
         raise ContractError(f"{path}: {preds.shape[1]} predictions per replicate do not match the {len(windows)} "
                             f"window {what} (other episodes or another count); re-run its stage (`dvc repro`)")
-    return preds, info
+    return (preds[0] if replicate is not None else preds), info

@@ -113,8 +113,9 @@ PANDA = Robot(
 
 
 def panda_urdf() -> str:
-    """pybullet_data's panda.urdf drawn with its collision meshes (see the module docstring),
-    written once per machine and version of pybullet_data (the path names its content)."""
+    """pybullet_data's panda.urdf drawn with its collision meshes (see the module docstring), in a
+    folder of this user's under the temp dir, named by its content; a file there that does not
+    hold exactly that content (another version, a half-written or planted file) is rewritten."""
     import hashlib
     import os
     import tempfile
@@ -124,12 +125,19 @@ def panda_urdf() -> str:
         text = f.read()
     text = (text.replace("package://meshes/visual/", "package://meshes/collision/")
             .replace("package://meshes/", folder + "/meshes/"))
-    path = os.path.join(tempfile.gettempdir(), f"dmlram-panda-{hashlib.sha256(text.encode()).hexdigest()[:12]}.urdf")
-    if not os.path.exists(path):
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)  # atomic: processes building worlds at once each see a whole file
+    mine = os.path.join(tempfile.gettempdir(), f"dmlram-{os.getuid()}")
+    os.makedirs(mine, mode=0o700, exist_ok=True)
+    path = os.path.join(mine, f"panda-{hashlib.sha256(text.encode()).hexdigest()[:12]}.urdf")
+    try:
+        with open(path) as f:
+            if f.read() == text:
+                return path
+    except OSError:
+        pass
+    fd, tmp = tempfile.mkstemp(dir=mine, suffix=".urdf")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)  # atomic: processes building worlds at once each see a whole file
     return path
 
 

@@ -46,10 +46,10 @@ def explain_headline(dataset: str, *, backbone: str, regressor: str, seed: int, 
     test_rows = np.flatnonzero(index.mask("test"))  # their global row numbers
     windows = read_windows(windows_dir, split="test")
     # replicate 0 of each: the models the exported headline holds
-    image_pred, state_pred = (read_preds(preds[kind], index)[0][0] for kind in ("image", "state"))
+    image_pred, state_pred = (read_preds(preds[kind], index, replicate=0)[0] for kind in ("image", "state"))
     means = occlusion_means(image_pred, state_pred, index.mask("train"))
     image_pred, state_pred = image_pred[test_rows], state_pred[test_rows]
-    fusion_pred = read_preds(preds["fusion"], windows, split="test")[0][0]
+    fusion_pred = read_preds(preds["fusion"], windows, split="test", replicate=0)[0]
     names = windows.norm["action_names"]
     pair = layout.pair(backbone, regressor)
     clock = time.perf_counter()

@@ -24,7 +24,8 @@ Cost: every (policy, episode) has its own PyBullet world and all learned policie
 stepped together (`dmlram.sources.sim.run_lockstep`, `Together`), so that each control step
 makes one backbone call for every new frame; only the image policies' worlds render. On a
 2-core CPU a call's fixed cost dominates (a batch of 14 VGG16 frames costs less than 7 one at a
-time), which brings a default-size dataset (7 test episodes, 40 steps, 224 px) to under a minute.
+time). The default (20 test episodes and 30 fresh conditions per scene, 40 steps, 128 px) takes
+65-90 s per scene on 2 cores (docs/performance.md).
 
 Parts: `conditions` (which initial conditions), `policies` (the learned and baseline policies,
 stepped together), `closed_loop` (running and scoring them), `stats` (Wilson intervals,
