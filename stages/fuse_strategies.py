@@ -65,9 +65,9 @@ def main() -> None:
         folder = root / layout.strategies_dir(d, b).name
         folder.mkdir()
         results, seconds = fit_replicates(strategies, params.seeds, fit_strategy)
-        frames_info = stores()[1]
+        frames = stores()[1]  # for its info only
         for strategy, replicates in results.items():
-            model_info = {**info(strategy, frames_info, replicates[0].final),
+            model_info = {**info(strategy, frames, replicates[0].final),
                           "refit_replicates": [x.final for x in replicates]}
             write_preds(folder / f"{strategy}.parquet", index, replicates, model_info)
     timing.record(models=len(seconds), replicates=params.seeds,

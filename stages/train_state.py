@@ -7,7 +7,7 @@ from dmlram.core import layout
 from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.windows import WindowStore, read_window_index
-from dmlram.models.crossfit import crossfit, lean, replicate_seed, write_preds
+from dmlram.models.crossfit import crossfit_replicate, write_preds
 from dmlram.models.state import STATE_COLUMNS, StateModel, cache_parts
 
 
@@ -21,17 +21,14 @@ def main() -> None:
     store = WindowStore(layout.windows_dir(d), STATE_COLUMNS, cache_parts(r, params.state))
     model = StateModel(r, store, params.state)
     # in turn, not forked: the forest fits on every core itself (n_jobs=-1); each replicate's
-    # fitted models are dropped once it has predicted (lean), but replicate 0's refit (exported)
-    results, final = [], None
-    for k in range(params.seeds):
-        result = crossfit(index, model.fit, model.predict, seed=replicate_seed(params.seed, k),
-                          label=f"{d}/{name} replicate {k}")
-        final = result.final if k == 0 else final
-        results.append(lean(result))
+    # fitted models are dropped once it has predicted, but replicate 0's refit (exported)
+    kept = {}
+    results = [crossfit_replicate(index, model, seed=params.seed, replicate=k, label=f"{d}/{name}",
+                                  keep=lambda final: kept.update(final=final))[0] for k in range(params.seeds)]
     info = {"model": name, "dataset": d, "params": getattr(params.state, r).model_dump(), "fit_rows": model.fit_rows}
     write_preds(layout.preds_path(d, name), index, results, info)
     with atomic_path(layout.model_path(d, name)) as tmp:
-        tmp.write_bytes(pickle.dumps(final))
+        tmp.write_bytes(pickle.dumps(kept["final"]))
 
 
 if __name__ == "__main__":

@@ -90,13 +90,20 @@ def as_replicates(pred: np.ndarray) -> np.ndarray:
     return pred[None] if pred.ndim == 2 else pred
 
 
+def _replicate_errors(pred, target, episodes):
+    """(errors (R, N, A), per-episode sums of squared and absolute errors (R, E) each, counts
+    (E,), the MSE as the mean over replicates, float32 for float32 predictions)."""
+    errs = as_replicates(pred) - target
+    sums = [_per_episode(err, episodes) for err in errs]
+    mse = np.mean([(err ** 2).mean() for err in errs], dtype=errs.dtype)
+    return errs, np.stack([s[0] for s in sums]), np.stack([s[1] for s in sums]), sums[0][2], mse
+
+
 def score_errors(pred: np.ndarray, target: np.ndarray, episodes: np.ndarray, action_std: np.ndarray,
                  names: list[str], draws: Draws, ci: float) -> Scored:
     """pred ((R, N, A) replicates, or (N, A)) and target (N, A) on the standardised scale;
     raw-unit errors are err * action_std. Every score is the mean over the replicates."""
-    errs = as_replicates(pred) - target
-    sums = [_per_episode(err, episodes) for err in errs]
-    se, ae, n = np.stack([s[0] for s in sums]), np.stack([s[1] for s in sums]), sums[0][2]
+    errs, se, ae, n, mse = _replicate_errors(pred, target, episodes)
     mse_boot = _boot(se, n, draws)
     boot = {"mse": _over_drawn_replicates(mse_boot, draws), "mae": _over_drawn_replicates(_boot(ae, n, draws), draws),
             "rmse": _over_drawn_replicates(np.sqrt(mse_boot), draws)}
@@ -111,7 +118,6 @@ def score_errors(pred: np.ndarray, target: np.ndarray, episodes: np.ndarray, act
                "raw": _mean_of([_summary(err[:, i : i + 1] * action_std[i]) for err in errs])}
         for i, name in enumerate(names)
     }
-    mse = np.mean([(err ** 2).mean() for err in errs], dtype=errs.dtype)
     return Scored(out, boot["mse"], mse)
 
 
@@ -127,9 +133,7 @@ def paired(a: Scored, b: Scored, draws: Draws, ci: float) -> dict:
 def paired_difference(pred_a, pred_b, target, episodes, draws: Draws, ci) -> dict:
     """`paired` of two models' predictions ((R, N, A) or (N, A)) of the same rows."""
     def reduce(pred):
-        errs = as_replicates(pred) - target
-        se, n = np.stack([_per_episode(err, episodes)[0] for err in errs]), _per_episode(errs[0], episodes)[2]
-        mse = np.mean([(err ** 2).mean() for err in errs], dtype=errs.dtype)
+        _, se, _, n, mse = _replicate_errors(pred, target, episodes)
         return Scored({}, _over_drawn_replicates(_boot(se, n, draws), draws), mse)
 
     return paired(reduce(pred_a), reduce(pred_b), draws, ci)
