@@ -6,11 +6,14 @@
 # its layer; a stage whose outputs come out unchanged stops the re-run there. Every stage also
 # writes metrics/timing/<stage>.json (wall times, throughput): uncached, so that timings never
 # change the hash of the data that later stages read.
+# `python -m dmlram.core.warm stages/X.py ARGS` runs `python stages/X.py ARGS` in a fork of a
+# background process that has imported torch, scikit-learn and pandas already (started by the
+# first stage, gone after 2 idle minutes; DMLRAM_WARM=0 turns it off): see src/dmlram/core/warm.py.
 stages:
   fetch:
     matrix:
       dataset: ${datasets}
-    cmd: python stages/fetch.py ${item.dataset}
+    cmd: python -m dmlram.core.warm stages/fetch.py ${item.dataset}
     deps:
       - stages/fetch.py
       - src/dmlram/__init__.py
@@ -33,7 +36,7 @@ stages:
   window:
     matrix:
       dataset: ${datasets}
-    cmd: python stages/window.py ${item.dataset}
+    cmd: python -m dmlram.core.warm stages/window.py ${item.dataset}
     deps:
       - stages/window.py
       - src/dmlram/__init__.py
@@ -52,7 +55,7 @@ stages:
     matrix:
       dataset: ${datasets}
       backbone: ${image.compare}
-    cmd: python stages/featurize.py ${item.dataset} ${item.backbone}
+    cmd: python -m dmlram.core.warm stages/featurize.py ${item.dataset} ${item.backbone}
     deps:
       - stages/featurize.py
       - src/dmlram/__init__.py
@@ -79,7 +82,7 @@ stages:
     # process that imports torch does); data/features/D holds every backbone's features
     matrix:
       dataset: ${datasets}
-    cmd: python stages/train_image.py ${item.dataset}
+    cmd: python -m dmlram.core.warm stages/train_image.py ${item.dataset}
     deps:
       - stages/train_image.py
       - src/dmlram/__init__.py
@@ -105,7 +108,7 @@ stages:
     matrix:
       dataset: ${datasets}
       regressor: ${state.compare}
-    cmd: python stages/train_state.py ${item.dataset} ${item.regressor}
+    cmd: python -m dmlram.core.warm stages/train_state.py ${item.dataset} ${item.regressor}
     deps:
       - stages/train_state.py
       - src/dmlram/__init__.py
@@ -128,7 +131,7 @@ stages:
     # process that imports torch)
     matrix:
       dataset: ${datasets}
-    cmd: python stages/fuse.py ${item.dataset}
+    cmd: python -m dmlram.core.warm stages/fuse.py ${item.dataset}
     deps:
       - stages/fuse.py
       - src/dmlram/__init__.py
@@ -155,7 +158,7 @@ stages:
     # the headline pair's strategies only (the strategy table's), every replicate in one process
     matrix:
       dataset: ${datasets}
-    cmd: python stages/fuse_strategies.py ${item.dataset}
+    cmd: python -m dmlram.core.warm stages/fuse_strategies.py ${item.dataset}
     deps:
       - stages/fuse_strategies.py
       - src/dmlram/__init__.py
@@ -181,7 +184,7 @@ stages:
           cache: false
 
   evaluate:
-    cmd: python stages/evaluate.py
+    cmd: python -m dmlram.core.warm stages/evaluate.py
     deps:
       - stages/evaluate.py
       - src/dmlram/__init__.py
@@ -222,7 +225,7 @@ stages:
   export:
     matrix:
       dataset: ${datasets}
-    cmd: python stages/export.py ${item.dataset}
+    cmd: python -m dmlram.core.warm stages/export.py ${item.dataset}
     deps:
       - stages/export.py
       - src/dmlram/__init__.py
@@ -248,7 +251,7 @@ stages:
   plot:
     matrix:
       dataset: ${datasets}
-    cmd: python stages/plot.py ${item.dataset}
+    cmd: python -m dmlram.core.warm stages/plot.py ${item.dataset}
     deps:
       - stages/plot.py
       - src/dmlram/__init__.py
@@ -285,7 +288,7 @@ stages:
   rollout:
     matrix:
       dataset: ${datasets}
-    cmd: python stages/rollout.py ${item.dataset}
+    cmd: python -m dmlram.core.warm stages/rollout.py ${item.dataset}
     deps:
       - stages/rollout.py
       - src/dmlram/__init__.py
@@ -316,7 +319,7 @@ stages:
   explain:
     matrix:
       dataset: ${datasets}
-    cmd: python stages/explain.py ${item.dataset}
+    cmd: python -m dmlram.core.warm stages/explain.py ${item.dataset}
     deps:
       - stages/explain.py
       - src/dmlram/__init__.py

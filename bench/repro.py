@@ -8,9 +8,10 @@ Clones `--rev` of this repository into a scratch folder (no DVC cache: everythin
 starts one) with HOME a new empty directory, as on a fresh machine (`--keep-home` keeps yours), and
 reports the wall time and, from metrics/timing/<stage>.json, every stage's fixed cost (process
 start to the end of its imports and params validation) and total time.
-`--startup-only` instead times `python stages/<s>.py --help` (imports, then exit) for each
-stage script of a project folder: a fixed-cost measure that also works for code that predates
-the timing files. The CPU is named in the output: numbers differ from CPU to CPU.
+`--startup-only` instead times `stages/<s>.py --help` (imports, then exit) for each stage script
+of a project folder, in a process of its own and forked by the warm server that dvc.yaml's
+commands use (dmlram.core.warm): a fixed-cost measure that also works for code that predates the
+timing files. The CPU is named in the output: numbers differ from CPU to CPU.
 """
 
 import argparse
@@ -52,15 +53,25 @@ def repro_command(clone: Path) -> list[str]:
 
 
 def startup(project: Path, repeats: int = 3) -> dict:
-    out = {}
-    for script in sorted((project / "stages").glob("*.py")):
+    """{stage script: best wall seconds of `--help`} (imports, no work), each script in a process of
+    its own (`python stages/X.py`) and as dvc.yaml runs it, forked by a warm server
+    (`python -m dmlram.core.warm stages/X.py`, the server started before timing)."""
+    def best(cmd: list[str], extra: dict) -> float:
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
-            subprocess.run([sys.executable, str(script), "--help"], cwd=project, env=env(project),
-                           capture_output=True, check=True)
+            subprocess.run(cmd, cwd=project, env={**env(project), **extra}, capture_output=True, check=True)
             times.append(time.perf_counter() - start)
-        out[script.stem] = round(min(times), 2)
+        return round(min(times), 2)
+
+    scripts = sorted((project / "stages").glob("*.py"))
+    launcher = [sys.executable, "-m", "dmlram.core.warm"]
+    subprocess.run([*launcher, str(scripts[0]), "--help"], cwd=project, env=env(project), capture_output=True)
+    time.sleep(10)  # the server it started has imported its libraries
+    out = {}
+    for script in scripts:
+        out[script.stem] = {"own_process": best([sys.executable, str(script), "--help"], {"DMLRAM_WARM": "0"}),
+                            "warm": best([*launcher, str(script), "--help"], {})}
     return out
 
 
@@ -123,8 +134,9 @@ def main() -> None:
     print(f"CPU: {result['cpu']}")
     if args.startup_only:
         result["startup_s"] = startup(args.project)
+        print(f"  {'stage':12s} {'own process':>11s} {'warm':>6s}  (wall of `stages/X.py --help`)")
         for stage, seconds in result["startup_s"].items():
-            print(f"  {stage:12s} {seconds:5.2f} s  (python stages/{stage}.py --help)")
+            print(f"  {stage:12s} {seconds['own_process']:10.2f}s {seconds['warm']:5.2f}s")
     else:
         result.update(cold_repro(args.rev, args.keep_home, args.outputs))
         total = sum(t.get("total_s", 0) for t in result["stages"].values())

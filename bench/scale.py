@@ -30,9 +30,10 @@ import psutil
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-# the stages' `python` and `dvc` are this interpreter's (the project's venv)
+# the stages' `python` and `dvc` are this interpreter's (the project's venv); each stage in a
+# process of its own (no warm server, dmlram.core.warm), so that its process tree holds all its memory
 ENV = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
-       "DVC_NO_ANALYTICS": "1"}
+       "DVC_NO_ANALYTICS": "1", "DMLRAM_WARM": "0"}
 
 
 def project_params(episodes: int, args) -> dict:

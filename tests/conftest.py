@@ -144,3 +144,12 @@ def pytest_collection_modifyitems(items):
             if names & fixtures:
                 item.add_marker(pytest.mark.xdist_group(group))
                 break
+
+
+def pytest_sessionfinish(session):
+    """The stages the tests ran went through warm servers (dmlram.core.warm): stop them at the end
+    (each finishes what it runs) rather than leave them to idle out."""
+    if not hasattr(session.config, "workerinput"):  # the controller, after every worker
+        from dmlram.core.warm import stop_servers
+
+        stop_servers()

@@ -67,11 +67,16 @@ def covered(path: Path, deps: list[str]) -> bool:
     return any(path == Path(d) or Path(d) in path.parents for d in deps)
 
 
+def script_of(cmd: str) -> Path:
+    """The stage script a dvc.yaml command runs (`python -m dmlram.core.warm stages/X.py ...`)."""
+    return ROOT / next(word for word in cmd.split() if word.endswith(".py"))
+
+
 def stage_scripts() -> dict[str, tuple[Path, list[str]]]:
     stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
     out = {}
     for name, stage in stages.items():
-        script = ROOT / stage["cmd"].split()[1]
+        script = script_of(stage["cmd"])
         out[name] = (script, [d for d in stage.get("deps", []) if "${" not in d])
     return out
 
@@ -103,7 +108,8 @@ def test_dvc_reads_yaml_with_ruamels_c_parser():
 
     assert CParser is not None, "ruamel.yaml.clib is not installed: pip install -e . (pyproject.toml lists it)"
     assert YAML(typ="safe").Parser is CParser  # the loader parse_yaml builds
-    assert parse_yaml((ROOT / "dvc.yaml").read_text(), "dvc.yaml")["stages"]["fetch"]["cmd"].startswith("python stages/fetch.py")
+    fetch = parse_yaml((ROOT / "dvc.yaml").read_text(), "dvc.yaml")["stages"]["fetch"]
+    assert fetch["cmd"].startswith("python -m dmlram.core.warm stages/fetch.py")
 
 
 # --- params: each stage's `params:` cover what its code reads --------------------------------------
@@ -201,7 +207,7 @@ def test_every_stage_declares_the_params_its_code_reads():
     stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
     missing = {}
     for name, stage in stages.items():
-        script = ROOT / stage["cmd"].split()[1]
+        script = script_of(stage["cmd"])
         gaps = sorted(k for k in params_read(script) if not declared_covers(k, stage.get("params", [])))
         if gaps:
             missing[name] = gaps

@@ -2,7 +2,7 @@
 
 Wall times vary run to run; kept out of the cached data files they leave those byte-identical
 when the numbers are, so DVC skips the stages downstream.
-`startup_s` is the stage's fixed cost: process start (the OS's record of it) to the moment
+`startup_s` is the stage's fixed cost: process start (the OS's record of it, or the warm server's client's) to the moment
 its imports are done and params are validated, i.e. before the first real work.
 """
 
@@ -16,9 +16,14 @@ _record: dict = {}
 
 
 def process_start() -> float:
-    import psutil
+    """When this stage's process started; for a stage forked by the warm server, when the
+    command DVC ran started (`dmlram.core.warm`)."""
+    import os
 
-    return psutil.Process().create_time()
+    from dmlram.core import warm
+
+    started = os.environ.get(warm.STARTED_ENV)
+    return float(started) if started else warm.process_start()
 
 
 def stage_name(argv: list[str] | None = None) -> str:

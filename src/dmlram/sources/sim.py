@@ -120,13 +120,14 @@ def panda_urdf() -> str:
     import os
     import tempfile
 
+    from dmlram.core.userdir import user_folder
+
     folder = os.path.join(pybullet_data.getDataPath(), "franka_panda")
     with open(os.path.join(folder, "panda.urdf")) as f:
         text = f.read()
     text = (text.replace("package://meshes/visual/", "package://meshes/collision/")
             .replace("package://meshes/", folder + "/meshes/"))
-    mine = os.path.join(tempfile.gettempdir(), f"dmlram-{os.getuid()}")
-    os.makedirs(mine, mode=0o700, exist_ok=True)
+    mine = user_folder()
     path = os.path.join(mine, f"panda-{hashlib.sha256(text.encode()).hexdigest()[:12]}.urdf")
     try:
         with open(path) as f:
