@@ -3,11 +3,12 @@
     python bench/repro.py [--rev HEAD] [--json bench/results/repro.json] [--outputs DIR]
     python bench/repro.py --startup-only [--project PATH]
 
-Clones `--rev` of this repository into a scratch folder (no DVC cache: everything runs), runs
-`dvc repro` as that revision's `make repro` does (against a private Ray head where its Makefile
-starts one) with HOME a new empty directory, as on a fresh machine (`--keep-home` keeps yours), and
-reports the wall time and, from metrics/timing/<stage>.json, every stage's fixed cost (process
-start to the end of its imports and params validation) and total time.
+Clones `--rev` of this repository into a scratch folder (no DVC cache), runs `dvc repro --force`
+(every stage, including those whose outputs git holds) as that revision's `make repro` does
+(against a private Ray head where its Makefile starts one) with HOME a new empty directory, as on
+a fresh machine (`--keep-home` keeps yours), and reports the wall time and, from
+metrics/timing/<stage>.json, every stage's fixed cost (the start of its command to the end of its
+imports and params validation) and total time.
 `--startup-only` instead times `stages/<s>.py --help` (imports, then exit) for each stage script
 of a project folder, in a process of its own and forked by the warm server that dvc.yaml's
 commands use (dmlram.core.warm): a fixed-cost measure that also works for code that predates the
@@ -49,7 +50,10 @@ def repro_command(clone: Path) -> list[str]:
     makefile = clone / "Makefile"
     recipe = makefile.read_text().split("\nrepro:", 1)[-1].split("\n\n", 1)[0] if makefile.is_file() else ""
     wrapper = re.search(r"-m (dmlram(?:\.core)?\.cluster)\b", recipe)  # the module moved into core/
-    return [sys.executable, "-m", wrapper.group(1), "dvc", "repro"] if wrapper else ["dvc", "repro"]
+    # --force: every stage runs. Without it a clone of a revision whose dvc.lock is current would
+    # skip the stages whose outputs are all tracked in git (evaluate, plot, rollout, explain), as
+    # soon as the cached stages before them reproduce their outputs byte for byte
+    return [sys.executable, "-m", wrapper.group(1), "dvc", "repro", "--force"] if wrapper else ["dvc", "repro", "--force"]
 
 
 def startup(project: Path, repeats: int = 3) -> dict:
