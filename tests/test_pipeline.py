@@ -309,7 +309,7 @@ def test_rolling_out_again_gives_the_same_bytes_and_dvc_sees_nothing_to_do(proje
 def test_explanations_of_the_headline_are_deterministic_and_consistent(own_project):
     repo, _ = own_project  # a copy: running a stage outside DVC rewrites its timing file
     written = (repo / "metrics/explain/tiny.json").read_text()
-    run([sys.executable, "stages/explain.py", "tiny"], repo)  # again, outside DVC
+    run([sys.executable, "-m", "dmlram.core.warm", "stages/explain.py", "tiny"], repo)  # again, outside DVC
     assert (repo / "metrics/explain/tiny.json").read_text() == written  # same seed, same bytes
     out = json.loads(written)
     fused = json.loads((repo / "metrics/metrics.json").read_text())["tiny"]["fusion"]["resnet+rf"]
@@ -455,14 +455,12 @@ def test_experiments_travel_through_a_git_remote_with_their_data(shared, tmp_pat
 def test_a_queued_sweep_runs_every_experiment(shared):
     repo, _, _ = shared
     run("dvc exp run --queue -S 'image.backbone=resnet,vit' -S evaluate.bootstrap=60", repo)
-    run(["dvc", "queue", "start", "--jobs", "1"], repo)
-    deadline = time.time() + 600
-    while True:
-        status = run(["dvc", "queue", "status"], repo).stdout
-        if not any(word in status for word in ("Queued", "Running")) or time.time() > deadline:
-            break
-        time.sleep(2)
-    assert "Failed" not in status and "Success" in status, status
+    # runs the queue's tasks in a queue worker, as `dvc queue start` does, and returns once they
+    # are done (polling `dvc queue status`, a DVC process every few seconds, cost as much CPU)
+    run(["dvc", "exp", "run", "--run-all", "--jobs", "1"], repo)
+    status = run(["dvc", "queue", "status"], repo).stdout
+    assert "Failed" not in status and "Queued" not in status and "Running" not in status, status
+    assert status.count("Success") == 2, status
     swept = {summary["headline"] for params, summary in experiments(repo).values()
              if params["evaluate"]["bootstrap"] == 60}
     assert swept == {"resnet+rf", "vit+rf"}

@@ -161,6 +161,9 @@ def gather(refs: Iterable, desc: str, unit: str) -> list:
     return ray.get(refs)
 
 
+STOP_GRACE_S = 2.0
+
+
 @dataclass(frozen=True)
 class Head:
     """A private Ray head: its address and the file holding its token."""
@@ -216,8 +219,10 @@ def private_head(cpus: int | None = None) -> Iterator[Head]:
         for p in mine:
             with contextlib.suppress(psutil.Error):
                 p.terminate()
-        _, alive = psutil.wait_procs(mine, timeout=10)
-        for p in alive:  # gcs_server can outlive its raylet on SIGTERM: it would leak, one per run
+        # the raylet, agents and workers are gone within a second; gcs_server (and Ray's monitor)
+        # outlive SIGTERM for good (measured: > 12 s), so they get SIGKILL after a short grace
+        _, alive = psutil.wait_procs(mine, timeout=STOP_GRACE_S)
+        for p in alive:  # else gcs_server would leak, one per run
             with contextlib.suppress(psutil.Error):
                 p.kill()
         psutil.wait_procs(alive, timeout=10)
