@@ -21,7 +21,9 @@ PY = sys.executable
 
 def stage(project: Path, script: str, *args):
     env = {**os.environ, "DMLRAM_DEBUG": "0"}
-    return subprocess.run([PY, str(ROOT / "stages" / f"{script}.py"), *args], cwd=project, env=env,
+    # as dvc.yaml runs a stage: through the warm server (dmlram.core.warm), which must pass on its
+    # exit code and stderr
+    return subprocess.run([PY, "-m", "dmlram.core.warm", str(ROOT / "stages" / f"{script}.py"), *args], cwd=project, env=env,
                           capture_output=True, text=True)
 
 

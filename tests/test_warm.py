@@ -87,7 +87,7 @@ def test_a_script_forked_by_the_server_runs_as_in_its_own_process(env, tmp_path)
     assert a["argv"] == [str(script), "3", "more"] and a["path0"] == str(tmp_path) and a["stdin"] == "input text"
     # another environment is another server: this one's imports never serve it
     assert warm.fingerprint({**env, "COLOUR": "red"}) != warm.fingerprint(env)
-    assert warm.fingerprint({**env, "DVC_STAGE": "x", "PWD": "/"}) == warm.fingerprint(env)
+    assert warm.fingerprint({**env, "DVC_STAGE": "x", "PWD": "/", "DMLRAM_DEBUG": "1"}) == warm.fingerprint(env)
 
 
 def test_signals_and_failures_end_the_launcher_as_they_end_the_stage(env, tmp_path):

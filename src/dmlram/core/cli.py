@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import gc
 import logging
 import os
 import sys
@@ -68,8 +67,5 @@ def stage_setup(doc: str, *names: str) -> tuple[argparse.Namespace, Params]:
     for name, allowed in (("backbone", BACKBONES), ("regressor", REGRESSORS)):
         if name in names and getattr(args, name) not in allowed:
             raise ParamsError(f"{name} {getattr(args, name)!r}: expected one of {', '.join(allowed)}")
-    # everything imported so far lives as long as the process: out of the collector's sight, its
-    # full collections do not walk torch's and scikit-learn's objects again and again
-    gc.freeze()
     timing.mark_startup_done()
     return args, params

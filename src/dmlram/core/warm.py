@@ -10,7 +10,7 @@ next stages use. The server:
 
 - holds only third-party modules (never this project's code: a stage always runs the source on
   disk) and is named by a fingerprint of what those imports saw: the interpreter, its module
-  search path, the environment (but for variables that change between stages, `VOLATILE`), the
+  search path, the environment (but for variables no preloaded library reads, `VOLATILE`), the
   installed packages (their folders' mtimes) and this file. A client whose fingerprint differs
   uses (or starts) another server, so a stage never runs on imports made under other settings;
 - serves only its user (a socket in a folder of the user's own, mode 0700, and the peer's uid
@@ -55,9 +55,10 @@ PRELOAD = ("numpy", "pyarrow.parquet", "pandas", "yaml", "pydantic", "psutil", "
            "torchvision", "timm", "sklearn.ensemble", "sklearn.linear_model", "sklearn.multioutput", "sklearn.pipeline",
            "sklearn.preprocessing", "sklearn.model_selection", "sklearn.inspection", "matplotlib", "dvclive",
            "pybullet", "pybullet_data")
-# environment variables that differ between the stages of one run and that no preloaded library reads
+# environment variables no preloaded library reads: those that differ between the stages of one
+# run, and this project's own (only its code reads them, and the server never imports it)
 VOLATILE = ("PWD", "OLDPWD", "SHLVL", "_", "PYTEST_CURRENT_TEST")
-VOLATILE_PREFIXES = ("DVC_", "DMLRAM_WARM", STARTED_ENV)
+VOLATILE_PREFIXES = ("DVC_", "DMLRAM_")
 MAX_REQUEST = 1 << 20
 
 
