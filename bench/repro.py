@@ -138,9 +138,9 @@ def main() -> None:
     print(f"CPU: {result['cpu']}")
     if args.startup_only:
         result["startup_s"] = startup(args.project)
-        print(f"  {'stage':12s} {'own process':>11s} {'warm':>6s}  (wall of `stages/X.py --help`)")
+        print(f"  {'stage':16s} {'own process':>11s} {'warm':>6s}  (wall of `stages/X.py --help`)")
         for stage, seconds in result["startup_s"].items():
-            print(f"  {stage:12s} {seconds['own_process']:10.2f}s {seconds['warm']:5.2f}s")
+            print(f"  {stage:16s} {seconds['own_process']:10.2f}s {seconds['warm']:5.2f}s")
     else:
         result.update(cold_repro(args.rev, args.keep_home, args.outputs))
         total = sum(t.get("total_s", 0) for t in result["stages"].values())
@@ -156,8 +156,8 @@ def main() -> None:
         if fixed:
             print(f"  fixed cost per stage: median {statistics.median(fixed):.2f} s, max {max(fixed):.2f} s, "
                   f"sum {sum(fixed):.1f} s over {len(fixed)} stages")
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":
