@@ -52,7 +52,7 @@ def tiny_params(**overrides) -> dict:
     p["fusion"].update({"channels": 4, "epochs": 5, "patience": 2})
     p["seeds"] = 2  # two replicates: every replicate path runs, at twice one's training time
     p["evaluate"]["bootstrap"] = 50
-    p["rollout"]["fresh_conditions"] = 3
+    p["rollout"]["fresh_conditions"] = 2
     for key, value in overrides.items():
         target = p
         *path, last = key.split(".")

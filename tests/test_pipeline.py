@@ -329,8 +329,9 @@ def test_killed_mid_write_then_resumed_gives_identical_metrics(project):
     repo, _ = project
     before = (repo / "metrics/metrics.json").read_text()
     env = {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}", "DVC_NO_ANALYTICS": "1"}
-    proc = subprocess.Popen(["dvc", "repro", "--force"], cwd=repo, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    # only the stage to kill is forced: the stages before it would just redo what they did
+    proc = subprocess.Popen(["dvc", "repro", "--force", "--single-item", "featurize@tiny-vit"], cwd=repo, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     folder = repo / "data/features/tiny"
     deadline = time.time() + 240
     while not list(folder.glob("vit.tmp-*")) and time.time() < deadline and proc.poll() is None:
@@ -365,15 +366,6 @@ def test_forced_refeaturize_with_identical_numbers_keeps_every_hash(project):
     assert features_md5(after) == features_md5(before)
     assert json.loads(run(["dvc", "status", "--json"], repo).stdout) == {}
     assert stages_run(run(["dvc", "repro"], repo).stdout) == set()
-
-
-def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(own_project):
-    repo, _ = own_project
-    ran, diff = repro_with(repo, **{"image.backbone": "vit"})
-    # fuse_strategies too: the strategies are fitted for the headline pair only
-    assert ran == {"fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
-    assert "summary.json" in diff and "tiny.headline.pair" in diff
-    assert len(diff.strip().splitlines()) <= 40, diff
 
 
 def test_tuning_the_image_head_does_not_refeaturize(project):
@@ -438,9 +430,30 @@ def experiments(repo) -> dict[str, tuple[dict, dict]]:
     return out
 
 
-def test_experiments_travel_through_a_git_remote_with_their_data(shared, tmp_path):
+@pytest.fixture(scope="module")
+def headline_vit(shared):
+    """`dvc exp run -S image.backbone=vit` in the shared project's workspace, as README says to try
+    a variant: (the stages it ran, `dvc metrics diff` against the committed results). One
+    experiment for the tests that read it: what re-ran, and how it travels through a git remote."""
+    repo, _, _ = shared
+    ran = stages_run(run(["dvc", "exp", "run", "--name", "headline-vit", "-S", "image.backbone=vit"], repo).stdout)
+    diff = run(["dvc", "metrics", "diff"], repo).stdout
+    # back to the committed results (the experiment lives on in its git ref and the DVC cache),
+    # so that an experiment queued after this one starts from them, whatever the test order
+    run("git checkout -q -- . && dvc checkout --force -q", repo)
+    return ran, diff
+
+
+def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(headline_vit):
+    ran, diff = headline_vit
+    # fuse_strategies too: the strategies are fitted for the headline pair only
+    assert ran == {"fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
+    assert "summary.json" in diff and "tiny.headline.pair" in diff
+    assert len(diff.strip().splitlines()) <= 40, diff
+
+
+def test_experiments_travel_through_a_git_remote_with_their_data(shared, headline_vit, tmp_path):
     repo, origin, _ = shared
-    run(["dvc", "exp", "run", "--name", "headline-vit", "-S", "image.backbone=vit"], repo)
     run(["dvc", "exp", "push", "origin", "headline-vit"], repo)  # git refs to origin, data to the DVC remote
     clone = tmp_path / "clone"
     run(["git", "clone", "-q", "-b", "main", str(origin), str(clone)], tmp_path)

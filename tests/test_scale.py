@@ -138,7 +138,9 @@ def test_ray_and_local_featurize_agree_bit_for_bit_and_float16_halves_the_files(
     assert ray_info["engine"] == "ray" and len(a) == 12 * 12
     from dataclasses import replace
 
-    featurize(raw_two_parts, tmp_path / "half", replace(JOB, feature_dtype="float16"), engine="ray")
+    # float16 is applied by the one writer both engines feed (features.featurize.FeaturesWriter,
+    # in this process), so the local engine shows it without a third Ray run
+    featurize_local_as_an_actor(raw_two_parts, tmp_path / "half", replace(JOB, feature_dtype="float16"))
     h, info_h, _ = read_features(tmp_path / "half")
     assert h.dtype == np.float32 and info_h["feature_dtype"] == "float16"
     assert np.allclose(h, a, rtol=2e-3, atol=1e-3)

@@ -49,11 +49,12 @@ IDLE_ENV = "DMLRAM_WARM_IDLE_S"
 STARTED_ENV = "DMLRAM_STAGE_STARTED"  # the client's process start (epoch s), for timing.startup_s
 IDLE_S = 120.0
 # what the stages import that is slow to import (seconds on a 2-core AMD EPYC): torch 1.7,
-# scikit-learn 1.6 (scipy), dvclive 0.7, pandas 0.5, torchvision/timm, matplotlib; not
-# TensorFlow or Ray, which start threads when imported (a fork would not have them)
+# scikit-learn 1.6 (scipy), dvclive 0.7, matplotlib's pyplot 0.7 (every stage that draws),
+# pandas 0.5, torchvision/timm; not TensorFlow, which starts threads when imported (a fork would
+# not have them), nor Ray (only fetch and featurize on a cluster use it)
 PRELOAD = ("numpy", "pyarrow.parquet", "pandas", "yaml", "pydantic", "psutil", "PIL.Image", "tqdm", "torch", "torch.nn",
            "torchvision", "timm", "sklearn.ensemble", "sklearn.linear_model", "sklearn.multioutput", "sklearn.pipeline",
-           "sklearn.preprocessing", "sklearn.model_selection", "sklearn.inspection", "matplotlib", "dvclive",
+           "sklearn.preprocessing", "sklearn.model_selection", "sklearn.inspection", "matplotlib.pyplot", "dvclive",
            "pybullet", "pybullet_data")
 # environment variables no preloaded library reads: those that differ between the stages of one
 # run, and this project's own (only its code reads them, and the server never imports it)
@@ -294,6 +295,7 @@ def _receive(conn: socket.socket) -> dict | None:
     import struct
 
     uid = struct.unpack("3i", conn.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i")))[1]
+    fds = []
     try:
         data, fds, _, _ = socket.recv_fds(conn, MAX_REQUEST, 3)
         if uid != os.getuid():
@@ -303,7 +305,7 @@ def _receive(conn: socket.socket) -> dict | None:
             raise ValueError("no standard streams")
     except (OSError, ValueError) as exc:
         print(f"refused a request: {exc}", flush=True)
-        for fd in locals().get("fds", []):
+        for fd in fds:
             os.close(fd)
         return None
     request["fds"] = fds
