@@ -10,6 +10,13 @@ SHARED_BRIDGE = ROOT.parent / "shared" / "data" / "bridge_debug" / "bridge_datas
 
 os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+# Two xdist workers run torch at once (in-process tests, stages), each with a thread per core:
+# libgomp's idle threads spin by default and take the cores from the other worker's work.
+# Passive waiting changes no result (the same threads do the same sums), only who gets the CPU:
+# measured, two ResNet-50 loops side by side took 10.5 s each spinning and 3.3 s passive (one
+# alone: 2.2 s and 2.4 s). Set before anything imports torch (libgomp reads it when it loads);
+# the stages the tests start inherit it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 # the default holds out a third of its 60 episodes; the tests' few episodes keep a fifth out, as
