@@ -6,14 +6,12 @@
 # its layer; a stage whose outputs come out unchanged stops the re-run there. Every stage also
 # writes metrics/timing/<stage>.json (wall times, throughput): uncached, so that timings never
 # change the hash of the data that later stages read.
-# `python -m dmlram.core.warm stages/X.py ARGS` runs `python stages/X.py ARGS` in a fork of a
-# background process that has imported torch, scikit-learn and pandas already (started by the
-# first stage, gone after 2 idle minutes; DMLRAM_WARM=0 turns it off): see src/dmlram/core/warm.py.
+# Each command is the stage's script, run as it stands: `python stages/X.py ARGS`.
 stages:
   fetch:
     matrix:
       dataset: ${datasets}
-    cmd: python -m dmlram.core.warm stages/fetch.py ${item.dataset}
+    cmd: python stages/fetch.py ${item.dataset}
     deps:
       - stages/fetch.py
       - src/dmlram/__init__.py
@@ -36,7 +34,7 @@ stages:
   window:
     matrix:
       dataset: ${datasets}
-    cmd: python -m dmlram.core.warm stages/window.py ${item.dataset}
+    cmd: python stages/window.py ${item.dataset}
     deps:
       - stages/window.py
       - src/dmlram/__init__.py
@@ -55,7 +53,7 @@ stages:
     matrix:
       dataset: ${datasets}
       backbone: ${image.compare}
-    cmd: python -m dmlram.core.warm stages/featurize.py ${item.dataset} ${item.backbone}
+    cmd: python stages/featurize.py ${item.dataset} ${item.backbone}
     deps:
       - stages/featurize.py
       - src/dmlram/__init__.py
@@ -82,7 +80,7 @@ stages:
     # process that imports torch does); data/features/D holds every backbone's features
     matrix:
       dataset: ${datasets}
-    cmd: python -m dmlram.core.warm stages/train_image.py ${item.dataset}
+    cmd: python stages/train_image.py ${item.dataset}
     deps:
       - stages/train_image.py
       - src/dmlram/__init__.py
@@ -108,7 +106,7 @@ stages:
     matrix:
       dataset: ${datasets}
       regressor: ${state.compare}
-    cmd: python -m dmlram.core.warm stages/train_state.py ${item.dataset} ${item.regressor}
+    cmd: python stages/train_state.py ${item.dataset} ${item.regressor}
     deps:
       - stages/train_state.py
       - src/dmlram/__init__.py
@@ -122,7 +120,7 @@ stages:
       - state.${item.regressor}
     outs:
       - data/preds/${item.dataset}/state-${item.regressor}.parquet
-      - data/models/${item.dataset}/state-${item.regressor}.pkl
+      - data/models/${item.dataset}/state-${item.regressor}.skops
       - metrics/timing/train_state@${item.dataset}-${item.regressor}.json:
           cache: false
 
@@ -131,7 +129,7 @@ stages:
     # process that imports torch)
     matrix:
       dataset: ${datasets}
-    cmd: python -m dmlram.core.warm stages/fuse.py ${item.dataset}
+    cmd: python stages/fuse.py ${item.dataset}
     deps:
       - stages/fuse.py
       - src/dmlram/__init__.py
@@ -154,11 +152,30 @@ stages:
       - metrics/timing/fuse@${item.dataset}.json:
           cache: false
 
+  headline:
+    # the headline pair checked against image.compare and state.compare (a one-line error naming
+    # the list and how to add it): the stages that read the headline's files depend on its output,
+    # so DVC runs this first, before it would look for files that no stage makes
+    cmd: python stages/headline.py
+    deps:
+      - stages/headline.py
+      - src/dmlram/__init__.py
+      - src/dmlram/core
+    params:
+      - image.backbone
+      - image.compare
+      - state.regressor
+      - state.compare
+    outs:
+      - data/headline.json
+      - metrics/timing/headline.json:
+          cache: false
+
   fuse_strategies:
     # the headline pair's strategies only (the strategy table's), every replicate in one process
     matrix:
       dataset: ${datasets}
-    cmd: python -m dmlram.core.warm stages/fuse_strategies.py ${item.dataset}
+    cmd: python stages/fuse_strategies.py ${item.dataset}
     deps:
       - stages/fuse_strategies.py
       - src/dmlram/__init__.py
@@ -166,6 +183,7 @@ stages:
       - src/dmlram/data
       - src/dmlram/models
       - data/windows/${item.dataset}
+      - data/headline.json
       - data/features/${item.dataset}/${image.backbone}
       - data/image/${item.dataset}/image-${image.backbone}.parquet
       - data/preds/${item.dataset}/state-${state.regressor}.parquet
@@ -184,7 +202,7 @@ stages:
           cache: false
 
   evaluate:
-    cmd: python -m dmlram.core.warm stages/evaluate.py
+    cmd: python stages/evaluate.py
     deps:
       - stages/evaluate.py
       - src/dmlram/__init__.py
@@ -225,7 +243,7 @@ stages:
   export:
     matrix:
       dataset: ${datasets}
-    cmd: python -m dmlram.core.warm stages/export.py ${item.dataset}
+    cmd: python stages/export.py ${item.dataset}
     deps:
       - stages/export.py
       - src/dmlram/__init__.py
@@ -236,10 +254,11 @@ stages:
       - src/dmlram/deploy
       - data/windows/${item.dataset}
       # the headline pair's files only (params.yaml values are dvc.yaml variables)
+      - data/headline.json
       - data/image/${item.dataset}/image-${image.backbone}.parquet
-      - data/image/${item.dataset}/image-${image.backbone}.pt
-      - data/models/${item.dataset}/state-${state.regressor}.pkl
-      - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.pt
+      - data/image/${item.dataset}/image-${image.backbone}.safetensors
+      - data/models/${item.dataset}/state-${state.regressor}.skops
+      - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.safetensors
     params:
       - image.backbone
       - state.regressor
@@ -251,7 +270,7 @@ stages:
   plot:
     matrix:
       dataset: ${datasets}
-    cmd: python -m dmlram.core.warm stages/plot.py ${item.dataset}
+    cmd: python stages/plot.py ${item.dataset}
     deps:
       - stages/plot.py
       - src/dmlram/__init__.py
@@ -261,6 +280,7 @@ stages:
       - src/dmlram/evaluation
       - metrics/metrics.json
       - data/windows/${item.dataset}
+      - data/headline.json
       - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet
     params:
       - image.backbone
@@ -285,10 +305,43 @@ stages:
       - metrics/timing/plot@${item.dataset}.json:
           cache: false
 
-  rollout:
+  rollout_baselines:
+    # the policies that do not read the image backbone (scripted, mean action, the state model
+    # alone): a headline backbone change leaves their inputs byte-identical, so DVC skips them
     matrix:
       dataset: ${datasets}
-    cmd: python -m dmlram.core.warm stages/rollout.py ${item.dataset}
+    cmd: python stages/rollout_baselines.py ${item.dataset}
+    deps:
+      - stages/rollout_baselines.py
+      - src/dmlram/__init__.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/sources
+      - src/dmlram/features
+      - src/dmlram/models
+      - src/dmlram/deploy
+      - src/dmlram/analysis/__init__.py
+      - src/dmlram/analysis/rollout
+      - data/raw/${item.dataset}
+      - data/windows/${item.dataset}
+      # the two files of the exported policy folder these policies read
+      - models/${item.dataset}/headline/norm.json
+      - models/${item.dataset}/headline/state_model.skops
+    params:
+      - data.${item.dataset}
+      - rollout
+    outs:
+      # per-episode results on the test episodes' starts and the fresh conditions
+      - data/rollouts/${item.dataset}/baselines.json
+      - metrics/timing/rollout_baselines@${item.dataset}.json:
+          cache: false
+
+  rollout:
+    # the headline and its image model alone, on the same initial conditions, paired with the
+    # baselines' results (McNemar), and the figure
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/rollout.py ${item.dataset}
     deps:
       - stages/rollout.py
       - src/dmlram/__init__.py
@@ -302,6 +355,7 @@ stages:
       - src/dmlram/analysis/rollout
       - data/raw/${item.dataset}
       - data/windows/${item.dataset}
+      - data/rollouts/${item.dataset}/baselines.json
       - models/${item.dataset}/headline
     params:
       - data.${item.dataset}
@@ -319,7 +373,7 @@ stages:
   explain:
     matrix:
       dataset: ${datasets}
-    cmd: python -m dmlram.core.warm stages/explain.py ${item.dataset}
+    cmd: python stages/explain.py ${item.dataset}
     deps:
       - stages/explain.py
       - src/dmlram/__init__.py
@@ -333,6 +387,7 @@ stages:
       - data/raw/${item.dataset}
       - data/windows/${item.dataset}
       # the headline pair's files only (params.yaml values are dvc.yaml variables)
+      - data/headline.json
       - data/image/${item.dataset}/image-${image.backbone}.parquet
       - data/preds/${item.dataset}/state-${state.regressor}.parquet
       - data/fusion/${item.dataset}/fusion-${image.backbone}+${state.regressor}.parquet

@@ -44,9 +44,9 @@ data:
     camera: image
     image_size: 224
     resize: pad
-  bridge_debug:                 # the real 25-episode Bridge slice in ../shared/data
+  bridge_debug:                 # the real 25-episode Bridge slice in tests/data (tests/data/README.md)
     source: rlds
-    path: ../shared/data/bridge_debug/bridge_dataset/1.0.0
+    path: tests/data/bridge_debug/bridge_dataset/1.0.0
     layout: bridge_dataset
     splits: [train]
     max_episodes: 25
@@ -62,17 +62,13 @@ window:
   folds: 4                      # K-fold by episode on train, for out-of-fold predictions
 
 image:
-  # backbones featurized and trained (Tables II and V). efficientnet_lite2 (EfficientNet-Lite2;
-  # `efficientnet` is Lite0) has ImageNet weights bundled in its wheel, so it is pre-trained
-  # offline, unlike vgg16, resnet and vit without torchvision's files; <arch>_random is the
-  # pretraining ablation: the same architecture with random weights ("Does pre-training help?").
-  # The default compares the headline backbone with its random twin, which keeps the cold default
-  # within 10 minutes on 2 cores with 3 seeds and 60 episodes per scene. The paper's vgg16, resnet
-  # and vit are random-weight offline (they took over half the default's time and answer nothing
-  # without their weights; tables.md still prints the paper's numbers for them); efficientnet
-  # (Lite0, pre-trained too) scored like Lite2 (bench/results). With torchvision's files:
-  # -S 'image.compare=[vgg16,resnet,vit,efficientnet,efficientnet_lite2,efficientnet_lite2_random]'
-  compare: [efficientnet_lite2, efficientnet_lite2_random]
+  # backbones featurized and trained (Tables II and V): the paper's vgg16, resnet (ResNet-50) and
+  # vit (ViT-B/16), efficientnet_lite2 (EfficientNet-Lite2, ImageNet weights bundled in its wheel:
+  # pre-trained offline, the headline) and <arch>_random, the pretraining ablation: the same
+  # architecture with seeded random weights ("Does pre-training help?"). Offline, vgg16, resnet
+  # and vit have no ImageNet file to load (`weights: auto` uses torchvision's where its cache has
+  # them, and says RANDOM in the tables otherwise). efficientnet (Lite0) is one entry away.
+  compare: [vgg16, resnet, vit, efficientnet_lite2, efficientnet_lite2_random]
   backbone: efficientnet_lite2  # the headline pair's backbone (must be in compare): pre-trained offline
   weights: auto                 # auto | imagenet | random | path/to/state_dict.pth
   precision: auto               # auto | fp32 | bf16 (auto: bf16 where the hardware has it)

@@ -10,9 +10,8 @@ a fresh machine (`--keep-home` keeps yours), and reports the wall time and, from
 metrics/timing/<stage>.json, every stage's fixed cost (the start of its command to the end of its
 imports and params validation) and total time.
 `--startup-only` instead times `stages/<s>.py --help` (imports, then exit) for each stage script
-of a project folder, in a process of its own and forked by the warm server that dvc.yaml's
-commands use (dmlram.core.warm): a fixed-cost measure that also works for code that predates the
-timing files. The CPU is named in the output: numbers differ from CPU to CPU.
+of a project folder, in a process of its own as dvc.yaml runs it: a fixed-cost measure that also
+works for code that predates the timing files. The CPU is named in the output: numbers differ from CPU to CPU.
 """
 
 import argparse
@@ -57,26 +56,17 @@ def repro_command(clone: Path) -> list[str]:
 
 
 def startup(project: Path, repeats: int = 3) -> dict:
-    """{stage script: best wall seconds of `--help`} (imports, no work), each script in a process of
-    its own (`python stages/X.py`) and as dvc.yaml runs it, forked by a warm server
-    (`python -m dmlram.core.warm stages/X.py`, the server started before timing)."""
-    def best(cmd: list[str], extra: dict) -> float:
+    """{stage script: best wall seconds of `python stages/X.py --help`} (imports, no work)."""
+    def best(cmd: list[str]) -> float:
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
-            subprocess.run(cmd, cwd=project, env={**env(project), **extra}, capture_output=True, check=True)
+            subprocess.run(cmd, cwd=project, env=env(project), capture_output=True, check=True)
             times.append(time.perf_counter() - start)
         return round(min(times), 2)
 
-    scripts = sorted((project / "stages").glob("*.py"))
-    launcher = [sys.executable, "-m", "dmlram.core.warm"]
-    subprocess.run([*launcher, str(scripts[0]), "--help"], cwd=project, env=env(project), capture_output=True)
-    time.sleep(10)  # the server it started has imported its libraries
-    out = {}
-    for script in scripts:
-        out[script.stem] = {"own_process": best([sys.executable, str(script), "--help"], {"DMLRAM_WARM": "0"}),
-                            "warm": best([*launcher, str(script), "--help"], {})}
-    return out
+    return {script.stem: best([sys.executable, str(script), "--help"])
+            for script in sorted((project / "stages").glob("*.py"))}
 
 
 OUTPUTS = ("dvc.lock", "metrics", "plots", "dvclive")  # what a revision commits of its outputs
@@ -138,9 +128,9 @@ def main() -> None:
     print(f"CPU: {result['cpu']}")
     if args.startup_only:
         result["startup_s"] = startup(args.project)
-        print(f"  {'stage':16s} {'own process':>11s} {'warm':>6s}  (wall of `stages/X.py --help`)")
+        print(f"  {'stage':16s} {'fixed cost':>10s}  (wall of `python stages/X.py --help`)")
         for stage, seconds in result["startup_s"].items():
-            print(f"  {stage:16s} {seconds['own_process']:10.2f}s {seconds['warm']:5.2f}s")
+            print(f"  {stage:16s} {seconds:9.2f}s")
     else:
         result.update(cold_repro(args.rev, args.keep_home, args.outputs))
         total = sum(t.get("total_s", 0) for t in result["stages"].values())

@@ -30,10 +30,10 @@ import psutil
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-# the stages' `python` and `dvc` are this interpreter's (the project's venv); each stage in a
-# process of its own (no warm server, dmlram.core.warm), so that its process tree holds all its memory
+# the stages' `python` and `dvc` are this interpreter's (the project's venv); each stage is a
+# process of its own, so its process tree holds all its memory
 ENV = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
-       "DVC_NO_ANALYTICS": "1", "DMLRAM_WARM": "0"}
+       "DVC_NO_ANALYTICS": "1"}
 
 
 def project_params(episodes: int, args) -> dict:
@@ -49,14 +49,14 @@ def project_params(episodes: int, args) -> dict:
     return p
 
 
-def ray_pss(address: str | None) -> int:
+def ray_pss(head) -> int:
     """PSS in bytes of this run's Ray processes (its private head's; none without one)."""
     from dmlram.core.cluster import head_processes
 
-    if address is None:
+    if head is None:
         return 0
     total = 0
-    for proc in head_processes(address):
+    for proc in head_processes(head):
         try:
             total += proc.memory_full_info().pss
         except psutil.Error:
@@ -64,7 +64,7 @@ def ray_pss(address: str | None) -> int:
     return total
 
 
-def tree_pss(root: psutil.Process, address: str | None) -> dict[str, int]:
+def tree_pss(root: psutil.Process, head) -> dict[str, int]:
     """PSS in bytes of every stage process under `root` (with its own children, and the Ray
     processes alive meanwhile), by stage name."""
     by_stage: dict[str, int] = {}
@@ -85,7 +85,7 @@ def tree_pss(root: psutil.Process, address: str | None) -> dict[str, int]:
                     total += child.memory_full_info().pss
                 except psutil.Error:
                     pass
-            by_stage[name] = max(by_stage.get(name, 0), total + ray_pss(address))
+            by_stage[name] = max(by_stage.get(name, 0), total + ray_pss(head))
         except (psutil.Error, ValueError):
             continue
     return by_stage
@@ -108,7 +108,6 @@ def repro(episodes: int, args) -> dict:
         start = time.perf_counter()
         with private_head() if args.engine == "ray" else contextlib.nullcontext() as head:
             ray_start_s = time.perf_counter() - start
-            address = head.address if head else None
             env = head.environ(ENV) if head else {k: v for k, v in ENV.items() if k != "RAY_ADDRESS"}
             proc = subprocess.Popen(["dvc", "repro"], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                     env={**env, "DMLRAM_ENGINE": args.engine})
@@ -117,7 +116,7 @@ def repro(episodes: int, args) -> dict:
             def sample() -> None:
                 root = psutil.Process(proc.pid)
                 while not done.is_set():
-                    for stage, pss in tree_pss(root, address).items():
+                    for stage, pss in tree_pss(root, head).items():
                         peaks[stage] = max(peaks.get(stage, 0), pss)
                     time.sleep(args.interval)
 

@@ -13,11 +13,11 @@ import torch
 from dmlram.core import layout, timing
 from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
+from dmlram.core.parallel import available_cpus
 from dmlram.data.features import FrameStore
 from dmlram.data.windows import WindowStore, read_window_index
 from dmlram.models.crossfit import crossfit_replicate, fit_replicates, read_preds, write_preds
 from dmlram.models.fusion import STRATEGIES
-from dmlram.models.parallel import available_cpus
 from dmlram.models.training import log_curves
 
 
@@ -53,7 +53,7 @@ def main() -> None:
         name = layout.strategy_model(strategy, b, r)
 
         def keep(final) -> None:
-            final.model.save(folder / f"{strategy}.pt", info(strategy, frames, final.summary()))
+            final.model.save(folder / f"{strategy}{layout.NETWORK_SUFFIX}", info(strategy, frames, final.summary()))
             log_curves(layout.strategy_curves_dir(d, b) / strategy, final, f"{d}/{name}")
 
         model = STRATEGIES[strategy].build(available, params.fusion, buffer)

@@ -1,22 +1,34 @@
-"""rollout@D: closed-loop rollouts of the headline and baseline policies from the initial
-conditions of D's test episodes and from `rollout.fresh_conditions` fresh ones:
+"""rollout@D: closed-loop rollouts of the headline and its image model alone from the same
+initial conditions as rollout_baselines@D, paired with the baselines' results (McNemar):
 metrics/rollouts/<D>.json and plots/<D>/rollouts.png (for a non-sim dataset both say that
 rollouts are not available)."""
 
+import json
+
 import torch
 
-from dmlram.analysis.rollout.closed_loop import rollout_dataset, write_rollouts, write_unavailable
+from dmlram.analysis.rollout.closed_loop import (
+    LEARNED,
+    initial_conditions,
+    run_sets,
+    same_conditions,
+    summarize_sets,
+    write_rollouts,
+    write_unavailable,
+)
+from dmlram.analysis.rollout.policies import load_policies
 from dmlram.core import layout, timing
 from dmlram.core.cli import stage_main, stage_setup
-from dmlram.models.parallel import available_cpus
+from dmlram.core.errors import ContractError
+from dmlram.core.parallel import available_cpus
 
 
 @stage_main
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
     d = args.dataset
-    # One thread here as in the forked workers that run the chunks of episodes (fork_map): a
-    # closed loop amplifies the last bits of an embedding (two threads instead of one flipped the
+    # One thread here as in the workers that run the chunks of episodes (parallel_map): a closed
+    # loop amplifies the last bits of an embedding (two threads instead of one flipped the
     # outcome of two sim_kuka test episodes), so every chunk must embed alike wherever it runs.
     torch.set_num_threads(1)
     cfg = params.dataset(d)
@@ -24,12 +36,17 @@ def main() -> None:
     if cfg.source != "sim":
         write_unavailable(d, cfg.source, out_json, out_png)
         return
-    result, film, seconds = rollout_dataset(d, cfg, raw_dir=layout.raw_dir(d), windows_dir=layout.windows_dir(d),
-                                            headline_dir=layout.headline_dir(d), fresh=params.rollout.fresh_conditions)
+    path = layout.baseline_rollouts_path(d)
+    if not path.is_file():
+        raise ContractError(f"{path}: not found; run `dvc repro` (rollout_baselines writes it)")
+    baselines = json.loads(path.read_text())
+    conditions = initial_conditions(cfg, layout.raw_dir(d), layout.windows_dir(d), params.rollout.fresh_conditions)
+    rows, film, seconds = run_sets(cfg, conditions, load_policies(layout.headline_dir(d), LEARNED))
+    same_conditions(baselines, rows)
+    result = summarize_sets(d, cfg, {key: {**baselines[key], **by_policy} for key, by_policy in rows.items()})
     write_rollouts(d, result, film, out_json, out_png)
-    sets = {key: result[d][key]["scripted"]["episodes"] for key in result[d]["sets"]}
     # rollout_s: per set, seconds summed over its chunks (which ran on up to `cores` workers at once)
-    timing.record(episodes=sets, rollout_s=seconds, cores=available_cpus())
+    timing.record(episodes={key: len(c) for key, c in conditions.items()}, rollout_s=seconds, cores=available_cpus())
 
 
 if __name__ == "__main__":

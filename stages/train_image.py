@@ -13,11 +13,11 @@ import torch
 from dmlram.core import layout, timing
 from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
+from dmlram.core.parallel import available_cpus
 from dmlram.data.features import FrameStore
 from dmlram.data.windows import WindowStore, read_window_index
 from dmlram.models.crossfit import crossfit_replicate, fit_replicates, write_preds
 from dmlram.models.image import ImageModel
-from dmlram.models.parallel import available_cpus
 from dmlram.models.training import log_curves
 
 

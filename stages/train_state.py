@@ -1,14 +1,11 @@
 """train_state@D-R: regressor R on the state window, out-of-fold on train, refit for val/test,
 `seeds` times (training replicates; replicate 0's refit is the model saved and exported)."""
 
-import pickle
-
 from dmlram.core import layout
-from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.windows import WindowStore, read_window_index
 from dmlram.models.crossfit import crossfit_replicate, write_preds
-from dmlram.models.state import STATE_COLUMNS, StateModel, cache_parts
+from dmlram.models.state import STATE_COLUMNS, StateModel, cache_parts, save_estimator
 
 
 @stage_main
@@ -27,8 +24,7 @@ def main() -> None:
                                   keep=lambda final: kept.update(final=final))[0] for k in range(params.seeds)]
     info = {"model": name, "dataset": d, "params": getattr(params.state, r).model_dump(), "fit_rows": model.fit_rows}
     write_preds(layout.preds_path(d, name), index, results, info)
-    with atomic_path(layout.model_path(d, name)) as tmp:
-        tmp.write_bytes(pickle.dumps(kept["final"]))
+    save_estimator(kept["final"], layout.model_path(d, name))
 
 
 if __name__ == "__main__":

@@ -6,7 +6,8 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_BRIDGE = ROOT.parent / "shared" / "data" / "bridge_debug" / "bridge_dataset" / "1.0.0"
+# the real Bridge slice, in the repository (tests/data/README.md: provenance, licence, sha256)
+BRIDGE_SLICE = ROOT / "tests" / "data" / "bridge_debug" / "bridge_dataset" / "1.0.0"
 
 os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
@@ -152,11 +153,3 @@ def pytest_collection_modifyitems(items):
                 item.add_marker(pytest.mark.xdist_group(group))
                 break
 
-
-def pytest_sessionfinish(session):
-    """The stages the tests ran went through warm servers (dmlram.core.warm): stop them at the end
-    (each finishes what it runs) rather than leave them to idle out."""
-    if not hasattr(session.config, "workerinput"):  # the controller, after every worker
-        from dmlram.core.warm import stop_servers
-
-        stop_servers()

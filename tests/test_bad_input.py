@@ -14,16 +14,15 @@ import pytest
 import torch
 import yaml
 
-from conftest import ROOT, SHARED_BRIDGE, tiny_params
+from conftest import BRIDGE_SLICE, ROOT, tiny_params
 
 PY = sys.executable
 
 
 def stage(project: Path, script: str, *args):
     env = {**os.environ, "DMLRAM_DEBUG": "0"}
-    # as dvc.yaml runs a stage: through the warm server (dmlram.core.warm), which must pass on its
-    # exit code and stderr
-    return subprocess.run([PY, "-m", "dmlram.core.warm", str(ROOT / "stages" / f"{script}.py"), *args], cwd=project, env=env,
+    # as dvc.yaml runs a stage: `python stages/X.py ARGS`
+    return subprocess.run([PY, str(ROOT / "stages" / f"{script}.py"), *args], cwd=project, env=env,
                           capture_output=True, text=True)
 
 
@@ -74,7 +73,7 @@ def wrong_arch(project):
 
 def truncated_shard(project):
     copy = project / "bridge"
-    shutil.copytree(SHARED_BRIDGE, copy)
+    shutil.copytree(BRIDGE_SLICE, copy)
     shard = copy / "bridge_dataset-train.tfrecord-00000-of-00001"
     shard.write_bytes(shard.read_bytes()[:200_000])
     rlds(project, path=str(copy))
@@ -83,7 +82,7 @@ def truncated_shard(project):
 def rlds(project, **cfg):
     p = tiny_params()
     p["datasets"] = ["real"]
-    p["data"]["real"] = {"source": "rlds", "path": str(SHARED_BRIDGE), "layout": "auto", "splits": ["train"],
+    p["data"]["real"] = {"source": "rlds", "path": str(BRIDGE_SLICE), "layout": "auto", "splits": ["train"],
                          "max_episodes": 25, "camera": None, "image_size": None, "resize": "pad", **cfg}
     (project / "params.yaml").write_text(yaml.safe_dump(p))
 

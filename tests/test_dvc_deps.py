@@ -68,7 +68,7 @@ def covered(path: Path, deps: list[str]) -> bool:
 
 
 def script_of(cmd: str) -> Path:
-    """The stage script a dvc.yaml command runs (`python -m dmlram.core.warm stages/X.py ...`)."""
+    """The stage script a dvc.yaml command runs (`python stages/X.py ...`)."""
     return ROOT / next(word for word in cmd.split() if word.endswith(".py"))
 
 
@@ -109,7 +109,16 @@ def test_dvc_reads_yaml_with_ruamels_c_parser():
     assert CParser is not None, "ruamel.yaml.clib is not installed: pip install -e . (pyproject.toml lists it)"
     assert YAML(typ="safe").Parser is CParser  # the loader parse_yaml builds
     fetch = parse_yaml((ROOT / "dvc.yaml").read_text(), "dvc.yaml")["stages"]["fetch"]
-    assert fetch["cmd"].startswith("python -m dmlram.core.warm stages/fetch.py")
+    assert fetch["cmd"].startswith("python stages/fetch.py")
+
+
+def test_every_command_is_its_stage_script_run_plainly():
+    """`python stages/<stage>.py ARGS`, as DVC's own examples: no launcher in between."""
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    for name, stage in stages.items():
+        words = stage["cmd"].split()
+        assert words[:2] == ["python", f"stages/{name}.py"], (name, stage["cmd"])
+        assert f"stages/{name}.py" in stage["deps"], name
 
 
 # --- params: each stage's `params:` cover what its code reads --------------------------------------

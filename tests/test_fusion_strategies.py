@@ -81,8 +81,8 @@ def test_saved_beside_its_class_and_loaded_back(cls, tmp_path):
     kwargs |= {"hidden": 4, "dropout": 0.0} if cls is EarlyFusionNet else {"channels": 3, "kernel_size": 3, "projection": 2}
     torch.manual_seed(0)
     net = cls(**kwargs).eval()
-    net.save(tmp_path / "m.pt", {"note": "x"})
-    back, info = cls.load(tmp_path / "m.pt")
+    net.save(tmp_path / "m.safetensors", {"note": "x"})
+    back, info = cls.load(tmp_path / "m.safetensors")
     assert info == {"note": "x"} and back.config == net.config
     for (k, v), (k2, v2) in zip(net.state_dict().items(), back.state_dict().items()):
         assert k == k2 and torch.equal(v, v2)

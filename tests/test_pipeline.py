@@ -1,5 +1,5 @@
 """The DVC pipeline end to end, in a temporary git repository, on a tiny simulated dataset and
-the real Bridge slice from ../shared (small images, random weights)."""
+the real Bridge slice in tests/data (small images, random weights)."""
 
 import json
 import os
@@ -19,7 +19,7 @@ import yaml
 from dmlram.data.windows import read_window_columns
 from dmlram.features.inference import cpu_model
 
-from conftest import ROOT, SHARED_BRIDGE, tiny_params
+from conftest import BRIDGE_SLICE, ROOT, tiny_params
 
 pytestmark = pytest.mark.slow
 BIN = Path(sys.executable).parent
@@ -45,7 +45,7 @@ def bridge_params() -> dict:
     p["datasets"] = ["bridge_debug"]
     p["image"].update({"compare": ["efficientnet", "efficientnet_random"], "backbone": "efficientnet",
                        "weights": "auto", "input_size": {"efficientnet": 64}})
-    p["data"]["bridge_debug"] = {"source": "rlds", "path": str(SHARED_BRIDGE), "layout": "bridge_dataset",
+    p["data"]["bridge_debug"] = {"source": "rlds", "path": str(BRIDGE_SLICE), "layout": "bridge_dataset",
                                  "splits": ["train"], "max_episodes": 25, "camera": "image_0",
                                  "image_size": None, "resize": "pad"}
     return p
@@ -233,6 +233,35 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
         os.chdir(cwd)
 
 
+def test_a_policy_folder_round_trips_bit_for_bit_and_holds_no_pickle(project, tmp_path):
+    """LeRobot's pair: from_pretrained, save_pretrained, from_pretrained again gives the same
+    actions bit for bit; the files are safetensors and skops, and an older format is refused."""
+    from dmlram.core.errors import ContractError
+    from dmlram.data.contract import decode_image, read_steps
+    from dmlram.deploy.policy import MANIFEST, HeadlinePolicy
+
+    repo, _ = project
+    folder = repo / "models/tiny/headline"
+    assert sorted(p.suffix for p in folder.iterdir()) == [".json", ".json", ".safetensors", ".safetensors", ".skops"]
+    steps, _ = read_steps(repo / "data/raw/tiny", columns=["image", "state"])
+    rgbs = [decode_image(b) for b in steps["image"].to_pylist()[:6]]
+    states = np.array(steps["state"].to_pylist()[:6])
+
+    def actions(policy):
+        policy.reset(episodes=2)
+        return [policy.select_action(rgbs[t:t + 2], states[t:t + 2]) for t in range(0, 6, 2)]
+
+    first = HeadlinePolicy.from_pretrained(folder)
+    first.save_pretrained(tmp_path / "again")
+    second = HeadlinePolicy.from_pretrained(tmp_path / "again")
+    assert all(np.array_equal(a, b) for a, b in zip(actions(first), actions(second)))
+    manifest = json.loads((tmp_path / "again" / MANIFEST).read_text())
+    manifest.pop("format_version")  # as the pickled folders of format 1 were
+    (tmp_path / "again" / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(ContractError, match="format 1.*re-export"):
+        HeadlinePolicy.from_pretrained(tmp_path / "again")
+
+
 def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(project):
     repo, _ = project
     result = json.loads((repo / "metrics/rollouts/tiny.json").read_text())["tiny"]
@@ -262,9 +291,15 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert all([r["source_id"] for r in block["per_episode"]] == ids for block in fresh.values())
     assert "reproduces_recorded" not in fresh["scripted"] and set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only"}
     assert (repo / "plots/tiny/rollouts.png").stat().st_size > 5000
-    timing = json.loads((repo / "metrics/timing/rollout@tiny.json").read_text())
-    assert all(set(seconds) == {"scripted", "learned"} for seconds in timing["rollout_s"].values())
-    assert timing["episodes"] == {"test_episodes": len(test_eps), "fresh_conditions": n_fresh}
+    # the baselines (scripted, mean action, state model alone) in a stage of their own, which a
+    # headline backbone change leaves alone
+    for stage, kinds in (("rollout_baselines@tiny", {"scripted", "learned"}), ("rollout@tiny", {"learned"})):
+        timing = json.loads((repo / f"metrics/timing/{stage}.json").read_text())
+        assert all(set(seconds) == kinds for seconds in timing["rollout_s"].values()), stage
+        assert timing["episodes"] == {"test_episodes": len(test_eps), "fresh_conditions": n_fresh}, stage
+    baselines = json.loads((repo / "data/rollouts/tiny/baselines.json").read_text())
+    assert set(baselines["test_episodes"]) == {"scripted", "mean_action", "state_only"}
+    assert baselines["test_episodes"]["state_only"] == out["state_only"]["per_episode"]
 
 
 def test_batched_policies_predict_what_the_headline_predictor_does(project, monkeypatch):
@@ -309,7 +344,7 @@ def test_rolling_out_again_gives_the_same_bytes_and_dvc_sees_nothing_to_do(proje
 def test_explanations_of_the_headline_are_deterministic_and_consistent(own_project):
     repo, _ = own_project  # a copy: running a stage outside DVC rewrites its timing file
     written = (repo / "metrics/explain/tiny.json").read_text()
-    run([sys.executable, "-m", "dmlram.core.warm", "stages/explain.py", "tiny"], repo)  # again, outside DVC
+    run([sys.executable, "stages/explain.py", "tiny"], repo)  # again, outside DVC
     assert (repo / "metrics/explain/tiny.json").read_text() == written  # same seed, same bytes
     out = json.loads(written)
     fused = json.loads((repo / "metrics/metrics.json").read_text())["tiny"]["fusion"]["resnet+rf"]
@@ -404,7 +439,7 @@ def shared(project, tmp_path_factory):
 # outputs the fresh clone compares with what was pushed (the workspace itself may have moved on:
 # an experiment run in it rewrites the exported headline)
 PUSHED = ("data/features/tiny/vit/part-00000.parquet", "data/fusion/tiny/fusion-resnet+rf.parquet",
-          "models/tiny/headline/fusion.pt")
+          "models/tiny/headline/fusion.safetensors")
 
 
 def test_a_fresh_clone_pulls_every_output_and_has_nothing_to_run(shared, tmp_path):
@@ -446,10 +481,30 @@ def headline_vit(shared):
 
 def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(headline_vit):
     ran, diff = headline_vit
-    # fuse_strategies too: the strategies are fitted for the headline pair only
-    assert ran == {"fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
+    # fuse_strategies too: the strategies are fitted for the headline pair only; the baseline
+    # rollouts (scripted, mean action, state model alone) read nothing that changed
+    assert ran == {"headline", "fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
     assert "summary.json" in diff and "tiny.headline.pair" in diff
     assert len(diff.strip().splitlines()) <= 40, diff
+
+
+@pytest.mark.parametrize("setting, listed", [
+    ("image.backbone=vgg16", "image.compare"),  # a backbone this project knows, not compared here
+    ("image.backbone=alexnet", "image.compare"),  # one it does not know
+    ("state.regressor=xgb", "state.compare"),
+])
+def test_a_headline_outside_the_compared_models_is_refused_in_one_line(shared, setting, listed):
+    """`dvc exp run -S ...` exactly as a user types it: the project's own line naming the list and
+    how to add to it, before DVC looks for files no stage makes; nothing is left changed."""
+    repo, _, _ = shared
+    proc = run(["dvc", "exp", "run", "-S", setting], repo, check=False)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0, out
+    assert "No such file or directory" not in out and "Traceback" not in out, out
+    ours = [line for line in out.splitlines() if line.startswith("error: params.yaml: ")]
+    assert len(ours) == 1 and f"in {listed}" in ours[0] and "add it there" in ours[0], out
+    assert "failed to reproduce 'headline'" in out  # the first stage DVC ran, and the only one
+    run("git checkout -q -- . && dvc checkout --force -q", repo)
 
 
 def test_experiments_travel_through_a_git_remote_with_their_data(shared, headline_vit, tmp_path):
@@ -483,5 +538,6 @@ def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(own_project
     repo, _ = own_project
     ran, _ = repro_with(repo, **{"state.rf.n_estimators": 6})
     # rf is the headline's regressor: its export and the hybrid fusions (which read it) re-run too
-    assert ran == {"train_state@tiny-rf", "fuse@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny",
+    assert ran == {"train_state@tiny-rf", "fuse@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny",
+                   "rollout_baselines@tiny", "rollout@tiny",
                    "explain@tiny", "plot@tiny"}

@@ -1,4 +1,5 @@
 import logging
+import re
 import shutil
 
 import numpy as np
@@ -11,7 +12,7 @@ from dmlram.data.contract import COLUMNS, decode_image, read_steps, vectors
 from dmlram.sources import open_source
 
 import rlds_fixtures as fx
-from conftest import SHARED_BRIDGE, section
+from conftest import BRIDGE_SLICE, section
 from memory import build_windows, write_episodes
 
 # what a minimal `data.<D>` entry of params.yaml says for the keys a test does not care about
@@ -38,11 +39,21 @@ def oxe(tmp_path_factory):
             (("bridge", fx.OxeBridge), ("kuka", fx.OxeKuka), ("unknown", fx.Unknown))}
 
 
+def test_the_real_slice_in_the_repository_is_the_published_one():
+    """Its files' sha256 are those tests/data/README.md lists (the Octo repository's)."""
+    import hashlib
+
+    listed = dict(re.findall(r"^- (\S+) ([0-9a-f]{64})$", (BRIDGE_SLICE.parents[2] / "README.md").read_text(), re.M))
+    assert sorted(listed) == sorted(p.name for p in BRIDGE_SLICE.iterdir())
+    for name, digest in listed.items():
+        assert hashlib.sha256((BRIDGE_SLICE / name).read_bytes()).hexdigest() == digest, name
+
+
 def test_real_bridge_slice_matches_tfds(tmp_path):
-    table, meta = fetch(tmp_path, path=str(SHARED_BRIDGE), layout="auto", max_episodes=25)
+    table, meta = fetch(tmp_path, path=str(BRIDGE_SLICE), layout="auto", max_episodes=25)
     assert meta["layout"] == "bridge_dataset" and meta["episodes"] == 25 and meta["steps"] == 250
     assert meta["image_shape"] == [64, 64, 3]
-    builder = tfds.builder_from_directory(str(SHARED_BRIDGE))
+    builder = tfds.builder_from_directory(str(BRIDGE_SLICE))
     first = next(iter(tfds.as_numpy(builder.as_dataset(split="train[:1]", shuffle_files=False))))
     steps = list(first["steps"])
     state, action = vectors(table, "state"), vectors(table, "action")
@@ -89,8 +100,8 @@ def test_bad_rlds_inputs_give_one_clear_line(tmp_path, oxe):
         (dict(path=str(tmp_path)), "is not a TFDS dataset folder"),
         (dict(path=oxe["unknown"]), "match no known layout"),
         (dict(path=oxe["bridge"], layout="oxe_kuka"), "layout=oxe_kuka: the dataset lacks"),
-        (dict(path=str(SHARED_BRIDGE), camera="image_9"), r"camera=image_9: the dataset has no such camera; it has \['image_0'"),
-        (dict(path=str(SHARED_BRIDGE), splits=["test"]), r"'test' is not a split .* it has \['train', 'val'\]"),
+        (dict(path=str(BRIDGE_SLICE), camera="image_9"), r"camera=image_9: the dataset has no such camera; it has \['image_0'"),
+        (dict(path=str(BRIDGE_SLICE), splits=["test"]), r"'test' is not a split .* it has \['train', 'val'\]"),
     ]
     for cfg, pattern in cases:
         with pytest.raises(SourceError, match=pattern):
@@ -106,7 +117,7 @@ def test_max_episodes_beyond_the_split_is_a_warning(tmp_path, oxe, caplog):
 
 def test_truncated_shard_stops_with_no_output(tmp_path):
     copy = tmp_path / "bridge"
-    shutil.copytree(SHARED_BRIDGE, copy)
+    shutil.copytree(BRIDGE_SLICE, copy)
     shard = copy / "bridge_dataset-train.tfrecord-00000-of-00001"
     shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
     source = open_source("d", rlds(path=str(copy), max_episodes=25))

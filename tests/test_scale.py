@@ -2,7 +2,9 @@
 through Ray Data, the private Ray head, and the faults a long run meets (a killed fetch, a
 killed actor, a corrupt shard, an unreachable cluster)."""
 
+import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -173,21 +175,40 @@ def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(ra
 
 
 def test_a_private_head_stops_all_of_its_processes_and_nothing_else(ray_head):
+    """While up: its processes (found by its session), every one listening on loopback only, no
+    Ray Client server. After exit: none of them is left, by pid or by session, and the session's
+    other head is untouched."""
     if ray_head is None:
         pytest.skip("RAY_ADDRESS names the user's cluster: no session head to compare with")
+    import ipaddress
+
+    import psutil
+
     from dmlram.core.cluster import head_processes, private_head
 
     with private_head(cpus=1) as head:
-        assert head_processes(head.address) and head.address != ray_head.address
+        mine = head_processes(head)
+        pids = {p.pid for p in mine}
+        assert len(mine) >= 3 and head.address != ray_head.address  # the head, its GCS and raylet at least
         assert head.token_path.read_text() != ray_head.token_path.read_text()  # a token of its own
-    assert head_processes(head.address) == [] and not head.token_path.exists()
-    assert head_processes(ray_head.address)  # the session's head is untouched
+        assert not any("ray.util.client.server" in " ".join(p.cmdline()) for p in mine)
+        listening = [c.laddr for c in psutil.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN and c.pid in pids]
+        assert listening and all(ipaddress.ip_address(a.ip.removeprefix("::ffff:")).is_loopback for a in listening), listening
+    left = []
+    for pid in pids:
+        with contextlib.suppress(psutil.Error):
+            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                left.append(pid)
+    assert left == [] and head_processes(head) == [] and not head.token_path.exists()
+    assert head_processes(ray_head)  # the session's head is untouched
 
 
 RAY_TASK = """
+import os
 from dmlram.core.cluster import connect
 ray = connect()
 print("answer", ray.get(ray.remote(lambda: 6 * 7).remote()))
+print("head session", ray.get(ray.remote(lambda: os.getsid(0)).remote()))
 """
 
 
@@ -207,6 +228,16 @@ def test_a_private_head_runs_a_task_on_a_machine_that_never_ran_ray(tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     assert "answer 42" in run.stdout
     assert not (home / ".ray").exists()  # no token written for the user
+    session = int(re.search(r"head session (\d+)", run.stdout).group(1))
+    assert session != os.getsid(0)  # the head ran in a session of its own ...
+    import psutil
+
+    left = []
+    for pid in psutil.pids():
+        with contextlib.suppress(OSError):
+            if os.getsid(pid) == session:
+                left.append(pid)
+    assert left == []  # ... and no process of it outlived the command
 
 
 @pytest.mark.parametrize("address", ["127.0.0.1:9", "ray://127.0.0.1:9"])

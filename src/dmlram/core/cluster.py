@@ -161,20 +161,26 @@ def gather(refs: Iterable, desc: str, unit: str) -> list:
     return ray.get(refs)
 
 
-STOP_GRACE_S = 2.0
+STOP_GRACE_S = 5.0
+# Ray's switch for "no multi-node cluster": every Ray process of the head then uses (and listens
+# on) loopback, not this machine's external address (Ray's default off Windows and macOS).
+LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 
 
 @dataclass(frozen=True)
 class Head:
-    """A private Ray head: its address and the file holding its token."""
+    """A private Ray head: its address, the file holding its token, and the session (process
+    group leader) that every process it started belongs to."""
 
     address: str
     token_path: Path
+    session: int
 
     @property
     def env(self) -> dict[str, str]:
         """What a client process needs to reach this head (and only it)."""
-        return {"RAY_ADDRESS": self.address, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(self.token_path)}
+        return {"RAY_ADDRESS": self.address, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(self.token_path),
+                **LOOPBACK_ENV}
 
     def environ(self, base: Mapping[str, str] | None = None) -> dict[str, str]:
         """`base` (default os.environ) pointed at this head; a RAY_AUTH_TOKEN there would take
@@ -183,66 +189,88 @@ class Head:
         return {**{k: v for k, v in base.items() if k != "RAY_AUTH_TOKEN"}, **self.env}
 
 
+def hold_head() -> None:
+    """The private head's own process (`private_head` starts it in a new session): start Ray
+    for this machine, print its GCS address, and keep it up until stdin closes."""
+    temp_dir, cpus = sys.argv[1], int(sys.argv[2])
+    import ray
+
+    ray.init(_node_ip_address="127.0.0.1", num_cpus=cpus or None, include_dashboard=False, _temp_dir=temp_dir,
+             log_to_driver=False, configure_logging=False, logging_level=logging.WARNING)
+    print(ray.get_runtime_context().gcs_address, flush=True)
+    sys.stdin.read()
+    ray.shutdown()
+
+
 @contextlib.contextmanager
 def private_head(cpus: int | None = None) -> Iterator[Head]:
-    """Start a Ray head for this machine alone (a free port, its own temp dir and token) and
-    yield it (no dashboard, no log monitor: the stages do not forward workers' logs, and its
-    polling took ~1.5% of a core for the whole run); on exit stop exactly its processes (`ray
-    stop` would stop every Ray here, a user's cluster included). `python -m dmlram.core.cluster`, the
-    tests that use Ray and `bench/scale.py --engine ray` run the stages against one."""
-    import psutil
+    """Start a Ray head for this machine alone and yield it: a process of its own in a new
+    session, which starts Ray with its own temp dir and token, listening on loopback only, with
+    no dashboard and no Ray Client server (`ray start --head` would start one on port 10001 of
+    every interface, and leave it running after `ray stop`). On exit the head shuts Ray down, and
+    whatever of its session is still alive gets SIGTERM then SIGKILL: no process it started
+    remains (`ray stop` would stop every Ray here, a user's cluster included).
+    `python -m dmlram.core.cluster`, the tests that use Ray and `bench/scale.py --engine ray` run
+    the stages against one."""
+    import tempfile
 
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    temp_dir = Path(f"/tmp/ray-dmlram-{port}")  # short: Ray's socket paths must fit in 107 bytes
-    shutil.rmtree(temp_dir, ignore_errors=True)  # a killed run's leftovers under the same port
-    temp_dir.mkdir(mode=0o700, parents=True)
+    # short: Ray's socket paths must fit in 107 bytes
+    temp_dir = Path(tempfile.mkdtemp(prefix="ray-dmlram-", dir="/tmp" if os.path.isdir("/tmp") else None))
     token_path = temp_dir / "auth_token"
     token_path.touch(mode=0o600)
     token_path.write_text(secrets.token_hex(32))  # the head's own: never the user's ~/.ray/auth_token
-    head = Head(f"127.0.0.1:{port}", token_path)
-    ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or "ray"
-    cmd = [ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--temp-dir", str(temp_dir),
-           "--include-dashboard=false", "--include-log-monitor=false", "--disable-usage-stats",
-           *(["--num-cpus", str(cpus)] if cpus else [])]
-    start_env = {**head.environ(), "RAY_USAGE_STATS_ENABLED": "0"}
-    start_env.pop("RAY_ADDRESS")  # `ray start --head` starts a head; it does not join one
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=start_env)
-    if proc.returncode:
-        shutil.rmtree(temp_dir, ignore_errors=True)
-        raise RuntimeError(f"`{' '.join(cmd)}` failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+    env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "RAY_AUTH_TOKEN")}
+    env.update({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token_path), "RAY_USAGE_STATS_ENABLED": "0",
+                **LOOPBACK_ENV})
+    cmd = [sys.executable, "-c", "from dmlram.core.cluster import hold_head; hold_head()", str(temp_dir), str(cpus or 0)]
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env, start_new_session=True)
+    address = proc.stdout.readline().strip()
+    head = Head(address, token_path, proc.pid)
     try:
+        if proc.poll() is not None or not address:
+            raise RuntimeError(f"the private Ray head did not start:\n{proc.stderr.read()[-2000:]}")
         yield head
     finally:
-        mine = head_processes(head.address)
-        for p in mine:
-            with contextlib.suppress(psutil.Error):
-                p.terminate()
-        # the raylet, agents and workers are gone within a second; gcs_server (and Ray's monitor)
-        # outlive SIGTERM for good (measured: > 12 s), so they get SIGKILL after a short grace
-        _, alive = psutil.wait_procs(mine, timeout=STOP_GRACE_S)
-        for p in alive:  # else gcs_server would leak, one per run
-            with contextlib.suppress(psutil.Error):
-                p.kill()
-        psutil.wait_procs(alive, timeout=10)
+        with contextlib.suppress(OSError):
+            proc.stdin.close()  # the head shuts Ray down and exits
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        _stop(head_processes(head))
+        proc.wait()
         shutil.rmtree(temp_dir, ignore_errors=True)
 
 
-def head_processes(address: str) -> list:
-    """The processes of the private head at `address`: those naming its temp dir (GCS, raylet,
-    agents) and their descendants (workers and actors, whose command line Ray replaces)."""
+def _stop(procs: list) -> None:
     import psutil
 
-    temp_dir = f"/tmp/ray-dmlram-{address.rsplit(':', 1)[-1]}"
-    roots = [p for p in psutil.process_iter(["cmdline"]) if any(temp_dir in c for c in p.info["cmdline"] or ())]
-    found = {p.pid: p for p in roots}
-    for root in roots:
-        try:
-            found.update((c.pid, c) for c in root.children(recursive=True))
-        except psutil.Error:
-            continue
-    return list(found.values())
+    for p in procs:
+        with contextlib.suppress(psutil.Error):
+            p.terminate()
+    # gcs_server (and Ray's monitor) may outlive SIGTERM (measured: > 12 s): SIGKILL after a grace
+    _, alive = psutil.wait_procs(procs, timeout=STOP_GRACE_S)
+    for p in alive:
+        with contextlib.suppress(psutil.Error):
+            p.kill()
+    psutil.wait_procs(alive, timeout=10)
+
+
+def head_processes(head: Head) -> list:
+    """The live processes of the private head: those of its session (Ray's own processes, its
+    workers and actors) and any that names its temp dir and left the session."""
+    import psutil
+
+    temp_dir = str(head.token_path.parent)
+    found = []
+    for p in psutil.process_iter(["cmdline", "status"]):
+        with contextlib.suppress(psutil.Error, OSError):
+            if p.info["status"] == psutil.STATUS_ZOMBIE:
+                continue
+            if os.getsid(p.pid) == head.session or any(temp_dir in c for c in p.info["cmdline"] or ()):
+                found.append(p)
+    return found
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,6 +17,9 @@ DVCLIVE = Path("dvclive")
 METRICS_FULL = METRICS / "metrics.json"  # every model, every dimension: an ordinary output
 SUMMARY = METRICS / "summary.json"  # the compact top-level DVC metrics
 TABLES = METRICS / "tables.md"
+HEADLINE = DATA / "headline.json"  # the headline pair, checked against the compared models (stages/headline.py)
+NETWORK_SUFFIX = ".safetensors"  # torch modules (dmlram.models.training.SavedModule)
+ESTIMATOR_SUFFIX = ".skops"  # scikit-learn estimators (dmlram.models.state.save_estimator)
 
 
 def raw_dir(dataset: str) -> Path:
@@ -55,13 +58,13 @@ def strategy_model(strategy: str, backbone: str, regressor: str) -> str:
 
 def image_dir(dataset: str) -> Path:
     """Every image head of a dataset, written by one stage (train_image@D): image-B.parquet
-    (predictions) and image-B.pt (the refit head)."""
+    (predictions) and image-B.safetensors (the refit head)."""
     return DATA / "image" / dataset
 
 
 def fusion_dir(dataset: str) -> Path:
     """Every late-fusion pair of a dataset, written by one stage (fuse@D): fusion-B+R.parquet
-    (predictions) and fusion-B+R.pt (the refit model)."""
+    (predictions) and fusion-B+R.safetensors (the refit model)."""
     return DATA / "fusion" / dataset
 
 
@@ -79,11 +82,11 @@ def preds_path(dataset: str, model: str) -> Path:
 
 
 def model_path(dataset: str, model: str) -> Path:
-    """A fitted model: torch modules as .pt beside their predictions, scikit-learn estimators
-    (the state models, one stage each) as .pkl in data/models/D/."""
+    """A fitted model: torch modules as .safetensors beside their predictions, scikit-learn
+    estimators (the state models, one stage each) as .skops in data/models/D/ (neither is pickle)."""
     if _kind(model) in _ONE_STAGE_PER_KIND:
-        return _ONE_STAGE_PER_KIND[_kind(model)](dataset) / f"{model}.pt"
-    return DATA / "models" / dataset / f"{model}.pkl"
+        return _ONE_STAGE_PER_KIND[_kind(model)](dataset) / f"{model}{NETWORK_SUFFIX}"
+    return DATA / "models" / dataset / f"{model}{ESTIMATOR_SUFFIX}"
 
 
 def strategies_root(dataset: str) -> Path:
@@ -94,7 +97,7 @@ def strategies_root(dataset: str) -> Path:
 
 def strategies_dir(dataset: str, backbone: str) -> Path:
     """The fusion strategies other than late for backbone B: <strategy>.parquet (predictions)
-    and <strategy>.pt (the refit model)."""
+    and <strategy>.safetensors (the refit model)."""
     return strategies_root(dataset) / backbone
 
 
@@ -134,6 +137,12 @@ def explain_plot_paths(dataset: str) -> dict[str, Path]:
 
 def rollouts_path(dataset: str) -> Path:
     return METRICS / "rollouts" / f"{dataset}.json"
+
+
+def baseline_rollouts_path(dataset: str) -> Path:
+    """The baseline policies' per-episode rollouts (rollout_baselines@D), which rollout@D pairs
+    with the headline's."""
+    return DATA / "rollouts" / dataset / "baselines.json"
 
 
 def rollouts_plot_path(dataset: str) -> Path:

@@ -50,7 +50,9 @@ def _unique(key: str, values: list) -> None:
 
 def _member(key: str, value, allowed, where: str) -> None:
     if value not in allowed:
-        raise ValueError(f"{key}: {value!r} is not in {where} {list(allowed)}; add it there or pick one of those")
+        listed = ",".join([*allowed, value])
+        example = f" (e.g. `dvc exp run -S '{where}=[{listed}]' -S {key}={value}`)" if where.endswith(".compare") else ""
+        raise ValueError(f"{key}: {value!r} is not in {where} {list(allowed)}: add it there{example} or pick one of those")
 
 
 class _Strict(BaseModel):
@@ -283,6 +285,10 @@ def _describe(err: dict) -> str:
     if kind == "greater_than_equal" and ctx.get("ge") == MIN_IMAGE_PX and isinstance(value, int):
         return (f"{key}: expected at least {MIN_IMAGE_PX} px, got {value!r}: smaller frames carry too little "
                 f"for a pre-trained backbone to mean anything")
+    if kind == "literal_error" and key in _KNOWN_LISTS:
+        where = _KNOWN_LISTS[key]
+        return (f"{key}: {value!r} is not one this project knows (expected one of {ctx.get('expected')}); "
+                f"one that is must also be in {where}: add it there too (`-S '{where}=[...]'`)")
     if kind == "literal_error":
         return f"{key}: expected one of {ctx.get('expected')}, got {value!r}"
     if kind == "union_tag_invalid":
@@ -291,6 +297,10 @@ def _describe(err: dict) -> str:
     if kind == "union_tag_not_found":
         return f"{key}.source: required key is missing (one of 'sim', 'rlds')"
     return f"{key}: {err['msg'][0].lower()}{err['msg'][1:]}, got {value!r}"
+
+
+# the headline's keys, and the list each must also be in
+_KNOWN_LISTS = {"image.backbone": "image.compare", "state.regressor": "state.compare"}
 
 
 def validate_params(raw: Any, origin: str = "params.yaml") -> Params:

@@ -2,12 +2,13 @@
 
 Wall times vary run to run; kept out of the cached data files they leave those byte-identical
 when the numbers are, so DVC skips the stages downstream.
-`startup_s` is the stage's fixed cost: process start (the OS's record of it, or the warm server's client's) to the moment
+`startup_s` is the stage's fixed cost: process start (the OS's record of it) to the moment
 its imports are done and params are validated, i.e. before the first real work.
 """
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from pathlib import Path
@@ -15,15 +16,23 @@ from pathlib import Path
 _record: dict = {}
 
 
+@functools.cache  # read once: each reading of /proc/uptime moves by its 10 ms resolution
 def process_start() -> float:
-    """When this stage's process started; for a stage forked by the warm server, when the
-    command DVC ran started (`dmlram.core.warm`)."""
+    """When this process started (epoch s). On Linux from /proc, to the kernel's clock tick
+    (10 ms): psutil's create_time adds the start's age to the boot time rounded to a whole second,
+    off by up to 1 s. Elsewhere (macOS) psutil's, which is exact there."""
     import os
 
-    from dmlram.core import warm
+    try:
+        with open("/proc/self/stat") as f:
+            ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return time.time() - (uptime - ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):  # no /proc: not Linux
+        import psutil
 
-    started = os.environ.get(warm.STARTED_ENV)
-    return float(started) if started else warm.process_start()
+        return psutil.Process().create_time()
 
 
 def stage_name(argv: list[str] | None = None) -> str:

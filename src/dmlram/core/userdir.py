@@ -1,16 +1,40 @@
-"""A folder of this user's under the temp dir, for files other users must not plant or read."""
+"""A folder of this user's, for files other users must not plant or read (the Panda's URDF).
+
+`$XDG_RUNTIME_DIR/dmlram` where that is set (a per-user folder the OS made, mode 0700), else
+`<temp dir>/dmlram-<uid>`. Either is checked with lstat, never followed: it must be a real
+folder (not a symlink), owned by this user, with no access for group or others. Anything else
+is refused with a line naming the folder and the fix, since a folder that another user created
+first, or a symlink planted there, would let them read or redirect what this user writes.
+"""
 
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
+
+from dmlram.core.errors import DmlramError
 
 
 def user_folder() -> str:
-    """`<temp dir>/dmlram-<uid>`, mode 0700 (the warm servers' sockets, the Panda's URDF); refused
-    if another user owns it."""
-    folder = os.path.join(tempfile.gettempdir(), f"dmlram-{os.getuid()}")
-    os.makedirs(folder, mode=0o700, exist_ok=True)
-    if os.stat(folder).st_uid != os.getuid():
-        raise PermissionError(f"{folder} belongs to another user; remove it, or set TMPDIR to a folder of your own")
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime and os.path.isabs(runtime):
+        folder = os.path.join(runtime, "dmlram")
+    else:
+        folder = os.path.join(tempfile.gettempdir(), f"dmlram-{os.getuid()}")
+    try:
+        os.mkdir(folder, mode=0o700)
+    except FileExistsError:
+        pass
+    info = os.lstat(folder)
+    problem = None
+    if stat.S_ISLNK(info.st_mode) or not stat.S_ISDIR(info.st_mode):
+        problem = "is not a folder (a symlink or a file)"
+    elif info.st_uid != os.getuid():
+        problem = f"belongs to another user (uid {info.st_uid})"
+    elif stat.S_IMODE(info.st_mode) & 0o077:
+        problem = f"is open to other users (mode {stat.S_IMODE(info.st_mode):04o})"
+    if problem:
+        raise DmlramError(f"{folder} {problem}: remove it (or `chmod 700` a folder of yours), "
+                          "or set TMPDIR to a folder of your own")
     return folder

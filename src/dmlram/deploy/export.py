@@ -1,5 +1,5 @@
 """The `export` stage's job: the headline pair's fitted models in one self-describing folder
-(`models/<D>/headline/`, `dmlram.deploy.policy.save_pretrained`), which
+(`models/<D>/headline/`, `dmlram.deploy.policy.export_files`), which
 `dmlram.deploy.policy.HeadlinePolicy.from_pretrained` loads.
 
 Plain file copies plus a manifest: no torch import, so the stage costs what copying costs.
@@ -10,7 +10,7 @@ from __future__ import annotations
 from dmlram.core import layout
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import file_metadata
-from dmlram.deploy.policy import save_pretrained
+from dmlram.deploy.policy import export_files
 from dmlram.models.crossfit import META_KEY as PREDS_META_KEY
 
 
@@ -29,4 +29,4 @@ def export_headline(folder, *, dataset: str, backbone: str, regressor: str, norm
         "features": image_info["features"], "frames": norm["frames"],
         "state_history": norm["state_history"], "action_names": norm["action_names"],
     }
-    return save_pretrained(folder, model_files=sources, norm=norm, manifest=manifest)
+    return export_files(folder, model_files=sources, norm=norm, manifest=manifest)

@@ -9,7 +9,10 @@ and the explain stage (its parts).
     actions = policy.select_action(rgbs, states)        # (4, A) raw action units, float32
 
 `from_pretrained` / `save_pretrained` are the paired I/O of the folder (`models/<D>/headline/`):
-the three fitted models, the normalisation and a manifest. `view("image_only")` or
+the three fitted models (the networks in safetensors, the state model in skops: opening a folder
+someone shared runs no code from it), the normalisation and a manifest with a format version
+(a folder of an older format is refused with a line saying to re-export it). The export stage
+writes the folder from the trained models' files (`export_files`, plain copies). `view("image_only")` or
 `view("state_only")` is the same loaded models with one input model alone (the rollout's
 ablations), with its own episode histories.
 
@@ -22,7 +25,6 @@ calls (`ImageHead.forward`, `FusionCNN.forward`).
 from __future__ import annotations
 
 import json
-import pickle
 import shutil
 from collections import deque
 from pathlib import Path
@@ -33,31 +35,49 @@ from dmlram.core.atomic import atomic_path
 from dmlram.core.errors import ContractError
 
 MANIFEST = "headline.json"
-FILES = {"image_head": "image_head.pt", "state_model": "state_model.pkl", "fusion": "fusion.pt", "norm": "norm.json"}
+# 2: safetensors networks and a skops state model (1, before: torch .pt files and a pickled model)
+FORMAT_VERSION = 2
+FILES = {"image_head": "image_head.safetensors", "state_model": "state_model.skops",
+         "fusion": "fusion.safetensors", "norm": "norm.json"}
+MODEL_KEYS = ("image_head", "state_model", "fusion")
 KINDS = ("headline", "image_only", "state_only")
+# what each kind runs (from_pretrained loads only that: the state model alone needs no backbone)
+NEEDS = {"headline": ("embedder", "image_head", "state_model", "fusion"), "image_only": ("embedder", "image_head"),
+         "state_only": ("state_model",)}
 
 
-def save_pretrained(folder, *, model_files: dict, norm: dict, manifest: dict) -> dict:
-    """Write a policy folder from the fitted models' files (`model_files`: image_head, state_model,
-    fusion -> path; copied as they are, so this needs no torch), the normalisation and the
-    manifest (what `from_pretrained` needs to rebuild the embedder and the histories)."""
-    missing = [k for k in ("image_head", "state_model", "fusion") if k not in model_files]
-    if missing:
-        raise ValueError(f"save_pretrained: model_files lacks {missing}")
-    manifest = {**manifest, "files": FILES}
+def _write_folder(folder, write_model, norm: dict, manifest: dict) -> dict:
+    """The folder, atomically: write_model(key, path) for each model, then norm and manifest."""
+    manifest = {**manifest, "format_version": FORMAT_VERSION, "files": FILES}
     with atomic_path(folder, is_dir=True) as tmp:
-        for key, path in model_files.items():
-            shutil.copy(path, tmp / FILES[key])
+        for key in MODEL_KEYS:
+            write_model(key, tmp / FILES[key])
         (tmp / FILES["norm"]).write_text(json.dumps(norm, indent=2) + "\n")
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def export_files(folder, *, model_files: dict, norm: dict, manifest: dict) -> dict:
+    """Write a policy folder from the fitted models' files (`model_files`: image_head,
+    state_model, fusion -> path, already in the folder's formats; copied as they are, so this
+    needs no torch), the normalisation and the manifest (what `from_pretrained` needs to
+    rebuild the embedder and the histories)."""
+    missing = [k for k in MODEL_KEYS if k not in model_files]
+    if missing:
+        raise ValueError(f"export_files: model_files lacks {missing}")
+    return _write_folder(folder, lambda key, path: shutil.copy(model_files[key], path), norm, manifest)
 
 
 def read_manifest(folder) -> dict:
     path = Path(folder) / MANIFEST
     if not path.is_file():
         raise ContractError(f"{folder}: no {MANIFEST}; run `dvc repro` (the export stage writes it)")
-    return json.loads(path.read_text())
+    manifest = json.loads(path.read_text())
+    version = manifest.get("format_version", 1)
+    if version != FORMAT_VERSION:
+        raise ContractError(f"{folder}: a policy folder of format {version}, this version reads {FORMAT_VERSION}; "
+                            f"re-export it: `dvc repro export` (or save_pretrained from the version that wrote it)")
+    return manifest
 
 
 def _push(queue: deque, item) -> None:
@@ -80,37 +100,64 @@ class HeadlinePolicy:
     def __init__(self, models: dict, kind: str = "headline"):
         if kind not in KINDS:
             raise ValueError(f"kind={kind!r}: expected one of {', '.join(KINDS)}")
+        missing = [key for key in NEEDS[kind] if models.get(key) is None]
+        if missing:
+            raise ValueError(f"a {kind} policy needs {missing}, which were not loaded")
         self.models, self.kind = models, kind
         self.manifest, self.norm = models["manifest"], models["norm"]
-        self.embedder, self.head = models["embedder"], models["image_head"]
-        self.state_model, self.fusion = models["state_model"], models["fusion"]
+        self.embedder, self.head = models.get("embedder"), models.get("image_head")
+        self.state_model, self.fusion = models.get("state_model"), models.get("fusion")
         self.s_mean, self.s_std = np.asarray(self.norm["state_mean"]), np.asarray(self.norm["state_std"])
         self.needs_images = kind != "state_only"
         self.reset()
 
     @classmethod
     def from_pretrained(cls, folder, kind: str = "headline") -> HeadlinePolicy:
-        from dmlram.features.embedder import Embedder
-        from dmlram.models.fusion import FusionCNN
-        from dmlram.models.image import ImageHead
-
+        """The policy in `folder`, loading only what `kind` runs (NEEDS)."""
+        if kind not in KINDS:
+            raise ValueError(f"kind={kind!r}: expected one of {', '.join(KINDS)}")
         folder = Path(folder)
         manifest = read_manifest(folder)
-        state_model = pickle.loads((folder / FILES["state_model"]).read_bytes())
-        if hasattr(state_model, "n_jobs"):
-            # one row per step: worker threads cost more than they save, and a forest's sums
-            # differ in the last bits between thread counts
-            state_model.n_jobs = 1
-        features = manifest["features"]
-        models = {
-            "manifest": manifest,
-            "norm": json.loads((folder / FILES["norm"]).read_text()),
-            "embedder": Embedder.from_description(features, device="cpu" if features["device"] == "cpu" else "auto"),
-            "image_head": ImageHead.load(folder / FILES["image_head"])[0],
-            "state_model": state_model,
-            "fusion": FusionCNN.load(folder / FILES["fusion"])[0],
-        }
+        models = {"manifest": manifest, "norm": json.loads((folder / FILES["norm"]).read_text()), "infos": {}}
+        needs = NEEDS[kind]
+        if "state_model" in needs:
+            from dmlram.models.state import load_estimator
+
+            state_model = load_estimator(folder / FILES["state_model"])
+            if hasattr(state_model, "n_jobs"):
+                # one row per step: worker threads cost more than they save, and a forest's sums
+                # differ in the last bits between thread counts
+                state_model.n_jobs = 1
+            models["state_model"] = state_model
+        if "embedder" in needs:
+            from dmlram.features.embedder import Embedder
+            from dmlram.models.image import ImageHead
+
+            features = manifest["features"]
+            models["embedder"] = Embedder.from_description(features, device="cpu" if features["device"] == "cpu" else "auto")
+            models["image_head"], models["infos"]["image_head"] = ImageHead.load(folder / FILES["image_head"])
+        if "fusion" in needs:
+            from dmlram.models.fusion import FusionCNN
+
+            models["fusion"], models["infos"]["fusion"] = FusionCNN.load(folder / FILES["fusion"])
         return cls(models, kind)
+
+    def save_pretrained(self, folder) -> dict:
+        """Write these models as a policy folder that `from_pretrained` loads back to the same
+        actions, bit for bit; returns the manifest."""
+        from dmlram.models.state import save_estimator
+
+        if self.kind != "headline":
+            raise ValueError(f"save_pretrained: this policy holds its {self.kind} models only; save a headline policy")
+
+        def write_model(key: str, path: Path) -> None:
+            if key == "state_model":
+                save_estimator(self.state_model, path)
+            else:
+                getattr(self, "head" if key == "image_head" else "fusion").save(path, self.models["infos"][key])
+
+        manifest = {k: v for k, v in self.manifest.items() if k not in ("format_version", "files")}
+        return _write_folder(folder, write_model, self.norm, manifest)
 
     def view(self, kind: str) -> HeadlinePolicy:
         """The same loaded models as a policy of another kind, with histories of its own."""

@@ -107,14 +107,14 @@ Key = TypeVar("Key")
 def fit_replicates(keys: list[Key], seeds: int, fit_one: Callable[[Key, int], tuple[CrossFitResult, float]]
                    ) -> tuple[dict[Key, list[CrossFitResult]], dict[Key, list[float]]]:
     """fit_one(key, replicate) -> (lean result, seconds) for every model key and replicate, in
-    forked workers, one per core (`fork_map`; each fit is what it is alone, so the outputs do not
+    forked workers, one per core (`parallel_map`; each fit is what it is alone, so the outputs do not
     depend on the number of workers). Returns ({key: results by replicate}, {key: seconds})."""
-    from dmlram.models.parallel import fork_map
+    from dmlram.core.parallel import parallel_map
 
     jobs = [(key, r) for key in keys for r in range(seeds)]
     results: dict = {key: [None] * seeds for key in keys}
     seconds: dict = {key: [None] * seeds for key in keys}
-    for (key, r), (result, s) in zip(jobs, fork_map(lambda job: fit_one(*job), jobs)):
+    for (key, r), (result, s) in zip(jobs, parallel_map(lambda job: fit_one(*job), jobs)):
         results[key][r], seconds[key][r] = result, s
     return results, seconds
 

@@ -16,6 +16,8 @@ The rows come from a windows.WindowStore (or windows held in memory, which serve
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from sklearn.base import clone
 from sklearn.ensemble import RandomForestRegressor
@@ -65,6 +67,40 @@ def predict_few(model, x: np.ndarray) -> np.ndarray:
         y += tree.predict(x, check_input=False)
     y /= len(model.estimators_)
     return y
+
+
+# What a state-model file may hold beyond skops' default trust (scikit-learn's estimators, numpy):
+# the forest's trees. A file asking for any other type is refused, not loaded.
+TRUSTED_TYPES = ("sklearn.tree._tree.Tree",)
+
+
+def save_estimator(model, path) -> None:
+    """A fitted estimator as a skops file: no pickle, so loading it runs no code from it."""
+    import skops.io as sio
+
+    from dmlram.core.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(sio.dumps(model))
+
+
+def load_estimator(path):
+    """The estimator `save_estimator` wrote; a file that needs a type outside TRUSTED_TYPES (and
+    skops' defaults) gets a one-line error instead of being loaded."""
+    import skops.io as sio
+
+    from dmlram.core.errors import ContractError
+
+    try:
+        data = Path(path).read_bytes()
+        untrusted = sio.get_untrusted_types(data=data)
+    except (OSError, ValueError, KeyError) as exc:  # a missing, truncated or foreign file
+        raise ContractError(f"{path}: not a state-model file this project wrote ({exc}); run `dvc repro`") from exc
+    unexpected = sorted(set(untrusted) - set(TRUSTED_TYPES))
+    if unexpected:
+        raise ContractError(f"{path}: holds types this project never writes ({', '.join(unexpected)}); "
+                            "refusing to load it: re-export it with `dvc repro`")
+    return sio.loads(data, trusted=list(untrusted))
 
 
 class StateModel:

@@ -14,23 +14,44 @@ from torch import nn
 
 class SavedModule(nn.Module):
     """A module that saves beside itself what rebuilds it: `self.config` (its constructor's
-    keyword arguments), its weights, and a description (`info`) in one file; `load` returns
-    (module in eval mode, info). torch.load with weights_only: no pickled code."""
+    keyword arguments), its weights, and a description (`info`) in one safetensors file (the
+    config and info as JSON in its header); `load` returns (module in eval mode, info). No
+    pickle: loading a file runs no code from it."""
 
     config: dict
+    FORMAT = "dmlram.module/1"
 
     def save(self, path, info: dict | None = None) -> None:
+        import json
+
+        from safetensors.torch import save_file
+
         from dmlram.core.atomic import atomic_path
 
+        tensors = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
+        header = {"format": self.FORMAT, "config": json.dumps(self.config), "info": json.dumps(info or {})}
         with atomic_path(path) as tmp:
-            torch.save({"config": self.config, "state_dict": self.state_dict(), "info": info or {}}, tmp)
+            save_file(tensors, str(tmp), metadata=header)
 
     @classmethod
     def load(cls, path):
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-        model = cls(**saved["config"])
-        model.load_state_dict(saved["state_dict"])
-        return model.eval(), saved["info"]
+        import json
+
+        from safetensors import SafetensorError, safe_open
+
+        from dmlram.core.errors import ContractError
+
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                header = f.metadata() or {}
+                state = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no items()
+        except (SafetensorError, OSError) as exc:
+            raise ContractError(f"{path}: not a model file this project wrote ({exc}); run `dvc repro`") from exc
+        if header.get("format") != cls.FORMAT:
+            raise ContractError(f"{path}: format {header.get('format')!r}, expected {cls.FORMAT!r}; run `dvc repro` to rewrite it")
+        model = cls(**json.loads(header["config"]))
+        model.load_state_dict(state)
+        return model.eval(), json.loads(header["info"])
 
 
 def robust_standardiser(store, windows, rows: np.ndarray, last_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:

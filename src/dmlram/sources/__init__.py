@@ -13,7 +13,6 @@ import hashlib
 import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 
 from dmlram.data.contract import Episode
 
@@ -51,13 +50,16 @@ def open_source(name: str, cfg) -> Source:
     return open_rlds(name, cfg)
 
 
+# The parts' format: bump it when what a part holds, or how a source makes its episodes, changes
+# in a way that the params do not show (a new column, another rendering). The code itself is not
+# hashed: DVC re-runs fetch when it changes (the code is the stage's deps), and a re-run whose
+# parts come out the same bytes stops there.
+PARTS_FORMAT = 2
+
+
 def fingerprint(cfg, on_bad: str) -> str:
-    """What makes a dataset's parts: its params and the code of the sources and the contract.
-    A part written under another fingerprint is re-made, so a resumed fetch never keeps a part
-    from other params or older code."""
-    digest = hashlib.sha256(json.dumps({"cfg": cfg.model_dump(mode="json"), "on_bad": on_bad}, sort_keys=True).encode())
-    here, package = Path(__file__).resolve().parent, Path(__file__).resolve().parents[1]
-    code = [here / "__init__.py", here / "sim.py", here / "rlds.py", package / "data" / "contract.py", package / "core" / "arrow.py"]
-    for path in sorted(code, key=lambda p: p.name):
-        digest.update(path.name.encode() + path.read_bytes())
-    return digest.hexdigest()[:16]
+    """What a resumed fetch must agree with to keep a finished part: the dataset's params, what
+    fetch does with bad episodes, and the parts' format. A part written under another fingerprint
+    is re-made, so a resumed fetch never mixes parts of other params or another format."""
+    payload = {"cfg": cfg.model_dump(mode="json"), "on_bad": on_bad, "format": PARTS_FORMAT}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
-import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from dmlram.core import timing
+from dmlram.core.parallel import available_cpus
 from dmlram.data.contract import finish_parts, finished_part, write_part
 from dmlram.sources import fingerprint, open_source
 
@@ -60,7 +60,7 @@ def _fetch_local(args: list[tuple], desc: str) -> list[dict]:
     copy mid-lock); one part alone runs here, without a pool."""
     from dmlram.core.progress import progress
 
-    workers = min(len(args), len(os.sched_getaffinity(0)))
+    workers = min(len(args), available_cpus())
     with progress(total=len(args), desc=desc, unit="part") as bar:
         if workers <= 1:
             done = []

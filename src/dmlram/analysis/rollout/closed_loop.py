@@ -11,7 +11,7 @@ from dmlram.analysis.rollout.policies import GRIPPER_THRESHOLD, POLICIES, Togeth
 from dmlram.analysis.rollout.stats import check_scripted, mcnemar, summarize
 from dmlram.core.atomic import write_json
 from dmlram.core.figures import pyplot, save_figure
-from dmlram.models.parallel import fork_map
+from dmlram.core.parallel import parallel_map
 
 log = logging.getLogger(__name__)
 
@@ -30,12 +30,12 @@ def run_rollouts(cfg, episodes: list[InitialCondition], policies: dict, *, film_
                  chunk: int = EPISODES_TOGETHER, workers: int | None = None):
     """Every policy from every episode's initial conditions, `chunk` episodes at a time (each
     (policy, episode) holds a PyBullet world, ~0.1 GB: memory stays bounded whatever the number
-    of test episodes), the chunks in forked workers, one per core (`fork_map`, one thread each;
+    of test episodes), the chunks in forked workers, one per core (`parallel_map`, one thread each;
     a chunk's results do not depend on where it runs). Returns ({policy: [per-episode result]},
     film, {"scripted"/"learned": seconds, summed over the chunks}), film being the frames and
     result of `film_policy`'s rollout of the first episode (None when that policy is not run)."""
     starts = list(range(0, len(episodes), chunk))
-    parts = fork_map(lambda start: _run_together(cfg, episodes[start:start + chunk], policies,
+    parts = parallel_map(lambda start: _run_together(cfg, episodes[start:start + chunk], policies,
                                                  film_policy if start == 0 else None), starts, workers)
     results: dict = {name: [] for name in policies}
     seconds: dict = {}
@@ -127,24 +127,60 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
     return out
 
 
+BASELINES = ("scripted", "mean_action", "state_only")  # rollout_baselines@D: none reads the image backbone
+LEARNED = ("headline", "image_only")  # rollout@D, paired with the baselines' results
+
+
+def initial_conditions(cfg, raw_dir, windows_dir, fresh: int) -> dict:
+    """{set: [InitialCondition]}: the test episodes' own starts and `fresh` fresh ones."""
+    return {"test_episodes": held_out_episodes(raw_dir, windows_dir, cfg), "fresh_conditions": fresh_conditions(cfg, fresh)}
+
+
+def run_sets(cfg, conditions: dict, policies: dict) -> tuple[dict, dict | None, dict]:
+    """Every policy of `policies` from every set of initial conditions: ({set: {policy:
+    [per-episode result]}}, film, {set: seconds}). The sets run separately (each in chunks of
+    its own), so the test episodes' results do not depend on how many fresh conditions there are."""
+    rows, seconds, film = {}, {}, None
+    for key, episodes in conditions.items():
+        if not episodes:
+            continue
+        rows[key], set_film, seconds[key] = run_rollouts(cfg, episodes, policies,
+                                                         film_policy=FILM_POLICY if key == "test_episodes" else None)
+        film = film or set_film
+    return rows, film, seconds
+
+
+def summarize_sets(dataset: str, cfg, rows: dict) -> dict:
+    """{dataset: {"sets": ..., set: {policy: summary}}} from per-episode results of every policy,
+    every policy's on the same initial conditions (`summarize_set` pairs them)."""
+    order = [name for name in POLICIES if any(name in by_policy for by_policy in rows.values())]
+    out = {key: summarize_set(dataset, cfg, {name: by_policy[name] for name in order if name in by_policy})
+           for key, by_policy in rows.items()}
+    return {dataset: {"sets": {key: SETS[key] for key in out}, **out}}
+
+
 def rollout_dataset(dataset: str, cfg, *, raw_dir, windows_dir, headline_dir, fresh: int = 0,
                     names=POLICIES) -> tuple[dict, dict | None, dict]:
-    """The stage's computation for a sim dataset, with the headline exported in `headline_dir`:
-    every policy from the test episodes' initial conditions (`raw_dir`, `windows_dir`) and from
-    `fresh` fresh ones. Returns ({dataset: {"test_episodes": {policy: summary}, "fresh_conditions":
-    {...}}}, film, {set: seconds}). The two sets run separately (each in chunks of its own), so
-    the test episodes' results do not depend on `fresh`."""
-    policies = load_policies(headline_dir, names)
-    sets = {"test_episodes": held_out_episodes(raw_dir, windows_dir, cfg), "fresh_conditions": fresh_conditions(cfg, fresh)}
-    out, seconds, film = {}, {}, None
-    for key, conditions in sets.items():
-        if not conditions:
-            continue
-        results, set_film, seconds[key] = run_rollouts(cfg, conditions, policies,
-                                                       film_policy=FILM_POLICY if key == "test_episodes" else None)
-        film = film or set_film
-        out[key] = summarize_set(dataset, cfg, results)
-    return {dataset: {"sets": {key: SETS[key] for key in out}, **out}}, film, seconds
+    """Policies `names` (all, by default) from the test episodes' initial conditions and `fresh`
+    fresh ones, summarised and paired, in one call (the two stages split this: baselines, then
+    the learned policies beside their results)."""
+    rows, film, seconds = run_sets(cfg, initial_conditions(cfg, raw_dir, windows_dir, fresh),
+                                   load_policies(headline_dir, names))
+    return summarize_sets(dataset, cfg, rows), film, seconds
+
+
+def same_conditions(baselines: dict, rows: dict) -> None:
+    """The baselines' results must be of the same initial conditions as the learned policies'
+    (a stale baselines file, e.g. after rollout.fresh_conditions changed outside DVC, would pair
+    different episodes)."""
+    from dmlram.core.errors import ContractError
+
+    for key, by_policy in rows.items():
+        theirs = baselines.get(key)
+        ours = [r["source_id"] for r in next(iter(by_policy.values()))]
+        if theirs is None or any([r["source_id"] for r in v] != ours for v in theirs.values()):
+            raise ContractError(f"the baseline rollouts ({key}) are of other initial conditions than this run's; "
+                                "run `dvc repro` (rollout_baselines writes them)")
 
 
 def write_rollouts(dataset: str, result: dict, film: dict | None, json_path, png_path) -> None:

@@ -128,9 +128,11 @@ def load_policies(headline_dir, names=POLICIES) -> dict:
                 raise ContractError(f"{norm}: not found; run `dvc repro` (the export stage writes it)")
             out[name] = MeanActionPolicy(json.loads(norm.read_text()))
         else:
-            if loaded is None:
-                from dmlram.deploy.policy import HeadlinePolicy
+            from dmlram.deploy.policy import HeadlinePolicy
 
-                loaded = HeadlinePolicy.from_pretrained(folder)
+            if loaded is None:
+                # one set of models for every learned policy; the state model alone needs no backbone
+                whole = any(n in ("headline", "image_only") for n in names)
+                loaded = HeadlinePolicy.from_pretrained(folder, "headline" if whole else "state_only")
             out[name] = ModelPolicy(loaded.view(name))
     return out

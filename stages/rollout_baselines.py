@@ -1,0 +1,32 @@
+"""rollout_baselines@D: closed-loop rollouts of the policies that do not read the image backbone
+(the scripted one, the mean action, the state model alone) from the initial conditions of D's
+test episodes and from `rollout.fresh_conditions` fresh ones: per-episode results in
+data/rollouts/<D>/baselines.json, which rollout@D pairs with the headline's (for a non-sim
+dataset the file says that rollouts are not available)."""
+
+from dmlram.analysis.rollout.closed_loop import BASELINES, initial_conditions, run_sets, summarize_sets
+from dmlram.analysis.rollout.policies import load_policies
+from dmlram.core import layout, timing
+from dmlram.core.atomic import write_json
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.core.parallel import available_cpus
+
+
+@stage_main
+def main() -> None:
+    args, params = stage_setup(__doc__, "dataset")
+    d = args.dataset
+    cfg = params.dataset(d)
+    out = layout.baseline_rollouts_path(d)
+    if cfg.source != "sim":
+        write_json(out, {"available": False, "source": cfg.source})
+        return
+    conditions = initial_conditions(cfg, layout.raw_dir(d), layout.windows_dir(d), params.rollout.fresh_conditions)
+    rows, _, seconds = run_sets(cfg, conditions, load_policies(layout.headline_dir(d), BASELINES))
+    summarize_sets(d, cfg, rows)  # checks that the scripted policy reproduces fetch's outcomes, before writing
+    write_json(out, {"available": True, **rows})
+    timing.record(episodes={key: len(c) for key, c in conditions.items()}, rollout_s=seconds, cores=available_cpus())
+
+
+if __name__ == "__main__":
+    main()
