@@ -23,7 +23,7 @@ stages:
       - data.on_bad_episode
     outs:
       # persist: a killed fetch leaves its finished parts for the re-run to skip (each part
-      # carries the fingerprint of the params and code that made it; dmlram.sources.fetch)
+      # carries the fingerprint of the params and the parts' format that made it; dmlram.sources.fetch)
       - data/raw/${item.dataset}:
           persist: true
       - plots/${item.dataset}/episodes.png:
@@ -208,7 +208,6 @@ stages:
       - src/dmlram/__init__.py
       - src/dmlram/core
       - src/dmlram/data
-      - src/dmlram/models
       - src/dmlram/evaluation
       - reference/paper_tables.json
       - data/raw
@@ -249,8 +248,6 @@ stages:
       - src/dmlram/__init__.py
       - src/dmlram/core
       - src/dmlram/data
-      - src/dmlram/features
-      - src/dmlram/models
       - src/dmlram/deploy
       - data/windows/${item.dataset}
       # the headline pair's files only (params.yaml values are dvc.yaml variables)
@@ -276,7 +273,6 @@ stages:
       - src/dmlram/__init__.py
       - src/dmlram/core
       - src/dmlram/data
-      - src/dmlram/models
       - src/dmlram/evaluation
       - metrics/metrics.json
       - data/windows/${item.dataset}
@@ -316,7 +312,8 @@ stages:
       - src/dmlram/__init__.py
       - src/dmlram/core
       - src/dmlram/data
-      - src/dmlram/sources
+      - src/dmlram/sources/__init__.py
+      - src/dmlram/sources/scene.py
       - src/dmlram/features
       - src/dmlram/models
       - src/dmlram/deploy
@@ -347,7 +344,8 @@ stages:
       - src/dmlram/__init__.py
       - src/dmlram/core
       - src/dmlram/data
-      - src/dmlram/sources
+      - src/dmlram/sources/__init__.py
+      - src/dmlram/sources/scene.py
       - src/dmlram/features
       - src/dmlram/models
       - src/dmlram/deploy

@@ -113,7 +113,7 @@ state:
     buffer_parts: 16            # streamed: window parts an epoch shuffles together (<= this many parts: one global shuffle)
 
 fusion:
-  compare: [late, early, hybrid] # late = the paper's; early and hybrid: see src/dmlram/fusion.py
+  compare: [late, early, hybrid, stack_state] # late = the paper's; stack_state: the late CNN without the image input (the stacking control); see src/dmlram/models/fusion.py
   hidden: 64                    # early fusion's layer width
   dropout: 0.1
   projection: 8                 # hybrid: width of the embedding and state projections

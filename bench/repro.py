@@ -77,9 +77,6 @@ def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None) -
         clone = Path(tmp) / "project"
         subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
         subprocess.run(["git", "checkout", "-q", rev], cwd=clone, check=True)
-        shared = ROOT.parent / "shared"
-        if shared.exists():
-            os.symlink(shared, Path(tmp) / "shared")
         home = None if keep_home else Path(tmp) / "home"
         if home:
             home.mkdir()

@@ -6,9 +6,9 @@ from dmlram.core.atomic import write_json, write_text
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.contract import read_meta
 from dmlram.data.features import embedded_with
+from dmlram.data.preds import read_preds, read_preds_info
 from dmlram.data.windows import read_windows
 from dmlram.evaluation.report import compact_summary, evaluate_dataset, load_paper_tables, paper_counterpart, tables_markdown
-from dmlram.models.crossfit import read_preds, read_preds_info
 
 
 def weights_label(features: dict) -> str:
@@ -33,6 +33,7 @@ def main() -> None:
         # the test rows only; each model's test predictions are read when it is scored, then
         # reduced to its scores and per-episode sums (report.evaluate_dataset)
         windows = read_windows(layout.windows_dir(d), split="test")
+        train, val = (read_windows(layout.windows_dir(d), split=s) for s in ("train", "val"))  # the fitted baselines
         preds, weights, precision = {"image": {}, "state": {}, "fusion": {}}, {}, {}
         for b in params.image.compare:
             preds["image"][b], info = preds_on_test(layout.preds_path(d, layout.image_model(b)), windows, seeds)
@@ -47,11 +48,11 @@ def main() -> None:
                 preds["fusion"][layout.pair(b, r)], _ = preds_on_test(layout.preds_path(d, layout.fusion_model(b, r)),
                                                                  windows, seeds)
         b = params.image.backbone  # the strategies are fitted for the headline pair only (fuse_strategies)
-        preds["strategies"] = {b: {s: preds_on_test(layout.strategies_dir(d, b) / f"{s}.parquet", windows, seeds)[0]
+        preds["strategies"] = {b: {s: preds_on_test(layout.strategies_dir(d, b) / layout.strategy_file(s), windows, seeds)[0]
                                    for s in params.fusion.compare if s != "late"}}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, embedded_with=precision, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed,
-                                      replicates=seeds)
+                                      replicates=seeds, train=train, val=val)
         metrics[d]["state_fit_rows"] = fit_rows  # rows each state-model fit used (state.rf.max_rows)
         summary[d] = compact_summary(metrics[d])
         twins[d] = paper_counterpart(read_meta(layout.raw_dir(d)))

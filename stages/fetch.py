@@ -19,7 +19,7 @@ def main() -> None:
                          engine=engine_from_env())
     log.info("%s: kept %d episodes (%d steps) in %d part(s), dropped %d", args.dataset, meta["episodes"], meta["steps"],
              len(meta["parts"]), len(meta["dropped"]))
-    contact_sheet(out, meta, layout.plots_dir(args.dataset) / "episodes.png")
+    contact_sheet(out, meta, layout.episodes_plot_path(args.dataset))
 
 
 if __name__ == "__main__":

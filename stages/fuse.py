@@ -14,8 +14,9 @@ from dmlram.core.arrow import from_fixed_list
 from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.core.parallel import available_cpus
+from dmlram.data.preds import read_preds, write_preds
 from dmlram.data.windows import read_window_columns, read_window_index
-from dmlram.models.crossfit import crossfit_replicate, fit_replicates, read_preds, write_preds
+from dmlram.models.crossfit import crossfit_replicate, fit_replicates
 from dmlram.models.fusion import FusionModel
 from dmlram.models.training import log_curves
 

@@ -11,12 +11,14 @@ trained exactly as alone (its own seeded fits, one thread).
 import torch
 
 from dmlram.core import layout, timing
+from dmlram.core.arrow import from_fixed_list
 from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.core.parallel import available_cpus
 from dmlram.data.features import FrameStore
-from dmlram.data.windows import WindowStore, read_window_index
-from dmlram.models.crossfit import crossfit_replicate, fit_replicates, read_preds, write_preds
+from dmlram.data.preds import read_preds, write_preds
+from dmlram.data.windows import WindowStore, read_window_columns, read_window_index
+from dmlram.models.crossfit import crossfit_replicate, fit_replicates
 from dmlram.models.fusion import STRATEGIES
 from dmlram.models.training import log_curves
 
@@ -35,6 +37,7 @@ def main() -> None:
                   if "state_pred" in needs else None)
     image_pred = (read_preds(layout.preds_path(d, layout.image_model(b)), index, replicates=params.seeds)[0]
                   if "image_pred" in needs else None)
+    target = from_fixed_list(read_window_columns(layout.windows_dir(d), ["target"])["target"]) if "target" in needs else None
 
     def stores():
         store = WindowStore(layout.windows_dir(d), ["frame_rows", "state", "target"], cache_parts=2 * buffer)
@@ -49,11 +52,11 @@ def main() -> None:
         store, frames = stores()
         available = {"image_pred": None if image_pred is None else image_pred[replicate],
                      "state_pred": None if state_pred is None else state_pred[replicate],
-                     "frames": frames, "windows": store}
+                     "frames": frames, "windows": store, "target": target}
         name = layout.strategy_model(strategy, b, r)
 
         def keep(final) -> None:
-            final.model.save(folder / f"{strategy}{layout.NETWORK_SUFFIX}", info(strategy, frames, final.summary()))
+            final.model.save(folder / layout.strategy_file(strategy, layout.NETWORK_SUFFIX), info(strategy, frames, final.summary()))
             log_curves(layout.strategy_curves_dir(d, b) / strategy, final, f"{d}/{name}")
 
         model = STRATEGIES[strategy].build(available, params.fusion, buffer)
@@ -69,7 +72,7 @@ def main() -> None:
         for strategy, replicates in results.items():
             model_info = {**info(strategy, frames, replicates[0].final),
                           "refit_replicates": [x.final for x in replicates]}
-            write_preds(folder / f"{strategy}.parquet", index, replicates, model_info)
+            write_preds(folder / layout.strategy_file(strategy), index, replicates, model_info)
     timing.record(models=len(seconds), replicates=params.seeds,
                   model_s={layout.strategy_model(s, b, r): v for s, v in seconds.items()},
                   workers=min(len(strategies) * params.seeds, available_cpus()))

@@ -9,9 +9,9 @@ from dmlram.core import layout
 from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.core.errors import ContractError
+from dmlram.data.preds import read_preds
 from dmlram.data.windows import read_windows
-from dmlram.evaluation.plots import FIGURES, embedded_with_line, metric_bars, pred_vs_actual
-from dmlram.models.crossfit import read_preds
+from dmlram.evaluation.plots import embedded_with_line, metric_bars, pred_vs_actual
 
 
 @stage_main
@@ -24,11 +24,10 @@ def main() -> None:
     d, b, r = args.dataset, params.image.backbone, params.state.regressor
     if d not in metrics:
         raise ContractError(f"{path}: has no results for {d}; run `dvc repro`")
-    out = layout.plots_dir(d)
     headlines = {"image": b, "state": r, "fusion": layout.pair(b, r), "strategies": "late"}
-    for group, (name, _) in FIGURES.items():
+    for group in layout.FIGURES:
         if group in metrics[d]:
-            metric_bars(metrics[d], group, d, out / name, headlines[group])
+            metric_bars(metrics[d], group, d, layout.figure_path(d, group), headlines[group])
     windows = read_windows(layout.windows_dir(d), split="test")  # the test rows only
     # replicate 0: the model exported and rolled out (the tables average every replicate)
     preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows, split="test", replicate=0)
@@ -36,11 +35,12 @@ def main() -> None:
     names = windows.norm["action_names"]
     title = (f"{d}: headline {layout.pair(b, r)} (replicate 0, the exported model), test episodes\n"
              f"{embedded_with_line({b: metrics[d]['precision'][b]})}")
-    pred_vs_actual(actual, predicted, names, title, out / "headline_pred_vs_actual.png")
+    png, csv = layout.headline_scatter_paths(d)
+    pred_vs_actual(actual, predicted, names, title, png)
     rows = pd.DataFrame({
         "dimension": np.repeat(np.array(names)[None], len(windows), 0).ravel(),
         "actual": actual.ravel(), "predicted": predicted.ravel()})
-    with atomic_path(out / "headline_pred_vs_actual.csv") as tmp:
+    with atomic_path(csv) as tmp:
         rows.to_csv(tmp, index=False, float_format="%.6g")
 
 

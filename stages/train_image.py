@@ -15,8 +15,9 @@ from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.core.parallel import available_cpus
 from dmlram.data.features import FrameStore
+from dmlram.data.preds import write_preds
 from dmlram.data.windows import WindowStore, read_window_index
-from dmlram.models.crossfit import crossfit_replicate, fit_replicates, write_preds
+from dmlram.models.crossfit import crossfit_replicate, fit_replicates
 from dmlram.models.image import ImageModel
 from dmlram.models.training import log_curves
 
@@ -52,6 +53,8 @@ def main() -> None:
         return {"model": layout.image_model(backbone), "dataset": d, "features": frames.info,
                 "head": params.image.head.model_dump(), "refit": refit}
 
+    for backbone in params.image.compare:  # every backbone's features are there, before any work or output
+        stores(backbone)
     with atomic_path(layout.image_dir(d), is_dir=True) as out:  # every head appears, or none
         results, seconds = fit_replicates(params.image.compare, params.seeds, fit_head)
         for backbone, replicates in results.items():

@@ -3,8 +3,9 @@
 
 from dmlram.core import layout
 from dmlram.core.cli import stage_main, stage_setup
+from dmlram.data.preds import write_preds
 from dmlram.data.windows import WindowStore, read_window_index
-from dmlram.models.crossfit import crossfit_replicate, write_preds
+from dmlram.models.crossfit import crossfit_replicate
 from dmlram.models.state import STATE_COLUMNS, StateModel, cache_parts, save_estimator
 
 

@@ -81,7 +81,7 @@ def tiny_in_parts(tmp_path_factory):
     (raw folder, windows folder), shared by the tests of the part-by-part readers."""
     from dmlram.core.params import validate_params
     from dmlram.data.windows import window_dataset
-    from dmlram.sources import open_source
+    from dmlram.sources.source import open_source
 
     from memory import write_episodes
 
@@ -96,7 +96,7 @@ def tiny_in_parts(tmp_path_factory):
 def tiny_steps(tmp_path_factory):
     """A tiny simulated dataset written through the contract, shared by the tests that read one."""
     from dmlram.core.params import validate_params
-    from dmlram.sources import open_source
+    from dmlram.sources.source import open_source
 
     from memory import write_episodes
 

@@ -55,6 +55,12 @@ def set_vectors(table, name, fn):
     return table.set_column(table.schema.get_field_index(name), name, arr)
 
 
+def windowed(project):
+    done = stage(project, "window", "tiny")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (project / "data/windows/tiny/norm.json").is_file() and not (project / "data/features").exists()
+
+
 def nan_state(t):
     return set_vectors(t, "state", lambda v: np.where(np.arange(len(v))[:, None] == 3, np.nan, v))
 
@@ -114,7 +120,10 @@ CASES = [
     ("rlds unknown layout", lambda p: rlds(p, layout="oxe_kuka"), ("fetch", "real"), "layout=oxe_kuka: the dataset lacks", "data/raw/real"),
     ("rlds missing camera", lambda p: rlds(p, camera="wrist"), ("fetch", "real"), "camera=wrist: the dataset has no such camera", "data/raw/real"),
     ("weights of another architecture", wrong_arch, ("featurize", "tiny", "resnet"), "does not fit torchvision's resnet50", "data/features/tiny/resnet"),
-    ("missing features", lambda p: None, ("train_image", "tiny"), "parts.json or norm.json not found", "data/image"),
+    ("missing windows", lambda p: None, ("train_image", "tiny"), "parts.json or norm.json not found", "data/image"),
+    # the windows made, the features not: what train_image reads first beside them is missing
+    ("missing features", lambda p: windowed(p), ("train_image", "tiny"), "meta.json: not found; run `dvc repro` (the featurize",
+     "data/image"),
 ]
 
 

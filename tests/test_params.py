@@ -52,6 +52,11 @@ def test_headline_pair_must_be_compared():
     assert "image.backbone: 'vit' is not in image.compare ['resnet']" in text
 
 
+def test_split_fractions_that_leave_no_training_episode_are_named_as_such():
+    text = message(**{"window.val_fraction": 0.5, "window.test_fraction": 0.5})
+    assert "window.val_fraction + window.test_fraction: 0.5 + 0.5 = 1 leaves no episode to train on" in text
+
+
 def test_unknown_dataset():
     text = message(datasets=["tiny", "nope"])
     assert "datasets: 'nope' is not in the entries under data" in text

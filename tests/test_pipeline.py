@@ -99,7 +99,8 @@ def test_repro_writes_every_output(project):
     for d in ("tiny",):
         m = metrics[d]
         assert set(m["image"]) == {"resnet", "vit"} and set(m["state"]) == {"rf"}
-        assert set(m["fusion"]) == {"resnet+rf", "vit+rf"} and set(m["baseline"]) == {"mean", "previous_action"}
+        assert set(m["fusion"]) == {"resnet+rf", "vit+rf"}
+        assert set(m["baseline"]) == {"mean", "previous_action", "per_step_mean", "knn_state"}
         fused = m["fusion"]["resnet+rf"]
         assert fused["ci95"]["mse"][0] <= fused["mse"] <= fused["ci95"]["mse"][1]
         assert len(fused["per_dimension"]) == 7 and "raw" in fused
@@ -110,10 +111,14 @@ def test_repro_writes_every_output(project):
         # curves: one dvclive custom plot per trained model, nothing else in its folder
         curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
         models = ["fusion/fusion-resnet+rf", "fusion/fusion-vit+rf", "image/image-resnet", "image/image-vit"] + [
-            f"strategies/resnet/{s}" for s in ("early", "hybrid")]  # the headline backbone's only
+            f"strategies/resnet/{s}" for s in ("early", "hybrid", "stack_state")]  # the headline backbone's only
         assert curves == sorted(f"{m}/plots/custom/loss.json" for m in models)
         # the fusion strategies of the headline pair, each against late and the best single model
-        assert set(m["strategies"]) == {"late", "early", "hybrid"}
+        assert set(m["strategies"]) == {"late", "early", "hybrid", "stack_state"}
+        # the stacking control: what the image adds beyond re-weighting the state model's prediction
+        stacker = m["headline"]["vs_stacker"]
+        assert stacker["model"] == "stack_state" and stacker["ci95"][0] <= stacker["mse_difference"] <= stacker["ci95"][1]
+        assert "headline minus stack_state" in (repo / "metrics/tables.md").read_text()
         assert m["strategy_comparison"]["late"]["vs_late"]["mse_difference"] == 0
         assert (repo / "plots" / d / "fig5_fusion_strategies.png").stat().st_size > 1000
     import pyarrow.parquet as pq
@@ -203,7 +208,7 @@ def test_dvc_metrics_and_plots_commands_work(project):
     assert "WARNING" not in plots.stdout + plots.stderr and "error" not in (plots.stdout + plots.stderr).lower()
     charts = json.loads(run(["dvc", "plots", "show", "--json"], repo).stdout)["data"]
     curves = {k: v for k, v in charts.items() if k.startswith("dvclive/")}
-    assert len(curves) == 6  # one chart per model (4 late-pipeline, the headline's 2 strategies), train and val loss together
+    assert len(curves) == 7  # one chart per model (4 late-pipeline, the headline's 3 strategies), train and val loss together
     for chart in curves.values():
         fields = {row["field"] for row in chart[0]["content"]["data"]["values"]}
         assert fields == {"train_loss", "val_loss"}
@@ -213,9 +218,9 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
     repo, _ = project
 
     from dmlram.data.contract import decode_image, read_steps
+    from dmlram.data.preds import read_preds
     from dmlram.data.windows import read_windows
     from dmlram.deploy.predictor import HeadlinePredictor
-    from dmlram.models.crossfit import read_preds
 
     cwd = os.getcwd()
     os.chdir(repo)
@@ -238,7 +243,8 @@ def test_a_policy_folder_round_trips_bit_for_bit_and_holds_no_pickle(project, tm
     actions bit for bit; the files are safetensors and skops, and an older format is refused."""
     from dmlram.core.errors import ContractError
     from dmlram.data.contract import decode_image, read_steps
-    from dmlram.deploy.policy import MANIFEST, HeadlinePolicy
+    from dmlram.deploy.folder import MANIFEST
+    from dmlram.deploy.policy import HeadlinePolicy
 
     repo, _ = project
     folder = repo / "models/tiny/headline"
@@ -532,6 +538,17 @@ def test_a_queued_sweep_runs_every_experiment(shared):
     swept = {summary["headline"] for params, summary in experiments(repo).values()
              if params["evaluate"]["bootstrap"] == 60}
     assert swept == {"resnet+rf", "vit+rf"}
+
+
+def test_a_comment_edited_in_the_episode_source_reruns_fetch_and_nothing_after_it(own_project):
+    """No hash of the code in the data: DVC re-runs fetch (its code is a dep), the parts come out
+    byte-identical, and DVC stops there."""
+    repo, _ = own_project
+    source = repo / "src/dmlram/sources/sim.py"
+    source.write_text(source.read_text() + "# a comment: no episode changes\n")
+    raw_before = {p.name: p.read_bytes() for p in (repo / "data/raw/tiny").glob("part-*.parquet")}
+    assert stages_run(run(["dvc", "repro"], repo).stdout) == {"fetch@tiny"}
+    assert {p.name: p.read_bytes() for p in (repo / "data/raw/tiny").glob("part-*.parquet")} == raw_before
 
 
 def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(own_project):

@@ -2,6 +2,7 @@
 constant action dimensions."""
 
 import numpy as np
+import pytest
 
 from dmlram.data.windows import Windows
 from dmlram.evaluation.report import compact_summary, evaluate_dataset, tables_markdown
@@ -150,3 +151,35 @@ def test_the_intervals_resample_training_seeds_as_well_as_test_episodes():
     base = score_errors(noisy(t, 0.6, 9), t, episodes, std, NAMES, draws, 0.95)
     diff = paired(seeds, base, draws, 0.95)
     assert diff["ci95"][1] - diff["ci95"][0] > 2 * width(fixed)
+
+
+def test_the_gripper_is_scored_as_a_decision():
+    """Thresholded at 0.5 as the rollouts play it: perfect commands score 1, always-open scores
+    the open share in accuracy and 0.5 in balanced accuracy, whatever the share."""
+    from dmlram.evaluation.metrics import bootstrap_draws, decision_scores
+
+    rng = np.random.default_rng(0)
+    episodes = np.repeat(np.arange(10), 20)
+    command = (rng.random(200) < 0.3).astype(float)
+    draws = bootstrap_draws(10, 300, 0, max_replicates=2)
+    perfect = decision_scores(np.stack([command, command]), command, episodes, draws, 0.95)
+    assert perfect["accuracy"] == perfect["balanced_accuracy"] == 1.0
+    always_open = decision_scores(np.ones((2, 200)), command, episodes, draws, 0.95)
+    assert always_open["accuracy"] == pytest.approx(command.mean()) and always_open["balanced_accuracy"] == 0.5
+    lo, hi = always_open["accuracy_ci95"]
+    assert lo < command.mean() < hi
+
+
+def test_the_detectable_difference_shrinks_with_more_test_episodes():
+    from dmlram.evaluation.metrics import bootstrap_draws, paired, score_errors
+
+    def detectable(n_episodes: int) -> float:
+        rng = np.random.default_rng(1)
+        episodes = np.repeat(np.arange(n_episodes), 10)
+        target = rng.normal(size=(len(episodes), 2))
+        a, b = target + rng.normal(0, 0.5, target.shape), target + rng.normal(0, 0.55, target.shape)
+        draws = bootstrap_draws(n_episodes, 400, 0)
+        scored = [score_errors(p, target, episodes, np.ones(2), ["x", "y"], draws, 0.95) for p in (a, b)]
+        return paired(*scored, draws, 0.95)["detectable_80"]
+
+    assert 0 < detectable(80) < 0.7 * detectable(20)

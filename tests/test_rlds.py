@@ -9,7 +9,7 @@ import tensorflow_datasets as tfds
 from dmlram.core.errors import SourceError
 from dmlram.core.params import RldsData
 from dmlram.data.contract import COLUMNS, decode_image, read_steps, vectors
-from dmlram.sources import open_source
+from dmlram.sources.source import open_source
 
 import rlds_fixtures as fx
 from conftest import BRIDGE_SLICE, section

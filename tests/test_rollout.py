@@ -18,7 +18,8 @@ def sim_cfg(scene, episodes, **kw):
 
 @pytest.mark.parametrize("scene", ["kuka", "bridge"])
 def test_scripted_policy_through_the_closed_loop_reproduces_fetch(scene):
-    from dmlram.sources.sim import Scene, episode_rng, iter_sim_episodes
+    from dmlram.sources.scene import Scene, episode_rng
+    from dmlram.sources.sim import iter_sim_episodes
 
     cfg = sim_cfg(scene, 5)
     recorded = list(iter_sim_episodes(cfg))
@@ -39,7 +40,7 @@ def test_scripted_policy_through_the_closed_loop_reproduces_fetch(scene):
 
 
 def test_a_callback_policy_drives_the_scene_and_is_deterministic():
-    from dmlram.sources.sim import Scene, episode_rng
+    from dmlram.sources.scene import Scene, episode_rng
 
     world = Scene("bridge", 32, 10, 0.1)
     seen = []
@@ -162,7 +163,7 @@ def test_rollouts_in_chunks_bound_the_worlds_and_give_the_same_results(monkeypat
     do not depend on how many run together."""
     from dmlram.analysis.rollout import closed_loop
     from dmlram.analysis.rollout.conditions import InitialCondition
-    from dmlram.sources import sim
+    from dmlram.sources import scene as sim
 
     cfg = sim_cfg("bridge", 3, max_steps=20)
     episodes = [InitialCondition(i, f"bridge-3-{i}", i, 3, True) for i in range(3)]
@@ -240,3 +241,20 @@ def test_the_multi_world_path_reaches_successes_where_they_occur():
     assert [r["success"] for r in results["scripted"]] == expected
     assert [r["success"] for r in results["replay"]] == expected
     assert not any(r["success"] for r in results["still"])
+
+
+def test_mcnemar_power_is_what_simulated_runs_of_the_test_reject():
+    """The exact power at an effect agrees with simulated runs of McNemar's exact test, and
+    the conditions it asks for reach 80%."""
+    import numpy as np
+    from scipy.stats import binomtest
+
+    from dmlram.analysis.rollout.stats import conditions_for_power, mcnemar_power
+
+    rng = np.random.default_rng(0)
+    p_first, p_second, n = 0.25, 0.05, 40
+    draws = rng.multinomial(n, [p_first, p_second, 1 - p_first - p_second], size=3000)
+    rejected = np.mean([binomtest(a, a + b, 0.5).pvalue < 0.05 if a + b else False for a, b, _ in draws])
+    assert abs(mcnemar_power(p_first, p_second, n) - rejected) < 0.03
+    needed = conditions_for_power(p_first, p_second)
+    assert mcnemar_power(p_first, p_second, needed) >= 0.8 > mcnemar_power(p_first, p_second, needed // 2)

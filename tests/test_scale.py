@@ -20,8 +20,8 @@ from dmlram.core.params import RldsData, validate_params
 from dmlram.data.contract import COLUMNS, read_steps
 from dmlram.data.features import read_features
 from dmlram.features.featurize import EmbedJob, featurize
-from dmlram.sources import open_source
 from dmlram.sources.fetch import fetch_dataset
+from dmlram.sources.source import open_source
 
 import rlds_fixtures as fx
 from conftest import ROOT, tiny_params
@@ -233,10 +233,10 @@ def test_a_private_head_runs_a_task_on_a_machine_that_never_ran_ray(tmp_path):
     import psutil
 
     left = []
-    for pid in psutil.pids():
-        with contextlib.suppress(OSError):
-            if os.getsid(pid) == session:
-                left.append(pid)
+    for p in psutil.process_iter(["status"]):
+        with contextlib.suppress(OSError, psutil.Error):  # a zombie waits for its reaping, it no longer runs
+            if os.getsid(p.pid) == session and p.info["status"] != psutil.STATUS_ZOMBIE:
+                left.append((p.pid, p.name()))
     assert left == []  # ... and no process of it outlived the command
 
 

@@ -98,7 +98,7 @@ def test_the_panda_is_drawn_with_its_collision_meshes_and_a_wrong_copy_is_rewrit
     a file at its path that is not exactly that (half-written, planted, older) is replaced."""
     import tempfile
 
-    from dmlram.sources.sim import panda_urdf
+    from dmlram.sources.scene import panda_urdf
 
     monkeypatch.setattr(tempfile, "gettempdir", lambda: str(tmp_path))  # not the other tests' copy
     path = panda_urdf()

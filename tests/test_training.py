@@ -14,6 +14,7 @@ def test_adamw_matches_torch_bit_for_bit():
     ours = nn.Sequential(nn.Linear(6, 16), nn.ReLU(), nn.Linear(16, 3))
     theirs = nn.Sequential(nn.Linear(6, 16), nn.ReLU(), nn.Linear(16, 3))
     theirs.load_state_dict(ours.state_dict())
+    initial = {k: v.clone() for k, v in ours.state_dict().items()}
     opt_ours = AdamW(ours.parameters(), lr=3e-3, weight_decay=1e-4)
     opt_theirs = torch.optim.AdamW(theirs.parameters(), lr=3e-3, weight_decay=1e-4)
     x, y = torch.randn(64, 6), torch.randn(64, 3)
@@ -23,9 +24,9 @@ def test_adamw_matches_torch_bit_for_bit():
             nn.functional.mse_loss(model(x), y).backward()
             opt.step()
     moved = False
-    for a, b in zip(ours.state_dict().values(), theirs.state_dict().values()):
+    for a, b, start in zip(ours.state_dict().values(), theirs.state_dict().values(), initial.values()):
         assert torch.equal(a, b)
-        moved = moved or not torch.equal(a, b * 0)
+        moved = moved or not torch.equal(a, start)  # the optimizer changed the weights it was given
     assert moved
 
 

@@ -11,8 +11,9 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from dmlram.core.errors import ContractError
+from dmlram.data.preds import read_preds, write_preds
 from dmlram.data.windows import WindowStore, read_window_index, read_windows, state_features
-from dmlram.models.crossfit import CrossFitResult, crossfit, read_preds, write_preds
+from dmlram.models.crossfit import CrossFitResult, crossfit
 from dmlram.models.state import STATE_COLUMNS, StateModel
 
 from conftest import section

@@ -92,7 +92,7 @@ def test_the_stage_streams_parts_and_gives_the_in_memory_windows(tiny_steps, tmp
     equal build_windows over the whole table (frame rows global, statistics reduced over parts)."""
     from dmlram.core.params import validate_params
     from dmlram.data.contract import read_meta
-    from dmlram.sources import open_source
+    from dmlram.sources.source import open_source
 
     from conftest import tiny_params
     from memory import write_episodes

@@ -25,6 +25,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -238,7 +239,10 @@ def private_head(cpus: int | None = None) -> Iterator[Head]:
             proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
-        _stop(head_processes(head))
+        # a worker the raylet was starting as it stopped can appear after one sweep: sweep until none is left
+        deadline = time.monotonic() + 20
+        while (left := head_processes(head)) and time.monotonic() < deadline:
+            _stop(left)
         proc.wait()
         shutil.rmtree(temp_dir, ignore_errors=True)
 

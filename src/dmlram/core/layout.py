@@ -18,6 +18,17 @@ METRICS_FULL = METRICS / "metrics.json"  # every model, every dimension: an ordi
 SUMMARY = METRICS / "summary.json"  # the compact top-level DVC metrics
 TABLES = METRICS / "tables.md"
 HEADLINE = DATA / "headline.json"  # the headline pair, checked against the compared models (stages/headline.py)
+# the files inside a folder of parts (raw, features, windows) and of the policy folder
+INDEX_FILE = "meta.json"  # a raw or features folder's index, written last
+WINDOW_PARTS_FILE = "parts.json"  # the windows folder's list of parts
+NORM_FILE = "norm.json"  # train-split statistics (the windows folder's, and the policy folder's copy)
+OLD_STEPS_FILE = "steps.parquet"  # the single-file raw layout of older versions (recognised, removed)
+POLICY_MANIFEST = "headline.json"
+POLICY_FILES = {"image_head": "image_head.safetensors", "state_model": "state_model.skops",
+                "fusion": "fusion.safetensors", "norm": NORM_FILE}
+PAPER_TABLES = Path("reference/paper_tables.json")
+FIGURES = {"image": "fig2_image_models.png", "state": "fig3_state_models.png", "fusion": "fig4_fusion_models.png",
+           "strategies": "fig5_fusion_strategies.png"}  # the paper's Figures 2-4 and the strategies'
 NETWORK_SUFFIX = ".safetensors"  # torch modules (dmlram.models.training.SavedModule)
 ESTIMATOR_SUFFIX = ".skops"  # scikit-learn estimators (dmlram.models.state.save_estimator)
 
@@ -101,6 +112,11 @@ def strategies_dir(dataset: str, backbone: str) -> Path:
     return strategies_root(dataset) / backbone
 
 
+def strategy_file(strategy: str, suffix: str = ".parquet") -> str:
+    """A strategy's file in its backbone's folder: predictions (.parquet) or the refit model."""
+    return f"{strategy}{suffix}"
+
+
 def strategy_curves_root(dataset: str) -> Path:
     return DVCLIVE / dataset / "strategies"
 
@@ -124,6 +140,20 @@ def curves_dir(dataset: str, model: str) -> Path:
 
 def plots_dir(dataset: str) -> Path:
     return PLOTS / dataset
+
+
+def episodes_plot_path(dataset: str) -> Path:
+    """fetch's contact sheet of the episodes."""
+    return plots_dir(dataset) / "episodes.png"
+
+
+def figure_path(dataset: str, group: str) -> Path:
+    return plots_dir(dataset) / FIGURES[group]
+
+
+def headline_scatter_paths(dataset: str) -> tuple[Path, Path]:
+    """The headline's predicted vs actual actions: the figure and its data (a DVC plot)."""
+    return plots_dir(dataset) / "headline_pred_vs_actual.png", plots_dir(dataset) / "headline_pred_vs_actual.csv"
 
 
 def explain_path(dataset: str) -> Path:

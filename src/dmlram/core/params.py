@@ -60,7 +60,7 @@ class _Strict(BaseModel):
 
 
 class SimData(_Strict):
-    """A PyBullet scene (see dmlram.sources.sim)."""
+    """A PyBullet scene (see dmlram.sources.scene)."""
 
     source: Literal["sim"]
     scene: Literal["kuka", "bridge"]
@@ -103,6 +103,14 @@ class WindowParams(_Strict):
     val_fraction: Fraction
     test_fraction: Fraction
     folds: Annotated[int, Field(ge=2)]
+
+    @model_validator(mode="after")
+    def _check(self):
+        total = self.val_fraction + self.test_fraction
+        if total >= 1:
+            raise ValueError(f"window.val_fraction + window.test_fraction: {self.val_fraction} + {self.test_fraction} = "
+                             f"{total:g} leaves no episode to train on; make their sum below 1 (e.g. 0.15 and 0.34)")
+        return self
 
 
 class HeadParams(_Strict):
@@ -182,7 +190,7 @@ class StateParams(_Strict):
         return self
 
 
-FUSION_STRATEGIES = ("late", "early", "hybrid")  # dmlram.models.fusion documents each
+FUSION_STRATEGIES = ("late", "early", "hybrid", "stack_state")  # dmlram.models.fusion documents each
 
 
 class FusionParams(_Strict):

@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
+from dmlram.core import layout
 from dmlram.core.arrow import from_fixed_list, to_fixed_list
 from dmlram.core.atomic import atomic_path, write_json
 from dmlram.core.errors import ContractError
@@ -203,11 +204,11 @@ def finish_parts(out_dir: str | Path, meta: dict, summaries: list[dict]) -> dict
     for stale in out_dir.glob(PART_GLOB):
         if stale.name not in listed:
             stale.unlink()
-    (out_dir / "steps.parquet").unlink(missing_ok=True)
+    (out_dir / layout.OLD_STEPS_FILE).unlink(missing_ok=True)
     shape = meta.get("image_shape") or next(s["image_shape"] for s in summaries if s["image_shape"])
     full = {**meta, "image_shape": list(shape), "episodes": len(kept), "steps": row, "dropped": dropped,
             "parts": parts, "episode_info": episode_info}
-    write_json(out_dir / "meta.json", full)
+    write_json(out_dir / layout.INDEX_FILE, full)
     return full
 
 
@@ -225,9 +226,9 @@ def _missing(path: Path, what: str) -> ContractError:
 def read_index(raw_dir: str | Path) -> dict:
     """meta.json of a raw dataset directory, without opening its parts."""
     raw_dir = Path(raw_dir)
-    path = raw_dir / "meta.json"
+    path = raw_dir / layout.INDEX_FILE
     if not path.is_file():
-        if (raw_dir / "steps.parquet").is_file():
+        if (raw_dir / layout.OLD_STEPS_FILE).is_file():
             raise _missing(path, "not found (this is the single-file layout of an older version)")
         raise _missing(path, "not found")
     try:

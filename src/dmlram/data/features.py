@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from dmlram.core import layout
 from dmlram.core.arrow import from_fixed_list, to_fixed_list
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import file_metadata
@@ -48,7 +49,7 @@ def _missing(path: Path, what: str) -> ContractError:
 def _read_parts(folder: Path, columns: list[str] | None) -> tuple[dict, list[tuple[Path, pa.Table]]]:
     """meta.json and `columns` of every part it lists, each checked: present, written by
     featurize, as many rows as the index says."""
-    meta_path = folder / "meta.json"
+    meta_path = folder / layout.INDEX_FILE
     if not meta_path.is_file():
         raise _missing(meta_path, "not found")
     index = json.loads(meta_path.read_text())

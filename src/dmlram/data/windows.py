@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from dmlram.core import layout
 from dmlram.core.arrow import from_fixed_list, to_fixed_list
 from dmlram.core.atomic import atomic_path
 from dmlram.core.errors import ContractError
@@ -212,7 +213,7 @@ def window_dataset(raw_dir, out_dir, window, seed: int) -> dict:
             pq.write_table(_windows_table(w), tmp / entry["file"])
             listed.append({"file": entry["file"], "rows": len(w)})
         (tmp / PARTS_FILE).write_text(json.dumps(listed, indent=2) + "\n")
-        (tmp / "norm.json").write_text(json.dumps(norm, indent=2) + "\n")
+        (tmp / layout.NORM_FILE).write_text(json.dumps(norm, indent=2) + "\n")
     return norm
 
 
@@ -260,7 +261,7 @@ def state_features(state_window: np.ndarray, history: int) -> np.ndarray:
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
-PARTS_FILE = "parts.json"
+PARTS_FILE = layout.WINDOW_PARTS_FILE
 
 
 def _windows_table(windows: Windows) -> pa.Table:
@@ -271,7 +272,7 @@ def _windows_table(windows: Windows) -> pa.Table:
 
 
 def read_norm(folder) -> dict:
-    path = Path(folder) / "norm.json"
+    path = Path(folder) / layout.NORM_FILE
     if not path.is_file():
         raise ContractError(f"{path}: not found; run `dvc repro` (the window stage writes it)")
     return json.loads(path.read_text())
@@ -279,7 +280,7 @@ def read_norm(folder) -> dict:
 
 def _listed_parts(folder: Path) -> list[dict]:
     listed = folder / PARTS_FILE
-    if not listed.is_file() or not (folder / "norm.json").is_file():
+    if not listed.is_file() or not (folder / layout.NORM_FILE).is_file():
         raise ContractError(f"{folder}: {PARTS_FILE} or norm.json not found; run `dvc repro` (the window stage writes them)")
     entries = json.loads(listed.read_text())
     for entry in entries:

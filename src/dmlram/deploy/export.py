@@ -1,5 +1,5 @@
 """The `export` stage's job: the headline pair's fitted models in one self-describing folder
-(`models/<D>/headline/`, `dmlram.deploy.policy.export_files`), which
+(`models/<D>/headline/`, `dmlram.deploy.folder.export_files`), which
 `dmlram.deploy.policy.HeadlinePolicy.from_pretrained` loads.
 
 Plain file copies plus a manifest: no torch import, so the stage costs what copying costs.
@@ -10,8 +10,8 @@ from __future__ import annotations
 from dmlram.core import layout
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import file_metadata
-from dmlram.deploy.policy import export_files
-from dmlram.models.crossfit import META_KEY as PREDS_META_KEY
+from dmlram.data.preds import META_KEY as PREDS_META_KEY
+from dmlram.deploy.folder import export_files
 
 
 def export_headline(folder, *, dataset: str, backbone: str, regressor: str, norm: dict) -> dict:

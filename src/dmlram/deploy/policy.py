@@ -12,7 +12,7 @@ and the explain stage (its parts).
 the three fitted models (the networks in safetensors, the state model in skops: opening a folder
 someone shared runs no code from it), the normalisation and a manifest with a format version
 (a folder of an older format is refused with a line saying to re-export it). The export stage
-writes the folder from the trained models' files (`export_files`, plain copies). `view("image_only")` or
+writes the folder from the trained models' files (`dmlram.deploy.folder.export_files`, plain copies). `view("image_only")` or
 `view("state_only")` is the same loaded models with one input model alone (the rollout's
 ablations), with its own episode histories.
 
@@ -25,59 +25,17 @@ calls (`ImageHead.forward`, `FusionCNN.forward`).
 from __future__ import annotations
 
 import json
-import shutil
 from collections import deque
 from pathlib import Path
 
 import numpy as np
 
-from dmlram.core.atomic import atomic_path
-from dmlram.core.errors import ContractError
+from dmlram.deploy.folder import FILES, read_manifest, write_folder
 
-MANIFEST = "headline.json"
-# 2: safetensors networks and a skops state model (1, before: torch .pt files and a pickled model)
-FORMAT_VERSION = 2
-FILES = {"image_head": "image_head.safetensors", "state_model": "state_model.skops",
-         "fusion": "fusion.safetensors", "norm": "norm.json"}
-MODEL_KEYS = ("image_head", "state_model", "fusion")
 KINDS = ("headline", "image_only", "state_only")
 # what each kind runs (from_pretrained loads only that: the state model alone needs no backbone)
 NEEDS = {"headline": ("embedder", "image_head", "state_model", "fusion"), "image_only": ("embedder", "image_head"),
          "state_only": ("state_model",)}
-
-
-def _write_folder(folder, write_model, norm: dict, manifest: dict) -> dict:
-    """The folder, atomically: write_model(key, path) for each model, then norm and manifest."""
-    manifest = {**manifest, "format_version": FORMAT_VERSION, "files": FILES}
-    with atomic_path(folder, is_dir=True) as tmp:
-        for key in MODEL_KEYS:
-            write_model(key, tmp / FILES[key])
-        (tmp / FILES["norm"]).write_text(json.dumps(norm, indent=2) + "\n")
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-    return manifest
-
-
-def export_files(folder, *, model_files: dict, norm: dict, manifest: dict) -> dict:
-    """Write a policy folder from the fitted models' files (`model_files`: image_head,
-    state_model, fusion -> path, already in the folder's formats; copied as they are, so this
-    needs no torch), the normalisation and the manifest (what `from_pretrained` needs to
-    rebuild the embedder and the histories)."""
-    missing = [k for k in MODEL_KEYS if k not in model_files]
-    if missing:
-        raise ValueError(f"export_files: model_files lacks {missing}")
-    return _write_folder(folder, lambda key, path: shutil.copy(model_files[key], path), norm, manifest)
-
-
-def read_manifest(folder) -> dict:
-    path = Path(folder) / MANIFEST
-    if not path.is_file():
-        raise ContractError(f"{folder}: no {MANIFEST}; run `dvc repro` (the export stage writes it)")
-    manifest = json.loads(path.read_text())
-    version = manifest.get("format_version", 1)
-    if version != FORMAT_VERSION:
-        raise ContractError(f"{folder}: a policy folder of format {version}, this version reads {FORMAT_VERSION}; "
-                            f"re-export it: `dvc repro export` (or save_pretrained from the version that wrote it)")
-    return manifest
 
 
 def _push(queue: deque, item) -> None:
@@ -157,7 +115,7 @@ class HeadlinePolicy:
                 getattr(self, "head" if key == "image_head" else "fusion").save(path, self.models["infos"][key])
 
         manifest = {k: v for k, v in self.manifest.items() if k not in ("format_version", "files")}
-        return _write_folder(folder, write_model, self.norm, manifest)
+        return write_folder(folder, write_model, self.norm, manifest)
 
     def view(self, kind: str) -> HeadlinePolicy:
         """The same loaded models as a policy of another kind, with histories of its own."""

@@ -99,10 +99,53 @@ def _replicate_errors(pred, target, episodes):
     return errs, np.stack([s[0] for s in sums]), np.stack([s[1] for s in sums]), sums[0][2], mse
 
 
+GRIPPER = "gripper"  # the action dimension that is a decision (1 open, 0 closed), where a dataset has it
+GRIPPER_THRESHOLD = 0.5  # a predicted raw gripper value >= this is open, as the rollouts play it
+
+
+def _two_level(per_episode: np.ndarray, n: np.ndarray, draws: Draws) -> np.ndarray:
+    """(n_boot,): ratio of per-episode sums (R, E) over counts (E,) on each resample."""
+    return _over_drawn_replicates(_boot(per_episode, n, draws), draws)
+
+
+def decision_scores(pred: np.ndarray, target: np.ndarray, episodes: np.ndarray, draws: Draws, ci: float) -> dict:
+    """The gripper as a decision: accuracy and balanced accuracy (the mean of the open and closed
+    recalls) of `pred >= GRIPPER_THRESHOLD` against the recorded command, raw units, (R, N)
+    replicates of predictions, each score the mean over them, with two-level intervals."""
+    uniq, inv = np.unique(episodes, return_inverse=True)
+    truth = target >= GRIPPER_THRESHOLD
+
+    def per_episode(mask_rows):
+        return np.stack([np.bincount(inv, weights=m.astype(float), minlength=len(uniq)) for m in mask_rows])
+
+    said = pred >= GRIPPER_THRESHOLD  # (R, N)
+    correct = per_episode(said == truth)
+    rows = np.bincount(inv, minlength=len(uniq)).astype(float)
+    opened, closed = np.bincount(inv, weights=truth, minlength=len(uniq)), np.bincount(inv, weights=~truth, minlength=len(uniq))
+    hit_open, hit_closed = per_episode(said & truth), per_episode(~said & ~truth)
+    e = draws.episodes
+
+    def recall(hits, count):  # (n_boot, R); a resample without that class gets 1 (nothing to miss)
+        total = count[e].sum(-1)[:, None]
+        return np.where(total > 0, hits[:, e].sum(-1).T / np.maximum(total, 1), 1.0)
+
+    balanced_boot = _over_drawn_replicates(0.5 * (recall(hit_open, opened) + recall(hit_closed, closed)), draws)
+    n_open, n_closed = int(truth.sum()), int((~truth).sum())
+    rec_open = (said & truth).sum(1) / n_open if n_open else np.ones(len(said))
+    rec_closed = (~said & ~truth).sum(1) / n_closed if n_closed else np.ones(len(said))
+    return {"threshold": GRIPPER_THRESHOLD, "open_share": float(truth.mean()),
+            "accuracy": float(np.mean(correct.sum(1) / rows.sum())),
+            "accuracy_ci95": _interval(_two_level(correct, rows, draws), ci),
+            "balanced_accuracy": float(np.mean(0.5 * (rec_open + rec_closed))),
+            "balanced_accuracy_ci95": _interval(balanced_boot, ci)}
+
+
 def score_errors(pred: np.ndarray, target: np.ndarray, episodes: np.ndarray, action_std: np.ndarray,
-                 names: list[str], draws: Draws, ci: float) -> Scored:
+                 names: list[str], draws: Draws, ci: float, action_mean: np.ndarray | None = None) -> Scored:
     """pred ((R, N, A) replicates, or (N, A)) and target (N, A) on the standardised scale;
-    raw-unit errors are err * action_std. Every score is the mean over the replicates."""
+    raw-unit errors are err * action_std. Every score is the mean over the replicates. With
+    `action_mean` and a `gripper` dimension: the motion dimensions' MSE on its own and the
+    gripper scored as a decision (`decision_scores`) besides."""
     errs, se, ae, n, mse = _replicate_errors(pred, target, episodes)
     mse_boot = _boot(se, n, draws)
     boot = {"mse": _over_drawn_replicates(mse_boot, draws), "mae": _over_drawn_replicates(_boot(ae, n, draws), draws),
@@ -118,16 +161,34 @@ def score_errors(pred: np.ndarray, target: np.ndarray, episodes: np.ndarray, act
                "raw": _mean_of([_summary(err[:, i : i + 1] * action_std[i]) for err in errs])}
         for i, name in enumerate(names)
     }
+    if action_mean is not None and GRIPPER in names:
+        g = names.index(GRIPPER)
+        motion = [i for i in range(len(names)) if i != g]
+        sums = [_per_episode(err[:, motion], episodes) for err in errs]
+        motion_se, motion_n = np.stack([x[0] for x in sums]), sums[0][2]
+        out["motion"] = {"dims": [names[i] for i in motion], "mse": float(np.mean([(err[:, motion] ** 2).mean() for err in errs])),
+                         "ci95": _interval(_two_level(motion_se, motion_n, draws), ci)}
+        raw = as_replicates(pred)[:, :, g] * action_std[g] + action_mean[g]
+        out["gripper"] = decision_scores(raw, target[:, g] * action_std[g] + action_mean[g], episodes, draws, ci)
     return Scored(out, boot["mse"], mse)
+
+
+# z(0.975) + z(0.80): a true difference this many standard errors from 0 is detected (two-sided,
+# 5% level) with 80% probability
+DETECTABLE_Z = 1.959964 + 0.841621
 
 
 def paired(a: Scored, b: Scored, draws: Draws, ci: float) -> dict:
     """MSE(a) - MSE(b) on the standardised scale (each the mean over its replicates), with a
     paired two-level bootstrap interval (the same episode and replicate draws for both).
-    Negative means a is better; `a_better` is True when the whole interval is below 0."""
+    Negative means a is better; `a_better` is True when the whole interval is below 0.
+    `detectable_80`: the smallest difference this run could detect with 80% power (2.8 times the
+    difference's bootstrap standard error): a smaller true difference is likely to be missed."""
     diff = float(a.mse - b.mse)
-    lo, hi = _interval(a.boot_mse - b.boot_mse, ci)
-    return {"mse_difference": diff, "ci95": [lo, hi], "a_better": bool(hi < 0), "b_better": bool(lo > 0)}
+    boot = a.boot_mse - b.boot_mse
+    lo, hi = _interval(boot, ci)
+    return {"mse_difference": diff, "ci95": [lo, hi], "a_better": bool(hi < 0), "b_better": bool(lo > 0),
+            "detectable_80": float(DETECTABLE_Z * np.std(boot, ddof=1))}
 
 
 def paired_difference(pred_a, pred_b, target, episodes, draws: Draws, ci) -> dict:

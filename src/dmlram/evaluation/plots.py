@@ -16,10 +16,8 @@ def embedded_with_line(labels: dict[str, str]) -> str:
 
 
 METRICS = ("mse", "mae", "rmse")
-FIGURES = {"image": ("fig2_image_models.png", "Figure 2: image models"),
-           "state": ("fig3_state_models.png", "Figure 3: state models"),
-           "fusion": ("fig4_fusion_models.png", "Figure 4: late-fusion pairs"),
-           "strategies": ("fig5_fusion_strategies.png", "Fusion strategies of the headline pair")}
+TITLES = {"image": "Figure 2: image models", "state": "Figure 3: state models", "fusion": "Figure 4: late-fusion pairs",
+          "strategies": "Fusion strategies of the headline pair"}  # one per layout.FIGURES
 
 
 def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str | None = None) -> None:
@@ -41,7 +39,7 @@ def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str |
         if headline in models:
             bars[models.index(headline)].set_edgecolor("black")
             bars[models.index(headline)].set_linewidth(2)
-        for style, (name, base) in zip(("--", ":"), result["baseline"].items()):
+        for style, (name, base) in zip(("--", ":", "-.", (0, (1, 3))), result["baseline"].items()):
             ax.axhline(base[metric], color="dimgray", linestyle=style, linewidth=1.2,
                        label=f"baseline: {name.replace('_', ' ')}")
         ax.set_xticks(range(len(models)))
@@ -51,7 +49,7 @@ def metric_bars(result: dict, group: str, dataset: str, out_png, headline: str |
         ax.grid(axis="y", alpha=0.3)
     axes[0].legend(fontsize=7, loc="upper left")
     weights = ", ".join(f"{b}: {w}" for b, w in result.get("weights", {}).items())
-    title = f"{FIGURES[group][1]} on {dataset} (test episodes, 95% bootstrap CI)"
+    title = f"{TITLES[group]} on {dataset} (test episodes, 95% bootstrap CI)"
     if weights and group in ("image", "fusion"):
         title += f"\nbackbone weights: {weights}; hatched = random-weight features"
     if result.get("precision") and group != "state":

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 
@@ -11,8 +10,11 @@ from dmlram.core import layout
 from dmlram.core.params import RANDOM_SUFFIX, backbone_architecture
 from dmlram.evaluation.metrics import Scored, as_replicates, bootstrap_draws, paired, score_errors
 
-PAPER_TABLES = Path("reference/paper_tables.json")
-BASELINES = ("mean", "previous_action")
+PAPER_TABLES = layout.PAPER_TABLES
+BASELINES = ("mean", "previous_action")  # need nothing but the test rows
+FITTED_BASELINES = ("per_step_mean", "knn_state")  # fitted on the train rows (kNN's k chosen on val)
+KNN_CHOICES = (1, 2, 5, 10, 20, 50)
+STACKER = "stack_state"  # the late fusion without its image input (dmlram.models.fusion)
 GROUPS = ("image", "state", "fusion", "baseline")
 
 
@@ -23,16 +25,48 @@ def paper_counterpart(meta: dict) -> str:
     return "bridge"
 
 
-def baseline_predictions(windows) -> dict[str, np.ndarray]:
-    return {
+def baseline_predictions(windows, train=None, val=None) -> dict[str, np.ndarray]:
+    """The baselines' standardised predictions of `windows`' rows: the train mean action and the
+    previous action; with the train and val windows also the train mean action at each step index
+    (the last train step's for later steps) and k nearest neighbours on the state window."""
+    out = {
         "mean": np.zeros_like(windows.target),  # the train mean action, on the standardised scale
         "previous_action": windows.prev_action,
     }
+    if train is not None and val is not None:
+        out["per_step_mean"] = per_step_mean(train, windows)
+        out["knn_state"] = knn_state(train, val, windows)
+    return out
+
+
+def per_step_mean(train, windows) -> np.ndarray:
+    steps = np.minimum(windows.step, train.step.max())
+    fallback = train.target.mean(0)
+    means = {t: train.target[train.step == t].mean(0) if (train.step == t).any() else fallback for t in np.unique(steps)}
+    return np.stack([means[t] for t in steps]).astype(np.float32)
+
+
+def knn_state(train, val, windows) -> np.ndarray:
+    """k-nearest-neighbour regression on the state model's features (the standardised state window
+    and its differences), k the one of KNN_CHOICES with the lowest validation MSE."""
+    from sklearn.neighbors import KNeighborsRegressor
+
+    from dmlram.data.windows import state_features
+
+    history = windows.norm["state_history"]
+    x_train, x_val = state_features(train.state, history), state_features(val.state, history)
+    scores = {}
+    for k in (k for k in KNN_CHOICES if k <= len(x_train)):
+        fitted = KNeighborsRegressor(n_neighbors=k).fit(x_train, train.target)
+        scores[k] = float(((fitted.predict(x_val) - val.target) ** 2).mean())
+    best = min(scores, key=scores.get)
+    fitted = KNeighborsRegressor(n_neighbors=best).fit(x_train, train.target)
+    return fitted.predict(state_features(windows.state, history)).astype(np.float32)
 
 
 def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline: tuple[str, str],
                      n_boot: int, ci: float, seed: int, embedded_with: dict | None = None,
-                     replicates: int = 1) -> dict:
+                     replicates: int = 1, train=None, val=None) -> dict:
     """preds: {group: {model: predictions}}, each (R, N, A) (R training replicates, at most
     `replicates`) or (N, A), standardised, for every row of `windows` (which may hold the test
     rows only), or a function returning them: then each model's are loaded when it is scored and
@@ -44,15 +78,15 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
     headline pair's paired comparisons (the compact summary is `compact_summary` of it)."""
     test = windows.mask("test")
     target, episodes = windows.target[test], windows.episode[test]
-    std = np.asarray(windows.norm["action_std"])
+    std, mean = np.asarray(windows.norm["action_std"]), np.asarray(windows.norm["action_mean"])
     names = windows.norm["action_names"]
     draws = bootstrap_draws(len(np.unique(episodes)), n_boot, seed, max_replicates=replicates)
 
     def reduce(pred) -> Scored:
         pred = as_replicates(pred() if callable(pred) else pred)
-        return score_errors(pred[:, test], target, episodes, std, names, draws, ci)
+        return score_errors(pred[:, test], target, episodes, std, names, draws, ci, action_mean=mean)
 
-    preds = {**preds, "baseline": baseline_predictions(windows)}
+    preds = {**preds, "baseline": baseline_predictions(windows, train, val)}
     scored = {g: {m: reduce(p) for m, p in preds[g].items()} for g in GROUPS if g in preds}
     if "strategies" in preds:  # {backbone: {strategy: predictions}}, late comes from the fusion group
         scored["strategies"] = {b: {s: reduce(p) for s, p in by.items()} for b, by in preds["strategies"].items()}
@@ -75,7 +109,7 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
     b, r = headline
     pair = layout.pair(b, r)
     head = scored["fusion"][pair]
-    best_base = min(BASELINES, key=lambda k: result["baseline"][k]["mse"])
+    best_base = min(result["baseline"], key=lambda k: result["baseline"][k]["mse"])
     inputs = {layout.image_model(b): scored["image"][b], layout.state_model(r): scored["state"][r]}
     best_input = min(inputs, key=lambda m: inputs[m].scores["mse"])
     result["headline"] = {
@@ -88,6 +122,9 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
     result["pretraining"] = pretraining_ablation(scored, draws, ci, regressor=r)
     if "strategies" in scored:
         result["strategies"], result["strategy_comparison"] = compare_strategies(scored, headline, draws, ci)
+        stacker = scored["strategies"].get(b, {}).get(STACKER)
+        if stacker is not None:  # the direct test of the paper's claim: is the gain multimodal?
+            result["headline"]["vs_stacker"] = {"model": STACKER, **paired(head, stacker, draws, ci)}
     return result
 
 
@@ -148,11 +185,14 @@ def compact_summary(result: dict) -> dict:
     def diff(d: dict, label: str) -> dict:
         return {"vs": d[label], "mse_diff": d["mse_difference"], "lo": d["ci95"][0], "hi": d["ci95"][1]}
 
+    decision = {"motion_mse": fused["motion"]["mse"], "gripper_accuracy": fused["gripper"]["accuracy"],
+                "gripper_balanced_accuracy": fused["gripper"]["balanced_accuracy"]} if "gripper" in fused else {}
+
     return {
         "headline": {"pair": h["pair"], "mse": fused["mse"], "mse_lo": fused["ci95"]["mse"][0],
                      "mse_hi": fused["ci95"]["mse"][1], "mae": fused["mae"], "rmse": fused["rmse"],
                      "seeds": fused["seeds"]["replicates"], "mse_seed_sd": fused["seeds"]["mse_sd"],
-                     "weights": h["weights"],
+                     "weights": h["weights"], **decision,
                      **({"embedded_with": h["embedded_with"]} if "embedded_with" in h else {})},
         "best_baseline": _best(result["baseline"]),
         "best_single": _best(singles),
@@ -221,12 +261,59 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) ->
                     lines.append(f"| {model} (paper only: not in this run's compare) | - | - | - | - | - | "
                                  + " | ".join(_fmt(v) for v in ref) + " |")
             lines.append("")
+        lines += headline_markdown(result)
+        lines += decision_markdown(result)
         lines += pretraining_markdown(result.get("pretraining", {}))
         lines += strategies_markdown(result)
         dims = result.get("action_dims")
         if dims:
             lines += [f"Averages are over all {len(dims['averaged_over'])} action dimensions; {dims['note']}.", ""]
     return "\n".join(lines) + "\n"
+
+
+def _ci(pair) -> str:
+    return f"[{_fmt(pair[0])}, {_fmt(pair[1])}]"
+
+
+def headline_markdown(result: dict) -> list[str]:
+    """The headline's paired comparisons, each with the smallest difference the run could detect."""
+    h = result["headline"]
+    lines = [f"### The headline ({h['pair']}): paired differences and what this run can detect", "",
+             "Paired test-MSE differences (negative: the headline is better) with 95% two-level intervals, and the",
+             "smallest true difference this run would detect with 80% power (two-sided, 5%): 2.8 bootstrap standard",
+             "errors. A difference smaller than that can be real and still missed; no interval here rules it out.", "",
+             "| comparison | difference | 95% CI | detectable at 80% power |", "|---|---|---|---|"]
+    for key, label in (("vs_best_baseline", "baseline"), ("vs_best_input", "model"), ("vs_stacker", "model")):
+        if key not in h:
+            continue
+        c = h[key]
+        lines.append(f"| headline minus {c[label]} | {_fmt(c['mse_difference'])} | {_ci(c['ci95'])} | "
+                     f"{_fmt(c['detectable_80'])} |")
+    return lines + [""]
+
+
+def decision_markdown(result: dict) -> list[str]:
+    """The gripper as a decision (open/close) and the motion dimensions' MSE on their own."""
+    rows = [(f"fusion: {m}", v) for m, v in result["fusion"].items()] + \
+           [(f"state: {m}", v) for m, v in result["state"].items()] + \
+           [(f"image: {m}", v) for m, v in result["image"].items()] + \
+           [(f"baseline: {m}", v) for m, v in result["baseline"].items()]
+    rows = [(label, m) for label, m in rows if "gripper" in m]
+    if not rows:
+        return []
+    share = rows[0][1]["gripper"]["open_share"]
+    lines = ["### The gripper as a decision, and the motion dimensions alone", "",
+             f"Gripper: the raw prediction thresholded at {rows[0][1]['gripper']['threshold']} (open at or above, as the",
+             f"rollouts play it) against the recorded command ({share:.0%} of test steps open); balanced accuracy is the",
+             "mean of the open and closed recalls (0.5: no better than always one command). Motion: the MSE of the six",
+             "motion dimensions without the gripper (standardised). 95% two-level intervals.", "",
+             "| model | motion MSE | 95% CI | gripper accuracy | 95% CI | balanced accuracy | 95% CI |",
+             "|---|---|---|---|---|---|---|"]
+    for label, m in rows:
+        g, mo = m["gripper"], m["motion"]
+        lines.append(f"| {label} | {_fmt(mo['mse'])} | {_ci(mo['ci95'])} | {g['accuracy']:.3f} | {_ci(g['accuracy_ci95'])} | "
+                     f"{g['balanced_accuracy']:.3f} | {_ci(g['balanced_accuracy_ci95'])} |")
+    return lines + [""]
 
 
 def strategies_markdown(result: dict) -> list[str]:

@@ -29,7 +29,7 @@ import numpy as np
 import psutil
 import pyarrow.parquet as pq
 
-from dmlram.core import timing
+from dmlram.core import layout, timing
 from dmlram.core.atomic import atomic_path, write_json
 from dmlram.core.errors import ContractError, DmlramError
 from dmlram.core.progress import progress
@@ -106,7 +106,7 @@ class FeaturesWriter:
         hardware that embedded a frame) and publish the folder."""
         if self.current != len(self.parts) or self.pending:
             raise ContractError(f"featurize produced {self.rows} embeddings for {sum(p['rows'] for p in self.parts)} frames")
-        write_json(self.tmp / "meta.json", {"info": {**info, **self.extra},
+        write_json(self.tmp / layout.INDEX_FILE, {"info": {**info, **self.extra},
                                             "parts": [{"file": p["file"], "rows": p["rows"]} for p in self.parts]})
         self._ctx.__exit__(None, None, None)
 

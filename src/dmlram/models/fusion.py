@@ -7,6 +7,10 @@
   embeddings of frames t-2, t-1, t (standardised, each projected by one shared linear layer, as
   in the image head) and the state model's input features (the standardised state window and its
   step-to-step differences, projected by another), concatenated, then an MLP.
+- `stack_state`: the control for "is the gain multimodal, or only stacking?": the late CNN and
+  its training exactly as the headline's, with the image input removed (its channel held at 0),
+  so that it stacks the state model's prediction alone. Headline minus stack_state is what the
+  image modality adds beyond a learned re-weighting of the state model.
 - `hybrid`: the late CNN over the two predictions, whose output layer also sees a
   low-dimensional (`fusion.projection`) linear projection of frame t's embedding and of the state
   features: the predictions carry each modality's verdict, the projections what they left out.
@@ -238,6 +242,20 @@ class HybridFusionModel(FusionStrategy):
 
 # every strategy by its params name (`fusion.compare`); params.py spells the allowed names without
 # importing torch, so the two are checked against each other here
-STRATEGIES: dict[str, type[FusionStrategy]] = {c.name: c for c in (FusionModel, EarlyFusionModel, HybridFusionModel)}
+class StateStackModel(FusionModel):
+    """The late CNN over the state model's prediction alone (the image channel held at 0)."""
+
+    name, needs, uses_regressor = "stack_state", ("state_pred", "target"), True
+
+    @staticmethod
+    def inputs(backbone: str, regressor: str) -> list[str]:
+        return [layout.state_model(regressor)]
+
+    def __init__(self, state_pred: np.ndarray, target: np.ndarray, hp):
+        super().__init__(np.zeros_like(state_pred), state_pred, target, hp)
+
+
+STRATEGIES: dict[str, type[FusionStrategy]] = {c.name: c for c in (FusionModel, EarlyFusionModel, HybridFusionModel,
+                                                                    StateStackModel)}
 if tuple(STRATEGIES) != FUSION_STRATEGIES:
     raise ImportError(f"dmlram.models.fusion.STRATEGIES {tuple(STRATEGIES)} != params FUSION_STRATEGIES {FUSION_STRATEGIES}")

@@ -15,7 +15,7 @@ from pathlib import Path
 from dmlram.core import timing
 from dmlram.core.parallel import available_cpus
 from dmlram.data.contract import finish_parts, finished_part, write_part
-from dmlram.sources import fingerprint, open_source
+from dmlram.sources.source import fingerprint, open_source
 
 log = logging.getLogger(__name__)
 

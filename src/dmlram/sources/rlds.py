@@ -25,7 +25,7 @@ from PIL import Image
 
 from dmlram.core.errors import SourceError
 from dmlram.data.contract import Episode, encode_image
-from dmlram.sources import Source
+from dmlram.sources.source import Source
 
 log = logging.getLogger(__name__)
 EE_STATE = ["ee_x", "ee_y", "ee_z", "ee_roll", "ee_pitch", "ee_yaw", "gripper"]

@@ -18,9 +18,9 @@ from dmlram.analysis.explain.saliency import IG_STEPS, SALIENCY_FRAMES, choose_f
 from dmlram.core import layout
 from dmlram.core.atomic import write_json
 from dmlram.core.errors import ContractError
+from dmlram.data.preds import read_preds
 from dmlram.data.windows import read_window_index, read_windows
 from dmlram.deploy.policy import HeadlinePolicy
-from dmlram.models.crossfit import read_preds
 
 log = logging.getLogger(__name__)
 

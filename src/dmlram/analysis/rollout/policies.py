@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dmlram.core import layout
 from dmlram.core.errors import ContractError
 
 POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action")
@@ -47,7 +48,7 @@ class MeanActionPolicy:
 class ModelPolicy:
     """The headline, or its image head or state regressor alone (a `dmlram.deploy.policy.HeadlinePolicy`
     of that kind), as a rollout policy over several episodes stepped together
-    (`dmlram.sources.sim.run_lockstep`): its raw actions played as the scene's commands. Each
+    (`dmlram.sources.scene.run_lockstep`): its raw actions played as the scene's commands. Each
     step embeds all episodes' new frames in one backbone call (on a CPU a batch of a few frames
     costs about what one does); the kinds share one loaded set of models."""
 
@@ -123,7 +124,7 @@ def load_policies(headline_dir, names=POLICIES) -> dict:
         if name == "scripted":
             out[name] = None
         elif name == "mean_action":
-            norm = folder / "norm.json"
+            norm = folder / layout.NORM_FILE
             if not norm.is_file():
                 raise ContractError(f"{norm}: not found; run `dvc repro` (the export stage writes it)")
             out[name] = MeanActionPolicy(json.loads(norm.read_text()))

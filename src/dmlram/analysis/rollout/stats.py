@@ -72,7 +72,49 @@ def mcnemar(a_rows: list[dict], b_rows: list[dict]) -> dict:
     only_b = sum(b and not a for a, b in pairs)
     discordant = only_a + only_b
     p = binomtest(only_a, discordant, 0.5).pvalue if discordant else 1.0
-    return {"episodes": len(pairs), "both": sum(a and b for a, b in pairs), "only_first": only_a,
-            "only_second": only_b, "neither": sum(not a and not b for a, b in pairs),
-            "success_difference": round((only_a - only_b) / len(pairs), 4) if pairs else None,
-            "mcnemar_exact_p": round(float(p), 4)}
+    out = {"episodes": len(pairs), "both": sum(a and b for a, b in pairs), "only_first": only_a,
+           "only_second": only_b, "neither": sum(not a and not b for a, b in pairs),
+           "success_difference": round((only_a - only_b) / len(pairs), 4) if pairs else None,
+           "mcnemar_exact_p": round(float(p), 4)}
+    if pairs and only_a != only_b:  # what this many conditions can detect, at the effect observed
+        p_a, p_b = only_a / len(pairs), only_b / len(pairs)
+        out["power_at_observed"] = round(mcnemar_power(p_a, p_b, len(pairs)), 3)
+        out["conditions_for_80pct_power"] = conditions_for_power(p_a, p_b)
+    return out
+
+
+def mcnemar_power(p_first: float, p_second: float, n: int, alpha: float = 0.05) -> float:
+    """The exact power of McNemar's exact test (two-sided, level `alpha`) with `n` paired
+    conditions, when a condition is discordant in the first policy's favour with probability
+    `p_first` and in the second's with `p_second`: the number discordant is binomial (n,
+    p_first + p_second), and given it the first's share is binomial (that, p_first / both)."""
+    from scipy.stats import binom
+
+    discordant = p_first + p_second
+    if discordant <= 0:
+        return 0.0
+    share = p_first / discordant
+    power = 0.0
+    for d in range(1, n + 1):
+        p_d = binom.pmf(d, n, discordant)
+        if p_d < 1e-12:
+            continue
+        k = np.arange(d + 1)
+        # the exact two-sided p-value at 0.5 (scipy's binomtest, vectorised over k)
+        pvalue = np.minimum(1.0, 2 * np.minimum(binom.cdf(k, d, 0.5), binom.sf(k - 1, d, 0.5)))
+        power += p_d * binom.pmf(k[pvalue < alpha], d, share).sum()
+    return float(power)
+
+
+def conditions_for_power(p_first: float, p_second: float, target: float = 0.8, most: int = 2000) -> int | None:
+    """The fewest paired conditions at which `mcnemar_power` reaches `target` (None: not within
+    `most`), by doubling then bisection (power grows with n, up to the test's discreteness)."""
+    low, high = 1, 8
+    while mcnemar_power(p_first, p_second, high) < target:
+        low, high = high, high * 2
+        if high > most:
+            return None
+    while high - low > max(1, high // 50):  # within 2%: the test's discreteness makes power jagged in n
+        mid = (low + high) // 2
+        low, high = (mid, high) if mcnemar_power(p_first, p_second, mid) < target else (low, mid)
+    return high

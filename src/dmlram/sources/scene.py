@@ -1,0 +1,579 @@
+"""The closed-loop environment: PyBullet scenes that stand in for the paper's two datasets, and
+the scripted noisy policy that drives them (the episodes `dmlram.sources.sim` records, and the
+reference policy of the rollouts).
+
+- `kuka`: a KUKA iiwa with its two-finger gripper (pybullet_data `kuka_with_gripper2.sdf`, as in
+  pybullet's KukaGymEnv) picks a block out of a tray and drops it at another spot in the tray,
+  from a fixed camera, like the Kuka/QT-Opt data.
+- `bridge`: a Franka Panda does tabletop pick-and-place; object colour, size and pose, the
+  place target and the camera pose vary per episode, like BridgeData's many scenes. The Panda is
+  drawn with its collision meshes (`panda_urdf`): its visual meshes hold ~20x the triangles,
+  which made each 128 px frame cost ~33 ms instead of ~5.5 ms and each world build 0.4 s, for a
+  look that differs only in fine detail at these sizes (the physics uses the collision meshes
+  either way).
+
+Real physics does the grasp (friction between fingers and object; no constraint is attached).
+Control runs at `CONTROL_HZ`; each step records the observation *before* the action, then the
+action: the change of the end-effector targets that IK then drives to, xyz of the ee link (m),
+roll/pitch (rad, about the gripper's own x/y axes, away from top-down) and yaw (rad, about the
+vertical), and the gripper command (1 = open, 0 = close, the Bridge convention). The state's
+ee_roll/ee_pitch/ee_yaw are the ee link's measured world Euler angles (top-down is roll near +-pi,
+pitch near 0, so ee_roll wraps there).
+
+The scripted policy goes above the object, down, closes, lifts, carries the object above the
+target and puts it down. Like a teleoperator it tilts the wrist as well as turning it: while it
+travels sideways to the point above the object and to the point above the target, it leans the
+fingertips toward where it is going, in proportion to the distance still to go (`MAX_STEP_TILT`
+per `max_step_xyz`: 2 rad/m on the iiwa, 1.5 on the Panda) up to `TILT_MAX` times a per-episode
+factor (0.8-1.2), so the lean fades to level as it arrives; descending, grasping, lifting and
+releasing it holds the gripper level (top-down). The tilt turns about the fingertips (the xyz
+target compensates), so it does not swing them off their path. Roll and pitch move at most
+`MAX_STEP_TILT` per step and carry small noisy corrections while the arm travels (none within
+1 cm of a waypoint, so the fingers close and open level).
+
+Everything is seeded per (seed, episode): same params, same bytes.
+
+Closed loop: `Scene.run_policy(rng, policy)` rebuilds the world of the episode that `rng` seeds
+(object, target and camera poses, the per-episode lean factor: the draws `run_episode` makes)
+and lets `policy(rgb, state) -> action` choose every action, for the same `max_steps`, through
+the same `apply_action` and the same success rule (`LIFT_SUCCESS_M`) as the scripted episodes.
+`policy=None` plays the scene's own scripted policy (`ScriptedPolicy`), which reproduces the
+recorded episode's success. `run_lockstep` steps several such episodes (one Scene each) together,
+so that a policy can act on all of them in one batch.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+from pybullet_utils.bullet_client import BulletClient
+
+from dmlram.data.contract import Episode, decode_image, encode_image
+
+CONTROL_HZ = 10
+PHYSICS_HZ = 240
+SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
+MAX_STEP_YAW = 0.15  # rad per control step
+MAX_STEP_TILT = 0.06  # rad per control step, for each of roll and pitch
+TILT_MAX = 0.25  # rad: the typical most the wrist leans from top-down while moving (14 degrees)
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+LIFT_SUCCESS_M = 0.05  # an episode succeeds when the held object rose more than this above its start
+GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, 0.0
+
+
+@dataclass(frozen=True)
+class Robot:
+    """How one arm is loaded and driven."""
+
+    name: str
+    arm_joints: tuple[int, ...]
+    ee_link: int  # link whose pose IK controls and the state reports
+    finger_joints: tuple[int, ...]
+    finger_open: tuple[float, ...]
+    finger_closed: tuple[float, ...]
+    finger_force: float
+    arm_force: float
+    home_joints: tuple[float, ...]
+    tcp_drop: float  # ee link height above the fingertips' centre, pointing down
+    grasp_yaw: float  # gripper yaw, relative to the object's, that closes across its y axis
+    max_step_xyz: float  # m per control step the policy may command (the iiwa grasp fails faster)
+
+
+KUKA = Robot(
+    name="kuka_iiwa",
+    arm_joints=tuple(range(7)),
+    ee_link=6,
+    finger_joints=(8, 11, 10, 13),
+    finger_open=(-0.3, 0.3, 0.0, 0.0),
+    finger_closed=(0.0, 0.0, 0.0, 0.0),
+    finger_force=12.0,
+    arm_force=200.0,
+    home_joints=(0.006418, 0.413184, -0.011401, -1.589317, 0.005379, 1.137684, -0.006539),
+    tcp_drop=0.255,
+    grasp_yaw=math.pi / 2,
+    max_step_xyz=0.03,
+)
+PANDA = Robot(
+    name="franka_panda",
+    arm_joints=tuple(range(7)),
+    ee_link=11,
+    finger_joints=(9, 10),
+    finger_open=(0.04, 0.04),
+    finger_closed=(0.0, 0.0),
+    finger_force=40.0,
+    arm_force=240.0,
+    home_joints=(0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785),
+    tcp_drop=0.0,
+    grasp_yaw=0.0,
+    max_step_xyz=0.04,
+)
+
+
+def panda_urdf() -> str:
+    """pybullet_data's panda.urdf drawn with its collision meshes (see the module docstring), in a
+    folder of this user's under the temp dir, named by its content; a file there that does not
+    hold exactly that content (another version, a half-written or planted file) is rewritten."""
+    import hashlib
+    import os
+    import tempfile
+
+    from dmlram.core.userdir import user_folder
+
+    folder = os.path.join(pybullet_data.getDataPath(), "franka_panda")
+    with open(os.path.join(folder, "panda.urdf")) as f:
+        text = f.read()
+    text = (text.replace("package://meshes/visual/", "package://meshes/collision/")
+            .replace("package://meshes/", folder + "/meshes/"))
+    mine = user_folder()
+    path = os.path.join(mine, f"panda-{hashlib.sha256(text.encode()).hexdigest()[:12]}.urdf")
+    try:
+        with open(path) as f:
+            if f.read() == text:
+                return path
+    except OSError:
+        pass
+    fd, tmp = tempfile.mkstemp(dir=mine, suffix=".urdf")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)  # atomic: processes building worlds at once each see a whole file
+    return path
+
+
+def state_names(robot: Robot) -> list[str]:
+    joints = [f"j{i}" for i in range(len(robot.arm_joints))]
+    return (
+        [f"{j}_pos" for j in joints]
+        + [f"{j}_vel" for j in joints]
+        + [f"{j}_effort" for j in joints]
+        + ["ee_x", "ee_y", "ee_z", "ee_roll", "ee_pitch", "ee_yaw", "gripper_opening"]
+    )
+
+
+class Scene:
+    """One PyBullet world; `run_episode` resets it and plays one scripted episode."""
+
+    def __init__(self, scene: str, image_size: int, max_steps: int, action_noise: float):
+        self.scene = scene
+        self.robot = KUKA if scene == "kuka" else PANDA
+        self.image_size = image_size
+        self.max_steps = max_steps
+        self.noise = action_noise
+        self.client = BulletClient(connection_mode=pb.DIRECT)
+        self.client.setAdditionalSearchPath(pybullet_data.getDataPath())
+
+    def close(self) -> None:
+        self.client.disconnect()
+
+    # --- world -----------------------------------------------------------------------------
+    def _build(self, rng: np.random.Generator) -> None:
+        c = self.client
+        c.resetSimulation()
+        c.setGravity(0, 0, -9.81)
+        c.setTimeStep(1.0 / PHYSICS_HZ)
+        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
+        # no floor plane: nothing falls that far, and it would cost half the render time
+        c.loadURDF("table/table.urdf", [0.5, 0.0, -0.82], c.getQuaternionFromEuler([0, 0, math.pi / 2]))
+        self.table_z = -0.82 + 0.625  # table top
+        if self.scene == "kuka":
+            self.arm = c.loadSDF("kuka_iiwa/kuka_with_gripper2.sdf")[0]
+            c.resetBasePositionAndOrientation(self.arm, [-0.1, 0.0, 0.07], [0, 0, 0, 1])
+            self.tray = c.loadURDF("tray/tray.urdf", [0.64, 0.075, -0.19], [0, 0, 1, 0])
+            self.surface_z = -0.19 + 0.01  # tray floor
+            size = 1.0
+            xy = np.array([0.58, 0.02]) + rng.uniform([-0.06, -0.08], [0.06, 0.08])
+            self.obj = c.loadURDF("block.urdf", [xy[0], xy[1], self.surface_z + 0.03],
+                                  c.getQuaternionFromEuler([0, 0, rng.uniform(-math.pi / 2, math.pi / 2)]))
+            self.obj_half_height = 0.009  # block.urdf is a 0.10 x 0.018 x 0.018 m bar
+            target = np.array([0.62, 0.12]) + rng.uniform(-0.04, 0.04, 2)
+            self.camera = dict(target=[0.6, 0.05, -0.15], distance=0.95, yaw=90.0, pitch=-55.0)
+        else:
+            self.arm = c.loadURDF(panda_urdf(), [0.0, 0.0, self.table_z], useFixedBase=True)
+            self.surface_z = self.table_z
+            size = float(rng.uniform(0.8, 1.1))
+            xy = np.array([0.5, 0.0]) + rng.uniform([-0.08, -0.15], [0.08, 0.15])
+            self.obj = c.loadURDF("cube_small.urdf", [xy[0], xy[1], self.surface_z + 0.03 * size],
+                                  c.getQuaternionFromEuler([0, 0, rng.uniform(-math.pi / 2, math.pi / 2)]),
+                                  globalScaling=size)
+            c.changeVisualShape(self.obj, -1, rgbaColor=[*rng.uniform(0.1, 1.0, 3), 1.0])
+            self.obj_half_height = 0.025 * size
+            side = -1.0 if xy[1] > 0 else 1.0  # place on the other side of the table
+            target = np.array([0.5, side * 0.18]) + rng.uniform(-0.05, 0.05, 2)
+            marker = c.createVisualShape(pb.GEOM_CYLINDER, radius=0.05, length=0.002,
+                                         rgbaColor=[*rng.uniform(0.1, 1.0, 3), 1.0])
+            c.createMultiBody(0, baseVisualShapeIndex=marker, basePosition=[target[0], target[1], self.surface_z + 0.001])
+            self.camera = dict(
+                target=[0.45 + rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), self.surface_z],
+                distance=float(rng.uniform(0.9, 1.2)), yaw=float(90 + rng.uniform(-30, 30)),
+                pitch=float(rng.uniform(-60, -35)),
+            )
+        for link in (-1, *range(c.getNumJoints(self.obj))):
+            c.changeDynamics(self.obj, link, lateralFriction=1.5, spinningFriction=0.01)
+        for j in self.robot.finger_joints:
+            c.changeDynamics(self.arm, j, lateralFriction=1.5)
+        self.target_xy = target
+        self.obj_size = size
+        for j, q in zip(self.robot.arm_joints, self.robot.home_joints):
+            c.resetJointState(self.arm, j, q)
+        for j, q in zip(self.robot.finger_joints, self.robot.finger_open):
+            c.resetJointState(self.arm, j, q)
+        self.view = c.computeViewMatrixFromYawPitchRoll(self.camera["target"], self.camera["distance"],
+                                                        self.camera["yaw"], self.camera["pitch"], 0, 2)
+        self.proj = c.computeProjectionMatrixFOV(55, 1.0, 0.05, 5.0)
+        pos, orn = c.getLinkState(self.arm, self.robot.ee_link, computeForwardKinematics=True)[4:6]
+        self.ee_target = np.array(pos, dtype=np.float64)
+        self.yaw_target = float(c.getEulerFromQuaternion(orn)[2])
+        self.tilt_target = np.zeros(2)  # roll, pitch about the gripper's own x, y axes; 0 = top-down
+        self.gripper_cmd = 1.0
+        self._drive()
+        for _ in range(PHYSICS_HZ // 4):  # let objects settle
+            c.stepSimulation()
+
+    def _level_orn(self, yaw: float) -> tuple[float, ...]:
+        """The top-down gripper orientation at `yaw` (gripper z axis pointing down)."""
+        euler = [0, -math.pi, yaw] if self.robot is KUKA else [math.pi, 0, yaw]
+        return self.client.getQuaternionFromEuler(euler)
+
+    def _target_orn(self, yaw: float | None = None, tilt: np.ndarray | None = None) -> tuple[float, ...]:
+        """The level orientation at the yaw target, turned by the tilt target about the gripper's
+        own axes: pitch about its y axis, then roll about its (new) x axis. `yaw`/`tilt` stand
+        in for the current targets (to look at the orientation an action would set)."""
+        roll, pitch = self.tilt_target if tilt is None else tilt
+        c = self.client
+        return c.multiplyTransforms([0, 0, 0], self._level_orn(self.yaw_target if yaw is None else yaw),
+                                    [0, 0, 0], c.getQuaternionFromEuler([roll, pitch, 0]))[1]
+
+    def _tip_offset(self, yaw: float | None = None, tilt: np.ndarray | None = None) -> np.ndarray:
+        """World vector from the ee link to the fingertips' centre at the target orientation."""
+        rot = np.reshape(self.client.getMatrixFromQuaternion(self._target_orn(yaw, tilt)), (3, 3))
+        return rot[:, 2] * self.robot.tcp_drop
+
+    def _lean(self, goal: np.ndarray, phase: int, most: float) -> np.ndarray:
+        """The roll/pitch that leans the fingertips toward the waypoint while the arm travels to
+        it sideways (approach, transport), fading to level as it gets there; level otherwise.
+        The lean is proportional to the distance still to go, up to `most`, and so fades about as
+        fast as the wrist may turn (`MAX_STEP_TILT`) while the arm closes in at its top speed."""
+        if phase not in (0, 4):
+            return np.zeros(2)
+        to_go = (goal - (self.ee_target + self._tip_offset()))[:2]
+        lean = min(most, MAX_STEP_TILT / self.robot.max_step_xyz * float(np.linalg.norm(to_go)))
+        if lean < 1e-6:
+            return np.zeros(2)
+        dx, dy = to_go / np.linalg.norm(to_go)
+        # a turn about the world axis (dy, -dx, 0) swings the down-pointing gripper axis toward
+        # (dx, dy); for small angles it is that axis, in the level gripper frame, times the angle
+        rot = np.reshape(self.client.getMatrixFromQuaternion(self._level_orn(self.yaw_target)), (3, 3))
+        return (rot.T @ np.array([dy, -dx, 0.0]))[:2] * lean
+
+    def _drive(self) -> None:
+        c, r = self.client, self.robot
+        orn = self._target_orn()
+        q = c.calculateInverseKinematics(self.arm, r.ee_link, self.ee_target.tolist(), orn,
+                                         maxNumIterations=50, residualThreshold=1e-4)
+        movable = [i for i in range(c.getNumJoints(self.arm)) if c.getJointInfo(self.arm, i)[2] != pb.JOINT_FIXED]
+        q_by_joint = dict(zip(movable, q))
+        c.setJointMotorControlArray(self.arm, list(r.arm_joints), pb.POSITION_CONTROL,
+                                    targetPositions=[q_by_joint[j] for j in r.arm_joints],
+                                    forces=[r.arm_force] * len(r.arm_joints))
+        fingers = np.array(r.finger_open) * self.gripper_cmd + np.array(r.finger_closed) * (1 - self.gripper_cmd)
+        c.setJointMotorControlArray(self.arm, list(r.finger_joints), pb.POSITION_CONTROL,
+                                    targetPositions=fingers.tolist(), forces=[r.finger_force] * len(fingers))
+
+    # --- observation -----------------------------------------------------------------------
+    def render(self) -> np.ndarray:
+        """The camera's HxWx3 uint8 frame now (rendering does not touch the physics)."""
+        w = h = self.image_size
+        rgba = self.client.getCameraImage(w, h, self.view, self.proj, renderer=pb.ER_TINY_RENDERER,
+                                          flags=pb.ER_NO_SEGMENTATION_MASK)[2]
+        return np.reshape(rgba, (h, w, 4))[:, :, :3]
+
+    def _image(self) -> bytes:
+        return encode_image(self.render())
+
+    def _state(self) -> np.ndarray:
+        c, r = self.client, self.robot
+        js = c.getJointStates(self.arm, list(r.arm_joints))
+        pos, orn = c.getLinkState(self.arm, r.ee_link, computeForwardKinematics=True)[4:6]
+        fingers = c.getJointStates(self.arm, list(r.finger_joints[:2]))
+        opening = abs(fingers[0][0]) + abs(fingers[1][0])
+        return np.array([s[0] for s in js] + [s[1] for s in js] + [s[3] for s in js]
+                        + list(pos) + list(c.getEulerFromQuaternion(orn)) + [opening], dtype=np.float32)
+
+    def _obj_pos(self) -> np.ndarray:
+        return np.array(self.client.getBasePositionAndOrientation(self.obj)[0])
+
+    def state(self) -> np.ndarray:
+        """The measured robot state (`state_names`), as episodes record it."""
+        return self._state()
+
+    def place_error(self) -> float:
+        """The object's horizontal distance to the place target now (m)."""
+        return float(np.linalg.norm(self._obj_pos()[:2] - self.target_xy))
+
+    # --- acting and scoring: shared by the scripted episodes and closed-loop rollouts -----
+    def start_episode(self, rng: np.random.Generator) -> ScriptedPolicy:
+        """Reset the world to the initial conditions of the episode `rng` seeds and return that
+        episode's scripted policy (which holds its per-episode lean and its noise streams).
+        Draws exactly what `run_episode` draws before its first step."""
+        # the wrist's noise and per-episode lean come from a child stream (spawning does not
+        # advance `rng`), so the scene and the xyz noise do not depend on how the wrist tilts
+        tilt_rng = rng.spawn(1)[0]
+        self._build(rng)
+        self._start_z = self._obj_pos()[2]
+        return ScriptedPolicy(self, rng, tilt_rng)
+
+    def apply_action(self, action) -> float:
+        """Play one control step of a raw action [dx, dy, dz, droll, dpitch, dyaw, gripper]: move
+        the end-effector targets by it (xyz in m; roll/pitch about the gripper's own axes and yaw
+        about the vertical, rad), set the gripper command (1 open, 0 closed; in between drives the
+        fingers part way), drive IK there and run the physics for one control period.
+        Returns the object's height above its start (m) afterwards."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (len(ACTION_NAMES),) or not np.isfinite(a).all():
+            raise ValueError(f"action must be {len(ACTION_NAMES)} finite numbers, got {a!r}")
+        self.yaw_target += float(a[5])
+        self.tilt_target = self.tilt_target + a[3:5]
+        self.ee_target = self.ee_target + a[:3]
+        self.gripper_cmd = float(a[6])
+        self._drive()
+        for _ in range(SUBSTEPS):
+            self.client.stepSimulation()
+        return self.lift()
+
+    def lift(self) -> float:
+        """The object's height above where it rested at the episode's start (m)."""
+        return float(self._obj_pos()[2] - self._start_z)
+
+    def outcome(self, lifted_max: float) -> dict:
+        """The scene's success rule: the object held more than `LIFT_SUCCESS_M` above its start
+        at some step; with the final horizontal distance from the object to the place target."""
+        return {"success": bool(lifted_max > LIFT_SUCCESS_M), "lift_m": round(float(lifted_max), 4),
+                "place_error_m": round(self.place_error(), 4)}
+
+    # --- the scripted policy -------------------------------------------------------------
+    def _plan(self, rng: np.random.Generator) -> list[tuple[np.ndarray, float, float, int]]:
+        """Waypoints (tcp xyz, yaw, gripper, min steps to hold) of a pick-and-place."""
+        obj = self._obj_pos()
+        obj_yaw = self.client.getEulerFromQuaternion(self.client.getBasePositionAndOrientation(self.obj)[1])[2]
+        # close the fingers across the object: a bar (kuka) is symmetric under a half turn,
+        # a cube (bridge) under a quarter turn
+        period = math.pi if self.scene == "kuka" else math.pi / 2
+        yaw = self.yaw_target + _wrap(obj_yaw + self.robot.grasp_yaw - self.yaw_target, period)
+        grasp_z = obj[2] - 0.3 * self.obj_half_height
+        above = 0.12
+        tx, ty = self.target_xy
+        place_z = self.surface_z + 2 * self.obj_half_height + 0.04
+        return [
+            (np.array([obj[0], obj[1], grasp_z + above]), yaw, 1.0, 0),
+            (np.array([obj[0], obj[1], grasp_z]), yaw, 1.0, 0),
+            (np.array([obj[0], obj[1], grasp_z]), yaw, 0.0, 4),
+            (np.array([obj[0], obj[1], grasp_z + above]), yaw, 0.0, 0),
+            (np.array([tx, ty, grasp_z + above]), yaw, 0.0, 0),
+            (np.array([tx, ty, place_z]), yaw, 0.0, 0),
+            (np.array([tx, ty, place_z]), yaw, 1.0, 2),
+        ]
+
+    def run_episode(self, rng: np.random.Generator) -> Episode:
+        """One scripted episode, recorded: the observation before each action, then the action."""
+        script = self.start_episode(rng)
+        images, states, actions = [], [], []
+        lifted_max = 0.0
+        while len(actions) < self.max_steps:
+            action = script.next_action()  # computing it leaves the world as it is
+            if action is None:
+                break
+            images.append(self._image())
+            states.append(self._state())
+            actions.append(action.astype(np.float32))
+            lift = self.apply_action(action)
+            if script.phase >= 3 and action[6] == GRIPPER_CLOSED:  # lifting, carrying, lowering
+                lifted_max = max(lifted_max, lift)
+        return Episode(
+            images=images,
+            state=np.stack(states),
+            action=np.stack(actions),
+            instruction="pick up the block and drop it in the tray" if self.scene == "kuka"
+            else "put the cube on the disc",
+            source_split="train",
+            info={**self.outcome(lifted_max), "completed_plan": script.done},
+        )
+
+    def run_policy(self, rng: np.random.Generator, policy: Callable | None = None, *,
+                   images: bool = True, keep_frames: bool = False) -> Rollout:
+        """Closed loop from the initial conditions of the episode `rng` seeds (give it
+        `episode_rng(seed, index)` for fetch's episode `index`), for at most `max_steps` steps.
+
+        `policy(rgb, state)` gets the frame as fetch records it (JPEG-encoded and decoded,
+        HxWx3 uint8; None when `images` is False, which skips rendering) and the measured state,
+        and returns a raw action (7,) for `apply_action`, or None to stop early. `policy=None`
+        plays the scripted policy, which stops when its plan is done.
+        A step's lift counts toward success while the gripper command is closed (< 0.5).
+        `keep_frames` keeps each observed frame and one after the last step."""
+        batch = None if policy is None else (lambda which, rgbs, states: [policy(rgbs[0], states[0])])
+        return run_lockstep([self], [rng], batch, images=images, keep_frames=[keep_frames])[0]
+
+
+def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: Callable | None = None, *,
+                 images: bool | list[bool] = True, keep_frames: list[bool] | None = None) -> list[Rollout]:
+    """`Scene.run_policy` for several episodes at once, one scene (PyBullet world) each, stepped
+    together so that a policy can act on all of them in one batch: `policy(which, rgbs, states)`
+    gets the indices (into `scenes`) of the episodes still running and their observations, and
+    returns one action (or None: that episode stops) for each. Each episode's outcome is what
+    `run_policy` on its own gives with the same actions. `policy=None`: each scene's scripted
+    policy. `images` (one for all, or one per scene): whether that episode's frames are rendered
+    for the policy (its rgb is None otherwise)."""
+    if len(scenes) != len(rngs) or len({id(s) for s in scenes}) != len(scenes):
+        raise ValueError("one distinct scene per episode")
+    keep = list(keep_frames) if keep_frames is not None else [False] * len(scenes)
+    render = list(images) if isinstance(images, (list, tuple)) else [bool(images)] * len(scenes)
+    if len(keep) != len(scenes) or len(render) != len(scenes):
+        raise ValueError("images and keep_frames need one entry per scene")
+    loops = [_ClosedLoop(scene, rng, k) for scene, rng, k in zip(scenes, rngs, keep)]
+    active = list(range(len(loops)))
+    while active:
+        observed = [loops[i].observe(render[i]) for i in active]
+        rgbs, states = [o[0] for o in observed], [o[1] for o in observed]
+        if policy is None:
+            actions = [loops[i].script(rgb, state) for i, rgb, state in zip(active, rgbs, states)]
+        else:
+            actions = list(policy(list(active), rgbs, states))
+            if len(actions) != len(active):
+                raise ValueError(f"the policy gave {len(actions)} actions for {len(active)} episodes")
+        for i, action in zip(active, actions):
+            loops[i].act(action)
+        active = [i for i in active if not loops[i].finished]
+    return [loop.result(scripted=policy is None) for loop in loops]
+
+
+class _ClosedLoop:
+    """One closed-loop episode on its scene: observations, actions through `apply_action`, and
+    the scene's success rule, with a step's lift counting while the gripper command is closed."""
+
+    def __init__(self, scene: Scene, rng: np.random.Generator, keep_frames: bool):
+        self.scene, self.keep_frames = scene, keep_frames
+        self.script = scene.start_episode(rng)
+        self.frames, self.actions = [], []
+        self.lifted_max, self.lift_step = 0.0, None
+        self.finished = scene.max_steps <= 0
+        self._rgb = None
+
+    def observe(self, images: bool) -> tuple[np.ndarray | None, np.ndarray]:
+        s = self.scene
+        self._rgb = decode_image(s._image()) if images or self.keep_frames else None
+        return (self._rgb if images else None), s._state()
+
+    def act(self, action) -> None:
+        if action is None:
+            self.finished = True
+            return
+        if self.keep_frames:
+            self.frames.append(self._rgb)
+        action = np.asarray(action, dtype=np.float64)
+        self.actions.append(action.astype(np.float32))
+        lift = self.scene.apply_action(action)
+        if self.scene.gripper_cmd < 0.5:
+            self.lifted_max = max(self.lifted_max, lift)
+            if self.lift_step is None and lift > LIFT_SUCCESS_M:
+                self.lift_step = len(self.actions)
+        self.finished = len(self.actions) >= self.scene.max_steps
+
+    def result(self, scripted: bool) -> Rollout:
+        s = self.scene
+        if self.keep_frames:
+            self.frames.append(decode_image(s._image()))
+        info = s.outcome(self.lifted_max)
+        return Rollout(success=info["success"], lift_m=info["lift_m"], place_error_m=info["place_error_m"],
+                       steps=len(self.actions), steps_to_lift=self.lift_step,
+                       action=np.stack(self.actions) if self.actions else np.zeros((0, len(ACTION_NAMES)), np.float32),
+                       frames=self.frames, completed_plan=self.script.done if scripted else None)
+
+
+@dataclass
+class Rollout:
+    """One closed-loop episode's outcome (`Scene.run_policy`)."""
+
+    success: bool  # the scene's rule: the held object rose more than LIFT_SUCCESS_M
+    lift_m: float  # the most it rose while the gripper was closed
+    place_error_m: float  # final horizontal distance from the object to the place target
+    steps: int  # actions played
+    steps_to_lift: int | None  # actions played when it first rose more than LIFT_SUCCESS_M
+    action: np.ndarray  # (steps, 7) float32, as played
+    frames: list = field(default_factory=list)  # with keep_frames: observed frames and the last
+    completed_plan: bool | None = None  # the scripted policy only
+
+
+class ScriptedPolicy:
+    """The scene's scripted noisy pick-and-place for one episode (made by `Scene.start_episode`):
+    waypoints through `Scene._plan`, a per-episode lean, xyz noise from the episode's stream
+    and wrist noise from its child stream. `next_action()` gives the next raw action (float64)
+    or None when the plan is done; call it once per step, before `apply_action`."""
+
+    def __init__(self, scene: Scene, rng: np.random.Generator, tilt_rng: np.random.Generator):
+        self.scene, self.rng, self.tilt_rng = scene, rng, tilt_rng
+        self.plan = scene._plan(rng)
+        self.most_lean = TILT_MAX * float(tilt_rng.uniform(0.8, 1.2))  # this operator's habit
+        self.phase, self.held = 0, 0
+        self._acted = False
+
+    @property
+    def done(self) -> bool:
+        return self.phase >= len(self.plan)
+
+    def _advance(self) -> None:
+        """After a step: hold at the waypoint reached, or move on to the next."""
+        s = self.scene
+        goal, yaw, _, hold = self.plan[self.phase]
+        reached = (np.linalg.norm(goal - s._tip_offset() - s.ee_target) < 0.01
+                   and abs(yaw - s.yaw_target) < 0.02
+                   and np.abs(s._lean(goal, self.phase, self.most_lean) - s.tilt_target).max() < MAX_STEP_TILT)
+        self.held = self.held + 1 if reached else 0
+        if reached and self.held > hold:
+            self.phase, self.held = self.phase + 1, 0
+
+    def next_action(self) -> np.ndarray | None:
+        if self._acted:
+            self._advance()
+        if self.done:
+            return None
+        s = self.scene
+        goal, yaw, grip, _ = self.plan[self.phase]
+        step = s.robot.max_step_xyz
+        # the wrist's noise stops within 1 cm of a waypoint, so the fingers close and open level
+        moving = bool(np.linalg.norm(goal - s.ee_target - s._tip_offset()) > 0.01)
+        dyaw = float(np.clip(yaw - s.yaw_target, -MAX_STEP_YAW, MAX_STEP_YAW))
+        lean = s._lean(goal, self.phase, self.most_lean)
+        dtilt = np.clip(lean - s.tilt_target, -MAX_STEP_TILT, MAX_STEP_TILT)
+        dtilt = dtilt + self.tilt_rng.normal(0, s.noise * MAX_STEP_TILT, 2) * moving
+        # xyz chases the fingertips' goal at the new orientation, so leaning the wrist
+        # does not swing the fingertips off their path
+        yaw_next, tilt_next = s.yaw_target + dyaw, s.tilt_target + dtilt
+        delta = np.clip(goal - s._tip_offset(yaw_next, tilt_next) - s.ee_target, -step, step)
+        delta = delta + self.rng.normal(0, s.noise * step, 3) * (np.abs(delta) > 1e-3).any()
+        self._acted = True
+        return np.array([*delta, *dtilt, dyaw, grip], dtype=np.float64)
+
+    def __call__(self, rgb, state) -> np.ndarray | None:
+        return self.next_action()
+
+def _wrap(angle: float, period: float) -> float:
+    """The equivalent turn of smallest size, for an object symmetric under `period`."""
+    return (angle + period / 2) % period - period / 2
+
+
+def episode_rng(seed: int, index: int) -> np.random.Generator:
+    """The stream that seeds episode `index` of a sim dataset with `seed`."""
+    return np.random.default_rng([seed, index])
+
+
+def source_id(scene: str, seed: int, index: int) -> str:
+    return f"{scene}-{seed}-{index}"
+
+
+def parse_source_id(sid: str) -> tuple[str, int, int]:
+    """(scene, seed, index) of a sim episode's `source_id`."""
+    scene, seed, index = sid.rsplit("-", 2)
+    return scene, int(seed), int(index)
