@@ -72,7 +72,7 @@ def startup(project: Path, repeats: int = 3) -> dict:
 OUTPUTS = ("dvc.lock", "metrics", "plots", "dvclive")  # what a revision commits of its outputs
 
 
-def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None) -> dict:
+def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None, after: list[str] = ()) -> dict:
     with tempfile.TemporaryDirectory(prefix="dmlram-bench-") as tmp:
         clone = Path(tmp) / "project"
         subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
@@ -94,8 +94,23 @@ def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None) -
                 source, target = clone / name, outputs / name
                 shutil.rmtree(target, ignore_errors=True)
                 (shutil.copytree if source.is_dir() else shutil.copy2)(source, target)
-        return {"wall_s": round(wall, 1), "command": " ".join(Path(c).name for c in cmd), "fresh_home": home is not None,
-                "stages": stage_timings(clone)}
+        result = {"wall_s": round(wall, 1), "command": " ".join(Path(c).name for c in cmd),
+                  "fresh_home": home is not None, "stages": stage_timings(clone)}
+        if after:  # as a user after `make repro` on a clone: the results committed, then each command
+            commit = "git add -A && git -c user.name=bench -c user.email=bench@localhost commit -qm 'cold run'"
+            subprocess.run(commit, shell=True, cwd=clone, env=env(clone, home), check=True, capture_output=True)
+            result["after"] = [timed(command, clone, env(clone, home)) for command in after]
+        return result
+
+
+def timed(command: str, project: Path, environ: dict) -> dict:
+    """Wall seconds of a shell command in the project, the stages it ran and its output's length."""
+    start = time.perf_counter()
+    run = subprocess.run(command, shell=True, cwd=project, env=environ, capture_output=True, text=True)
+    wall = round(time.perf_counter() - start, 1)
+    ran = sorted(set(re.findall(r"Running stage '([^']+)'", run.stdout + run.stderr)))
+    return {"command": command, "wall_s": wall, "returncode": run.returncode, "stages_run": ran,
+            "stdout_lines": len(run.stdout.strip().splitlines()), "stdout": run.stdout[-6000:]}
 
 
 def stage_timings(project: Path) -> dict:
@@ -120,6 +135,9 @@ def main() -> None:
     parser.add_argument("--project", type=Path, default=ROOT)
     parser.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "repro.json")
     parser.add_argument("--outputs", type=Path, help="copy the run's dvc.lock, metrics/, plots/ and dvclive/ here")
+    parser.add_argument("--after", action="append", default=[], metavar="CMD",
+                        help="then, with the results committed, time this command (repeatable), e.g. "
+                             "'dvc exp run -S image.backbone=vit'")
     args = parser.parse_args()
     result = {"cpu": cpu_name(), "rev": args.rev}
     print(f"CPU: {result['cpu']}")
@@ -129,7 +147,7 @@ def main() -> None:
         for stage, seconds in result["startup_s"].items():
             print(f"  {stage:16s} {seconds:9.2f}s")
     else:
-        result.update(cold_repro(args.rev, args.keep_home, args.outputs))
+        result.update(cold_repro(args.rev, args.keep_home, args.outputs, args.after))
         total = sum(t.get("total_s", 0) for t in result["stages"].values())
         result["stages_sum_s"] = round(total, 1)
         print(f"cold dvc repro: {result['wall_s']} s wall, {total:.1f} s inside the stages ({result['command']}, "
@@ -139,6 +157,9 @@ def main() -> None:
         print(f"  {'stage':40s} {'fixed cost':>10s} {'total':>8s}")
         for stage, t in result["stages"].items():
             print(f"  {stage:40s} {t.get('startup_s', float('nan')):9.2f}s {t.get('total_s', float('nan')):7.1f}s")
+        for done in result.get("after", []):
+            print(f"then `{done['command']}`: {done['wall_s']} s (exit {done['returncode']}), "
+                  f"{len(done['stages_run'])} stage(s) ran: {', '.join(done['stages_run'])}; {done['stdout_lines']} lines out")
         fixed = [t["startup_s"] for t in result["stages"].values() if "startup_s" in t]
         if fixed:
             print(f"  fixed cost per stage: median {statistics.median(fixed):.2f} s, max {max(fixed):.2f} s, "

@@ -86,3 +86,27 @@ def test_saved_beside_its_class_and_loaded_back(cls, tmp_path):
     assert info == {"note": "x"} and back.config == net.config
     for (k, v), (k2, v2) in zip(net.state_dict().items(), back.state_dict().items()):
         assert k == k2 and torch.equal(v, v2)
+
+
+def test_saving_the_same_models_twice_gives_the_same_bytes(tmp_path):
+    """DVC compares hashes: a model saved again unchanged must be the same file (safetensors
+    writes its metadata in hash order, skops stamps its zip with the time)."""
+    import time
+
+    import numpy as np
+    from sklearn.ensemble import RandomForestRegressor
+
+    from dmlram.models.state import load_estimator, save_estimator
+
+    torch.manual_seed(0)
+    net = HybridFusionNet(dim=8, state_dim=5, action_dim=7, channels=3, kernel_size=3, projection=2).eval()
+    forest = RandomForestRegressor(n_estimators=3, random_state=0).fit(np.random.rand(20, 4), np.random.rand(20, 2))
+    for k in range(4):
+        net.save(tmp_path / f"net{k}.safetensors", {"note": "x", "epochs": [1, 2]})
+    save_estimator(forest, tmp_path / "a.skops")
+    time.sleep(2.1)  # zip timestamps have a 2 s resolution
+    save_estimator(forest, tmp_path / "b.skops")
+    assert len({(tmp_path / f"net{k}.safetensors").read_bytes() for k in range(4)}) == 1
+    assert (tmp_path / "a.skops").read_bytes() == (tmp_path / "b.skops").read_bytes()
+    x = np.random.rand(5, 4)
+    assert np.array_equal(load_estimator(tmp_path / "a.skops").predict(x), forest.predict(x))

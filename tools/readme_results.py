@@ -25,6 +25,12 @@ def diff(block: dict) -> str:
     return f"{block['mse_diff']:+.3f} [{block['lo']:+.3f}, {block['hi']:+.3f}]"
 
 
+def paired(block: dict) -> str:
+    """A paired difference of metrics.json, with the smallest one this run could detect."""
+    lo, hi = block["ci95"]
+    return f"{block['mse_difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] (detectable: {block['detectable_80']:.3f})"
+
+
 def weights(metrics: dict, backbone: str) -> str:
     return "ImageNet" if metrics["weights"][backbone] == "imagenet" else "random weights"
 
@@ -47,16 +53,27 @@ def table(root: Path = ROOT) -> str:
         m, s = metrics[d], summary[d]
         rollouts = json.loads((root / f"metrics/rollouts/{d}.json").read_text())[d]
         add("test episodes (windows)", f"{m['test']['episodes']} ({m['test']['rows']})")
-        for name in ("mean", "previous_action"):
+        for name in m["baseline"]:
             add(f"baseline: {name.replace('_', ' ')}", interval(m["baseline"][name]))
         image = best(m["image"])
         add("best image model", f"{image} ({weights(m, image)}): {interval(m['image'][image])}")
         add(f"state: {regressor}", interval(m["state"][regressor]))
         add(f"**headline {summary['headline']}** ({backbone}: {weights(m, backbone)})", f"**{interval(m['fusion'][summary['headline']])}**")
         add("headline: test MSE's standard deviation over the seeds", f"{s['headline']['mse_seed_sd']:.3f}")
-        add(f"headline minus {s['headline_vs_input']['vs']} (paired)", diff(s["headline_vs_input"]))
+        head = m["headline"]
+        add("headline minus its better input model (paired; smallest difference detectable at 80% power)",
+            f"{head['vs_best_input']['model']}: {paired(head['vs_best_input'])}")
+        if "vs_stacker" in head:
+            add("headline minus stack_state, the late CNN without the image input (is the gain multimodal?)",
+                paired(head["vs_stacker"]))
+        fused = m["fusion"][summary["headline"]]
+        if "gripper" in fused:
+            g = fused["gripper"]
+            add("headline: motion MSE (6 dims) / gripper balanced accuracy",
+                f"{fused['motion']['mse']:.3f} / {g['balanced_accuracy']:.3f} [{g['balanced_accuracy_ci95'][0]:.3f}, "
+                f"{g['balanced_accuracy_ci95'][1]:.3f}]")
         pair = best(m["fusion"])
-        add("best pair", f"{pair}: {interval(m['fusion'][pair])}")
+        add("best pair", f"{pair} ({weights(m, pair.split('+')[0])}): {interval(m['fusion'][pair])}")
         ablation = m.get("pretraining", {}).get(backbone, {}).get("image")
         if ablation:
             lo, hi = ablation["ci95"]
@@ -69,9 +86,11 @@ def table(root: Path = ROOT) -> str:
                 continue
             add(f"closed loop, {label}: successes of scripted / headline / image only / state only / mean action",
                 " / ".join(str(block[p]["successes"]) for p in policies) + f" of {block['headline']['episodes']}")
-            paired = block["headline"].get("paired", {}).get("vs_state_only")
-            if paired:
-                add(f"closed loop, {label}: headline vs state only, McNemar exact p", f"{paired['mcnemar_exact_p']:.2f}")
+            mc = block["headline"].get("paired", {}).get("vs_state_only")
+            if mc:
+                power = (f"; power at this effect {mc['power_at_observed']:.2f}, 80% needs "
+                         f"{mc['conditions_for_80pct_power'] or '> 2000'} conditions" if "power_at_observed" in mc else "")
+                add(f"closed loop, {label}: headline vs state only, McNemar exact p", f"{mc['mcnemar_exact_p']:.2f}{power}")
     seeds = m["fusion"][summary["headline"]]["seeds"]["replicates"]
     lines = [f"| test MSE (standardised actions), mean over {seeds} training seeds, 95% interval over test episodes "
              f"and seeds | {' | '.join(datasets)} |",

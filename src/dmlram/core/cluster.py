@@ -9,10 +9,10 @@ with that cluster's own token as Ray finds it (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PA
 so each stage connects in about a second instead of starting Ray itself (~8 s on 2 cores).
 Tasks get absolute paths: a worker's working directory is not the project's.
 
-Token authentication (Ray's default since 2.59 for local clusters, 2.61 for all): `ray start`
-does not create a token, so a private head generates one of its own, keeps it in its temp dir
-(mode 0600) and hands it to its clients through Ray's documented variables RAY_AUTH_MODE and
-RAY_AUTH_TOKEN_PATH (`Head.env`). It never reads or writes the user's ~/.ray.
+Token authentication (Ray's default since 2.59 for local clusters, 2.61 for all): a private head
+generates a token of its own, keeps it in its temp dir (mode 0600) and hands it to its clients
+through Ray's documented variables RAY_AUTH_MODE and RAY_AUTH_TOKEN_PATH (`Head.env`). It never
+reads or writes the user's ~/.ray.
 """
 
 from __future__ import annotations

@@ -75,13 +75,52 @@ TRUSTED_TYPES = ("sklearn.tree._tree.Tree",)
 
 
 def save_estimator(model, path) -> None:
-    """A fitted estimator as a skops file: no pickle, so loading it runs no code from it."""
+    """A fitted estimator as a skops file: no pickle, so loading it runs no code from it. The same
+    model is written as the same bytes (DVC then sees that nothing changed): `canonical_skops`."""
     import skops.io as sio
 
     from dmlram.core.atomic import atomic_path
 
     with atomic_path(path) as tmp:
-        tmp.write_bytes(sio.dumps(model))
+        tmp.write_bytes(canonical_skops(sio.dumps(model)))
+
+
+def canonical_skops(data: bytes) -> bytes:
+    """A skops file rewritten so that it depends on the model alone: skops names each array's
+    file, and marks each shared object, by the object's memory address (`id`), and stamps the
+    zip with the time of writing. Here the ids and file names are numbered in the order they first
+    appear, and every entry gets one fixed time; `skops.io.loads` reads the result as it was."""
+    import io
+    import json
+    import zipfile
+
+    with zipfile.ZipFile(io.BytesIO(data)) as written:
+        entries = {e.filename: (e, written.read(e)) for e in written.infolist()}
+    schema = json.loads(entries["schema.json"][1])
+    ids: dict = {}
+    files: dict = {}
+
+    def renumber(node) -> None:
+        if isinstance(node, dict):
+            if "__id__" in node:
+                node["__id__"] = ids.setdefault(node["__id__"], len(ids) + 1)
+            name = node.get("file")
+            if isinstance(name, str) and name in entries:
+                node["file"] = files.setdefault(name, f"{len(files) + 1}{Path(name).suffix}")
+            for value in node.values():
+                renumber(value)
+        elif isinstance(node, list):
+            for value in node:
+                renumber(value)
+
+    renumber(schema)
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as rewritten:
+        for name, (entry, content) in entries.items():
+            stamped = zipfile.ZipInfo(files.get(name, name), date_time=(1980, 1, 1, 0, 0, 0))
+            stamped.compress_type, stamped.external_attr = entry.compress_type, entry.external_attr
+            rewritten.writestr(stamped, json.dumps(schema).encode() if name == "schema.json" else content)
+    return out.getvalue()
 
 
 def load_estimator(path):

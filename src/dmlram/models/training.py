@@ -11,12 +11,16 @@ import numpy as np
 import torch
 from torch import nn
 
+HEADER_KEY = "dmlram"  # the one metadata key of a saved module's safetensors header
+
 
 class SavedModule(nn.Module):
     """A module that saves beside itself what rebuilds it: `self.config` (its constructor's
     keyword arguments), its weights, and a description (`info`) in one safetensors file (the
     config and info as JSON in its header); `load` returns (module in eval mode, info). No
-    pickle: loading a file runs no code from it."""
+    pickle: loading a file runs no code from it. The header holds one metadata key: safetensors
+    writes its metadata map in hash order, so several keys would give other bytes on each save
+    (and DVC would see a changed model where none changed)."""
 
     config: dict
     FORMAT = "dmlram.module/1"
@@ -29,9 +33,9 @@ class SavedModule(nn.Module):
         from dmlram.core.atomic import atomic_path
 
         tensors = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
-        header = {"format": self.FORMAT, "config": json.dumps(self.config), "info": json.dumps(info or {})}
+        header = json.dumps({"format": self.FORMAT, "config": self.config, "info": info or {}})
         with atomic_path(path) as tmp:
-            save_file(tensors, str(tmp), metadata=header)
+            save_file(tensors, str(tmp), metadata={HEADER_KEY: header})
 
     @classmethod
     def load(cls, path):
@@ -43,15 +47,15 @@ class SavedModule(nn.Module):
 
         try:
             with safe_open(str(path), framework="pt") as f:
-                header = f.metadata() or {}
+                header = json.loads((f.metadata() or {}).get(HEADER_KEY, "{}"))
                 state = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no items()
-        except (SafetensorError, OSError) as exc:
+        except (SafetensorError, OSError, ValueError) as exc:
             raise ContractError(f"{path}: not a model file this project wrote ({exc}); run `dvc repro`") from exc
         if header.get("format") != cls.FORMAT:
             raise ContractError(f"{path}: format {header.get('format')!r}, expected {cls.FORMAT!r}; run `dvc repro` to rewrite it")
-        model = cls(**json.loads(header["config"]))
+        model = cls(**header["config"])
         model.load_state_dict(state)
-        return model.eval(), json.loads(header["info"])
+        return model.eval(), header["info"]
 
 
 def robust_standardiser(store, windows, rows: np.ndarray, last_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:

@@ -144,6 +144,24 @@ def panda_urdf() -> str:
     return path
 
 
+def _connect_quietly() -> BulletClient:
+    """A DIRECT (headless) PyBullet connection. pybullet's C library prints `argv[0]=` to the
+    process's standard output on every connection (a rollout makes hundreds): its file descriptor
+    points at /dev/null while it connects."""
+    import os
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+        return BulletClient(connection_mode=pb.DIRECT)
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def state_names(robot: Robot) -> list[str]:
     joints = [f"j{i}" for i in range(len(robot.arm_joints))]
     return (
@@ -163,7 +181,7 @@ class Scene:
         self.image_size = image_size
         self.max_steps = max_steps
         self.noise = action_noise
-        self.client = BulletClient(connection_mode=pb.DIRECT)
+        self.client = _connect_quietly()
         self.client.setAdditionalSearchPath(pybullet_data.getDataPath())
 
     def close(self) -> None:
