@@ -110,7 +110,8 @@ def timed(command: str, project: Path, environ: dict) -> dict:
     wall = round(time.perf_counter() - start, 1)
     ran = sorted(set(re.findall(r"Running stage '([^']+)'", run.stdout + run.stderr)))
     return {"command": command, "wall_s": wall, "returncode": run.returncode, "stages_run": ran,
-            "stdout_lines": len(run.stdout.strip().splitlines()), "stdout": run.stdout[-6000:]}
+            "stdout_lines": len(run.stdout.strip().splitlines()), "stdout": run.stdout[-6000:],
+            "stderr": run.stderr[-3000:]}
 
 
 def stage_timings(project: Path) -> dict:
