@@ -38,7 +38,10 @@ def env(project: Path, home: Path | None = None) -> dict:
     base = {k: v for k, v in os.environ.items() if not k.startswith("RAY_") and k != "DMLRAM_ENGINE"}
     fresh = {"HOME": str(home), "XDG_CACHE_HOME": str(home / ".cache"), "XDG_CONFIG_HOME": str(home / ".config"),
              "DVC_SITE_CACHE_DIR": str(home / ".cache" / "dvc-site"),
-             "TORCHINDUCTOR_CACHE_DIR": str(home / ".cache" / "inductor")} if home else {}
+             "TORCHINDUCTOR_CACHE_DIR": str(home / ".cache" / "inductor"),
+             # an empty HOME has no git identity, which `dvc exp run` needs for its commits
+             **{f"GIT_{who}_{what}": value for who in ("AUTHOR", "COMMITTER")
+                for what, value in (("NAME", "bench"), ("EMAIL", "bench@localhost"))}} if home else {}
     return {**base, **fresh, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}", "DVC_NO_ANALYTICS": "1",
             "PYTHONPATH": str(project / "src")}  # the clone's own code, not the editable install's
 
@@ -97,7 +100,7 @@ def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None, a
         result = {"wall_s": round(wall, 1), "command": " ".join(Path(c).name for c in cmd),
                   "fresh_home": home is not None, "stages": stage_timings(clone)}
         if after:  # as a user after `make repro` on a clone: the results committed, then each command
-            commit = "git add -A && git -c user.name=bench -c user.email=bench@localhost commit -qm 'cold run'"
+            commit = "git add -A && git commit -qm 'cold run'"
             subprocess.run(commit, shell=True, cwd=clone, env=env(clone, home), check=True, capture_output=True)
             result["after"] = [timed(command, clone, env(clone, home)) for command in after]
         return result
