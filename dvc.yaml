@@ -216,6 +216,8 @@ stages:
       - data/preds
       - data/fusion
       - data/strategies
+      # the closed loop's results, for tables.md's closed-loop table (rollout@D writes them)
+      - metrics/rollouts
     params:
       - seed
       - seeds

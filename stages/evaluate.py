@@ -1,6 +1,8 @@
 """evaluate: metrics/metrics.json (every model, in full), metrics/summary.json (the compact
 top-level DVC metrics) and metrics/tables.md (the paper's tables beside ours)."""
 
+import json
+
 from dmlram.core import layout
 from dmlram.core.atomic import write_json, write_text
 from dmlram.core.cli import stage_main, stage_setup
@@ -58,7 +60,9 @@ def main() -> None:
         twins[d] = paper_counterpart(read_meta(layout.raw_dir(d)))
     write_json(layout.METRICS_FULL, metrics)
     write_json(layout.SUMMARY, summary)
-    write_text(layout.TABLES, tables_markdown(metrics, twins, paper))
+    rollouts = {d: json.loads(layout.rollouts_path(d).read_text())[d] for d in params.datasets
+                if layout.rollouts_path(d).is_file()}
+    write_text(layout.TABLES, tables_markdown(metrics, twins, paper, rollouts))
 
 
 if __name__ == "__main__":

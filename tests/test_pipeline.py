@@ -118,7 +118,11 @@ def test_repro_writes_every_output(project):
         # the stacking control: what the image adds beyond re-weighting the state model's prediction
         stacker = m["headline"]["vs_stacker"]
         assert stacker["model"] == "stack_state" and stacker["ci95"][0] <= stacker["mse_difference"] <= stacker["ci95"][1]
-        assert "headline minus stack_state" in (repo / "metrics/tables.md").read_text()
+        tables = (repo / "metrics/tables.md").read_text()
+        assert "headline minus stack_state" in tables
+        # the closed loop in tables.md too, each comparison with its power
+        closed = tables.split("### The closed loop", 1)[1].split("###", 1)[0]
+        assert "| fresh conditions | headline |" in closed and "power at the effect" in closed
         assert m["strategy_comparison"]["late"]["vs_late"]["mse_difference"] == 0
         assert (repo / "plots" / d / "fig5_fusion_strategies.png").stat().st_size > 1000
     import pyarrow.parquet as pq

@@ -211,7 +211,10 @@ def _fmt(x: float) -> str:
     return f"{x:.4g}"
 
 
-def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) -> str:
+def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict, rollouts: dict | None = None) -> str:
+    """tables.md: per dataset the paper's tables with ours beside them, the headline's paired
+    differences, the gripper and motion table, the ablations, and (with `rollouts`: each
+    dataset's metrics/rollouts/D.json) the closed loop with the power of each comparison."""
     lines = [
         "# DML-RAM tables: ours beside the paper's",
         "",
@@ -263,6 +266,8 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict) ->
             lines.append("")
         lines += headline_markdown(result)
         lines += decision_markdown(result)
+        if rollouts is not None:
+            lines += closed_loop_markdown(rollouts.get(dataset))
         lines += pretraining_markdown(result.get("pretraining", {}))
         lines += strategies_markdown(result)
         dims = result.get("action_dims")
@@ -289,6 +294,33 @@ def headline_markdown(result: dict) -> list[str]:
         c = h[key]
         lines.append(f"| headline minus {c[label]} | {_fmt(c['mse_difference'])} | {_ci(c['ci95'])} | "
                      f"{_fmt(c['detectable_80'])} |")
+    return lines + [""]
+
+
+def closed_loop_markdown(rollouts: dict | None) -> list[str]:
+    """Success per policy and set of initial conditions, and the headline's McNemar comparisons
+    with their power at the effect observed and the conditions 80% power would need."""
+    lines = ["### The closed loop", ""]
+    if not rollouts or not rollouts.get("sets"):
+        return lines + [(rollouts or {}).get("reason", "No closed-loop rollouts for this dataset."), ""]
+    lines += ["Successes (95% Wilson interval) from the same initial conditions for every policy; the headline",
+              "paired with each single model by McNemar's exact test, with its power at the effect observed",
+              "(the chance this many conditions show an effect that large) and the conditions 80% power needs",
+              "(`rollout.fresh_conditions` raises the fresh ones).", "",
+              "| conditions | policy | successes | 95% CI |", "|---|---|---|---|"]
+    for key in rollouts["sets"]:
+        for name, block in rollouts[key].items():
+            lo, hi = block["success_ci95"]
+            lines.append(f"| {key.replace('_', ' ')} | {name} | {block['successes']} of {block['episodes']} | "
+                         f"[{lo:.2f}, {hi:.2f}] |")
+    lines += ["", "| conditions | comparison | only headline / only other | McNemar p | power at the effect | "
+                  "conditions for 80% |", "|---|---|---|---|---|---|"]
+    for key in rollouts["sets"]:
+        for other, c in rollouts[key].get("headline", {}).get("paired", {}).items():
+            power = f"{c['power_at_observed']:.2f}" if "power_at_observed" in c else "- (no difference)"
+            needed = c.get("conditions_for_80pct_power") or ("> 2000" if "power_at_observed" in c else "-")
+            lines.append(f"| {key.replace('_', ' ')} | headline {other.replace('_', ' ')} | {c['only_first']} / "
+                         f"{c['only_second']} | {c['mcnemar_exact_p']:.3f} | {power} | {needed} |")
     return lines + [""]
 
 
