@@ -224,13 +224,15 @@ def private_head(cpus: int | None = None) -> Iterator[Head]:
     env.update({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token_path), "RAY_USAGE_STATS_ENABLED": "0",
                 **LOOPBACK_ENV})
     cmd = [sys.executable, "-c", "from dmlram.core.cluster import hold_head; hold_head()", str(temp_dir), str(cpus or 0)]
-    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env, start_new_session=True)
+    log_path = temp_dir / "head.log"  # a file, not a pipe: nobody reads the head's stderr while it runs
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True,
+                                env=env, start_new_session=True)
     address = proc.stdout.readline().strip()
     head = Head(address, token_path, proc.pid)
     try:
         if proc.poll() is not None or not address:
-            raise RuntimeError(f"the private Ray head did not start:\n{proc.stderr.read()[-2000:]}")
+            raise RuntimeError(f"the private Ray head did not start:\n{log_path.read_text()[-2000:]}")
         yield head
     finally:
         with contextlib.suppress(OSError):

@@ -32,6 +32,10 @@ from dmlram.core.errors import ContractError
 
 META_KEY = b"dmlram.meta"
 COLUMNS = ("episode", "step", "image", "state", "action", "instruction", "source_split")
+# The gripper action dimension is a command, 1 open and 0 closed (the Bridge convention): a
+# predicted value at or above the threshold opens it, as the rollouts play it and evaluate scores it.
+GRIPPER = "gripper"
+GRIPPER_THRESHOLD = 0.5
 
 
 def steps_schema(state_dim: int, action_dim: int) -> pa.Schema:

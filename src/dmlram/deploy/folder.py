@@ -17,6 +17,8 @@ MANIFEST = layout.POLICY_MANIFEST
 FORMAT_VERSION = 2
 FILES = layout.POLICY_FILES
 MODEL_KEYS = ("image_head", "state_model", "fusion")
+
+
 def write_folder(folder, write_model, norm: dict, manifest: dict) -> dict:
     """The folder, atomically: write_model(key, path) for each model, then norm and manifest."""
     manifest = {**manifest, "format_version": FORMAT_VERSION, "files": FILES}

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dmlram.data.contract import GRIPPER, GRIPPER_THRESHOLD
+
 
 def _per_episode(err: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sums of squared and absolute errors (over rows and dims) and row counts, per episode."""
@@ -99,8 +101,6 @@ def _replicate_errors(pred, target, episodes):
     return errs, np.stack([s[0] for s in sums]), np.stack([s[1] for s in sums]), sums[0][2], mse
 
 
-GRIPPER = "gripper"  # the action dimension that is a decision (1 open, 0 closed), where a dataset has it
-GRIPPER_THRESHOLD = 0.5  # a predicted raw gripper value >= this is open, as the rollouts play it
 
 
 def _two_level(per_episode: np.ndarray, n: np.ndarray, draws: Draws) -> np.ndarray:

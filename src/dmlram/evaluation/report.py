@@ -55,13 +55,10 @@ def knn_state(train, val, windows) -> np.ndarray:
 
     history = windows.norm["state_history"]
     x_train, x_val = state_features(train.state, history), state_features(val.state, history)
-    scores = {}
-    for k in (k for k in KNN_CHOICES if k <= len(x_train)):
-        fitted = KNeighborsRegressor(n_neighbors=k).fit(x_train, train.target)
-        scores[k] = float(((fitted.predict(x_val) - val.target) ** 2).mean())
-    best = min(scores, key=scores.get)
-    fitted = KNeighborsRegressor(n_neighbors=best).fit(x_train, train.target)
-    return fitted.predict(state_features(windows.state, history)).astype(np.float32)
+    fitted = {k: KNeighborsRegressor(n_neighbors=k).fit(x_train, train.target) for k in KNN_CHOICES if k <= len(x_train)}
+    val_mse = {k: float(((model.predict(x_val) - val.target) ** 2).mean()) for k, model in fitted.items()}
+    best = min(val_mse, key=val_mse.get)
+    return fitted[best].predict(state_features(windows.state, history)).astype(np.float32)
 
 
 def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline: tuple[str, str],

@@ -7,11 +7,13 @@ import time
 
 from dmlram.analysis.rollout.conditions import FRESH_OFFSET, InitialCondition, fresh_conditions, held_out_episodes
 from dmlram.analysis.rollout.figures import plot_rollouts
-from dmlram.analysis.rollout.policies import GRIPPER_THRESHOLD, POLICIES, Together, load_policies
+from dmlram.analysis.rollout.policies import POLICIES, Together
 from dmlram.analysis.rollout.stats import check_scripted, mcnemar, summarize
 from dmlram.core.atomic import write_json
+from dmlram.core.errors import ContractError
 from dmlram.core.figures import pyplot, save_figure
 from dmlram.core.parallel import parallel_map
+from dmlram.data.contract import GRIPPER_THRESHOLD
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +32,7 @@ def run_rollouts(cfg, episodes: list[InitialCondition], policies: dict, *, film_
                  chunk: int = EPISODES_TOGETHER, workers: int | None = None):
     """Every policy from every episode's initial conditions, `chunk` episodes at a time (each
     (policy, episode) holds a PyBullet world, ~0.1 GB: memory stays bounded whatever the number
-    of test episodes), the chunks in forked workers, one per core (`parallel_map`, one thread each;
+    of test episodes), the chunks in worker processes, one per core (`parallel_map`, one thread each;
     a chunk's results do not depend on where it runs). Returns ({policy: [per-episode result]},
     film, {"scripted"/"learned": seconds, summed over the chunks}), film being the frames and
     result of `film_policy`'s rollout of the first episode (None when that policy is not run)."""
@@ -159,22 +161,10 @@ def summarize_sets(dataset: str, cfg, rows: dict) -> dict:
     return {dataset: {"sets": {key: SETS[key] for key in out}, **out}}
 
 
-def rollout_dataset(dataset: str, cfg, *, raw_dir, windows_dir, headline_dir, fresh: int = 0,
-                    names=POLICIES) -> tuple[dict, dict | None, dict]:
-    """Policies `names` (all, by default) from the test episodes' initial conditions and `fresh`
-    fresh ones, summarised and paired, in one call (the two stages split this: baselines, then
-    the learned policies beside their results)."""
-    rows, film, seconds = run_sets(cfg, initial_conditions(cfg, raw_dir, windows_dir, fresh),
-                                   load_policies(headline_dir, names))
-    return summarize_sets(dataset, cfg, rows), film, seconds
-
-
 def same_conditions(baselines: dict, rows: dict) -> None:
     """The baselines' results must be of the same initial conditions as the learned policies'
     (a stale baselines file, e.g. after rollout.fresh_conditions changed outside DVC, would pair
     different episodes)."""
-    from dmlram.core.errors import ContractError
-
     for key, by_policy in rows.items():
         theirs = baselines.get(key)
         ours = [r["source_id"] for r in next(iter(by_policy.values()))]

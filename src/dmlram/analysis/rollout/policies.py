@@ -10,11 +10,11 @@ import numpy as np
 
 from dmlram.core import layout
 from dmlram.core.errors import ContractError
+from dmlram.data.contract import GRIPPER_THRESHOLD
 
 POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action")
 
 
-GRIPPER_THRESHOLD = 0.5  # a predicted gripper value >= this opens (1), below it closes (0)
 
 
 def gripper_command(value: float) -> float:
