@@ -63,6 +63,7 @@ stages:
       - data/raw/${item.dataset}
     params:
       - seed
+      - seeds                   # a random twin is embedded once per training replicate
       - image.weights
       - image.input_size
       - image.precision

@@ -39,9 +39,9 @@ def main() -> None:
                   if "image_pred" in needs else None)
     target = from_fixed_list(read_window_columns(layout.windows_dir(d), ["target"])["target"]) if "target" in needs else None
 
-    def stores():
+    def stores(replicate: int):  # a random twin's replicate r reads its initialisation r
         store = WindowStore(layout.windows_dir(d), ["frame_rows", "state", "target"], cache_parts=2 * buffer)
-        return store, FrameStore(layout.features_dir(d, b), store, cache_parts=2 * buffer)
+        return store, FrameStore(layout.features_dir(d, b, replicate), store, cache_parts=2 * buffer)
 
     def info(strategy: str, frames, refit) -> dict:
         return {"model": layout.strategy_model(strategy, b, r), "strategy": strategy, "dataset": d,
@@ -49,7 +49,7 @@ def main() -> None:
                 "fusion": params.fusion.model_dump(), "refit": refit}
 
     def fit_strategy(strategy: str, replicate: int):
-        store, frames = stores()
+        store, frames = stores(replicate)
         available = {"image_pred": None if image_pred is None else image_pred[replicate],
                      "state_pred": None if state_pred is None else state_pred[replicate],
                      "frames": frames, "windows": store, "target": target}
@@ -68,7 +68,7 @@ def main() -> None:
         folder = root / layout.strategies_dir(d, b).name
         folder.mkdir()
         results, seconds = fit_replicates(strategies, params.seeds, fit_strategy)
-        frames = stores()[1]  # for its info only
+        frames = stores(0)[1]  # for its info only
         for strategy, replicates in results.items():
             model_info = {**info(strategy, frames, replicates[0].final),
                           "refit_replicates": [x.final for x in replicates]}

@@ -34,13 +34,13 @@ def main() -> None:
     index = read_window_index(layout.windows_dir(d))
     buffer = params.image.buffer_parts
 
-    def stores(backbone: str):
+    def stores(backbone: str, replicate: int):  # a random twin's replicate r reads its initialisation r
         store = WindowStore(layout.windows_dir(d), ["frame_rows", "target"], cache_parts=2 * buffer)
-        return store, FrameStore(layout.features_dir(d, backbone), store, cache_parts=2 * buffer)
+        return store, FrameStore(layout.features_dir(d, backbone, replicate), store, cache_parts=2 * buffer)
 
     def fit_head(backbone: str, replicate: int):
         name = layout.image_model(backbone)
-        store, frames = stores(backbone)
+        store, frames = stores(backbone, replicate)
 
         def keep(final) -> None:
             final.model.save(out / layout.model_path(d, name).name, info(backbone, frames, final.summary()))
@@ -54,11 +54,12 @@ def main() -> None:
                 "head": params.image.head.model_dump(), "refit": refit}
 
     for backbone in params.image.compare:  # every backbone's features are there, before any work or output
-        stores(backbone)
+        for replicate in range(params.seeds):
+            stores(backbone, replicate)
     with atomic_path(layout.image_dir(d), is_dir=True) as out:  # every head appears, or none
         results, seconds = fit_replicates(params.image.compare, params.seeds, fit_head)
         for backbone, replicates in results.items():
-            model_info = info(backbone, stores(backbone)[1], replicates[0].final)
+            model_info = info(backbone, stores(backbone, 0)[1], replicates[0].final)
             model_info["refit_replicates"] = [r.final for r in replicates]
             write_preds(out / layout.preds_path(d, layout.image_model(backbone)).name, index, replicates, model_info)
     timing.record(backbones=len(seconds), replicates=params.seeds, backbone_s=seconds,

@@ -87,6 +87,11 @@ def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
     assert set(m["fusion"]) == {"efficientnet+rf", "efficientnet_random+rf"}
     assert m["weights"] == {"efficientnet": "imagenet", "efficientnet_random": "random"}
     assert set(m["pretraining"]["efficientnet"]) == {"image", "fusion with rf"}
+    # the random twin: one initialisation per training replicate, each its own random weights
+    twin = repo / "data/features/bridge_debug/efficientnet_random"
+    assert sorted(p.name for p in twin.iterdir()) == ["init-0", "init-1"]
+    assert (twin / "init-0/part-00000.parquet").read_bytes() != (twin / "init-1/part-00000.parquet").read_bytes()
+    assert m["pretraining"]["efficientnet"]["image"]["random_initialisations"] == 2
     tables = (repo / "metrics/tables.md").read_text()
     assert "bridge_debug (mirrors the paper's bridge data)" in tables and "| efficientnet | " in tables
     assert "### Does pre-training help?" in tables

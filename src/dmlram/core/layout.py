@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from dmlram.core.params import backbone_architecture
+
 DATA = Path("data")
 METRICS = Path("metrics")
 PLOTS = Path("plots")
@@ -41,9 +43,19 @@ def windows_dir(dataset: str) -> Path:
     return DATA / "windows" / dataset
 
 
-def features_dir(dataset: str, backbone: str) -> Path:
-    """One features part per steps part, same file names (dmlram.data.features)."""
-    return DATA / "features" / dataset / backbone
+def features_dir(dataset: str, backbone: str, replicate: int | None = None) -> Path:
+    """One features part per steps part, same file names (dmlram.data.features). A random twin
+    (`<arch>_random`) is featurized once per training replicate, each with its own random
+    weights (`init_dir`): with `replicate`, the folder replicate r's models read."""
+    root = DATA / "features" / dataset / backbone
+    if replicate is None or not backbone_architecture(backbone)[1]:
+        return root
+    return root / init_dir(replicate)
+
+
+def init_dir(replicate: int) -> str:
+    """The sub-folder of a random twin's features holding the initialisation of replicate r."""
+    return f"init-{replicate}"
 
 
 def image_model(backbone: str) -> str:

@@ -33,6 +33,16 @@ def backbone_architecture(name: str) -> tuple[str, bool]:
     if name.endswith(RANDOM_SUFFIX):
         return name[: -len(RANDOM_SUFFIX)], True
     return name, False
+# Replicate r of every trained model (`seeds`) has the base seed seed + r * REPLICATE_SEED_STRIDE;
+# its folds use base + 1 + k, so the stride keeps every (replicate, fold) seed distinct for any
+# realistic number of folds. A random twin's replicate r also draws its weights with it.
+REPLICATE_SEED_STRIDE = 1000
+
+
+def replicate_seed(seed: int, replicate: int) -> int:
+    return seed + replicate * REPLICATE_SEED_STRIDE
+
+
 WEIGHT_KEYWORDS = ("auto", "imagenet", "random")
 PosInt = Annotated[int, Field(gt=0)]
 # Below this a frame carries too little for a pre-trained backbone to mean anything.
@@ -228,7 +238,7 @@ class RolloutParams(_Strict):
 
 class Params(_Strict):
     seed: int
-    # training replicates of every trained model (dmlram.models.crossfit.replicate_seed); the
+    # training replicates of every trained model (replicate_seed); the
     # intervals resample them with the test episodes
     seeds: Annotated[int, Field(gt=0, le=100)]
     datasets: Annotated[list[str], Field(min_length=1)]

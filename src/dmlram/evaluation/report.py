@@ -160,6 +160,7 @@ def pretraining_ablation(scored: dict[str, dict[str, Scored]], draws, ci, *, reg
         for label, (pre, rnd) in rows.items():
             diff = paired(pre, rnd, draws, ci)
             out[arch][label] = {"mse_pretrained": float(pre.mse), "mse_random": float(rnd.mse),
+                                "random_initialisations": rnd.scores["seeds"]["replicates"],
                                 "pretrained_minus_random": diff["mse_difference"], "ci95": diff["ci95"],
                                 "pretraining_helps": diff["a_better"], "pretraining_hurts": diff["b_better"]}
     return out
@@ -371,16 +372,17 @@ def pretraining_markdown(ablation: dict) -> list[str]:
     if not ablation:
         return []
     lines = ["### Does pre-training help?", "",
-             "The same architecture with ImageNet weights and with seeded random weights; test MSE, and the paired",
-             "difference pre-trained minus random with its 95% two-level (episodes x seeds) bootstrap interval",
-             "(negative: pre-training helps).",
-             "", "| architecture | model | MSE pre-trained | MSE random | difference | 95% CI | verdict |",
-             "|---|---|---|---|---|---|---|"]
+             "The same architecture with ImageNet weights and with seeded random weights, each training replicate",
+             "of the random twin its own random initialisation (featurized apart); test MSE, and the paired difference",
+             "pre-trained minus random with its 95% two-level bootstrap interval (episodes x replicates: it resamples",
+             "the random initialisations with the training seeds; negative: pre-training helps).",
+             "", "| architecture | model | MSE pre-trained | MSE random | random inits | difference | 95% CI | verdict |",
+             "|---|---|---|---|---|---|---|---|"]
     for arch, rows in ablation.items():
         for label, r in rows.items():
             verdict = ("helps" if r["pretraining_helps"] else "hurts" if r["pretraining_hurts"]
                        else "no clear difference")
-            lines.append(f"| {arch} | {label} | {_fmt(r['mse_pretrained'])} | {_fmt(r['mse_random'])} | "
+            lines.append(f"| {arch} | {label} | {_fmt(r['mse_pretrained'])} | {_fmt(r['mse_random'])} | {r['random_initialisations']} | "
                          f"{_fmt(r['pretrained_minus_random'])} | [{_fmt(r['ci95'][0])}, {_fmt(r['ci95'][1])}] | {verdict} |")
     return lines + [""]
 

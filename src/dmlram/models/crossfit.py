@@ -23,16 +23,10 @@ from typing import Generic, TypeVar
 import numpy as np
 
 from dmlram.core.errors import ContractError
+from dmlram.core.params import replicate_seed
 from dmlram.data.windows import WindowIndex, Windows
 
 log = logging.getLogger(__name__)
-# replicate r's base seed is seed + r * REPLICATE_SEED_STRIDE; its folds use base + 1 + k, so the
-# stride keeps every (replicate, fold) seed distinct for any realistic number of folds
-REPLICATE_SEED_STRIDE = 1000
-
-
-def replicate_seed(seed: int, replicate: int) -> int:
-    return seed + replicate * REPLICATE_SEED_STRIDE
 
 # fit(train_rows, val_rows, seed) -> fitted; predict(fitted, rows) -> (len(rows), A) standardised.
 # `fitted` is whatever the model kind returns (an estimator, or training.Fitted with its curves).
