@@ -103,6 +103,31 @@ stages:
       - metrics/timing/train_image@${item.dataset}.json:
           cache: false
 
+  train_end_to_end:
+    # the end-to-end baseline from pixels (end_to_end.enabled: off by default, its cost is in
+    # docs/performance.md); off, it writes only a line saying so
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/train_end_to_end.py ${item.dataset}
+    deps:
+      - stages/train_end_to_end.py
+      - src/dmlram/__init__.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/models
+      - data/raw/${item.dataset}
+      - data/windows/${item.dataset}
+    params:
+      - seed
+      - seeds
+      - end_to_end
+    outs:
+      - data/end_to_end/${item.dataset}
+      - dvclive/${item.dataset}/end_to_end:
+          cache: false
+      - metrics/timing/train_end_to_end@${item.dataset}.json:
+          cache: false
+
   train_state:
     matrix:
       dataset: ${datasets}
@@ -217,6 +242,7 @@ stages:
       - data/preds
       - data/fusion
       - data/strategies
+      - data/end_to_end
       # the closed loop's results, for tables.md's closed-loop table (rollout@D writes them)
       - metrics/rollouts
     params:
@@ -228,6 +254,7 @@ stages:
       - image.backbone
       - state.compare
       - state.regressor
+      - end_to_end.enabled
       - evaluate
     metrics:
       # the compact headline numbers: what `dvc exp show` and `dvc metrics diff` compare
@@ -358,9 +385,11 @@ stages:
       - data/windows/${item.dataset}
       - data/rollouts/${item.dataset}/baselines.json
       - models/${item.dataset}/headline
+      - data/end_to_end/${item.dataset}
     params:
       - data.${item.dataset}
       - rollout
+      - end_to_end.enabled
     outs:
       # closed-loop success of the headline and baseline policies from the test episodes' starts
       - metrics/rollouts/${item.dataset}.json:

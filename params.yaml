@@ -125,6 +125,19 @@ fusion:
   patience: 10
   batch_size: 512
 
+end_to_end:                     # the end-to-end baseline: a CNN over the 3 frames + an MLP over the state window, from pixels
+  enabled: false                # off by default: +~3 min of a 2-core CPU (docs/performance.md); `-S end_to_end.enabled=true`
+  image_size: 32                # frames resized to this (the sims' are 128 px)
+  channels: [16, 32, 32]        # conv widths: a 5x5 stride-2 layer, then 3x3 ones, then a spatial softmax
+  hidden: 64
+  dropout: 0.1
+  shift: 2                      # random-shift augmentation (pixels) while training
+  lr: 0.001
+  weight_decay: 0.0001
+  epochs: 100
+  patience: 10
+  batch_size: 64
+
 evaluate:
   bootstrap: 1000               # two-level resamples (test episodes, then seeds) for the 95% intervals
   ci: 0.95

@@ -52,9 +52,14 @@ def main() -> None:
         b = params.image.backbone  # the strategies are fitted for the headline pair only (fuse_strategies)
         preds["strategies"] = {b: {s: preds_on_test(layout.strategies_dir(d, b) / layout.strategy_file(s), windows, seeds)[0]
                                    for s in params.fusion.compare if s != "late"}}
+        if params.end_to_end.enabled:
+            preds[layout.END_TO_END] = {layout.END_TO_END: preds_on_test(layout.preds_path(d, layout.END_TO_END), windows, seeds)[0]}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, embedded_with=precision, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed,
                                       replicates=seeds, train=train, val=val)
+        if not params.end_to_end.enabled:
+            metrics[d]["end_to_end_not_run"] = ("Not run: end_to_end.enabled is false (it costs more than the rest of a model "
+                                                "row; docs/performance.md). `dvc exp run -S end_to_end.enabled=true` adds it.")
         metrics[d]["state_fit_rows"] = fit_rows  # rows each state-model fit used (state.rf.max_rows)
         summary[d] = compact_summary(metrics[d])
         twins[d] = paper_counterpart(read_meta(layout.raw_dir(d)))

@@ -1,4 +1,5 @@
-"""rollout@D: closed-loop rollouts of the headline and its image model alone from the same
+"""rollout@D: closed-loop rollouts of the headline and its image model alone (and the end-to-end
+baseline where end_to_end.enabled) from the same
 initial conditions as rollout_baselines@D, paired with the baselines' results (McNemar):
 metrics/rollouts/<D>.json and plots/<D>/rollouts.png (for a non-sim dataset both say that
 rollouts are not available)."""
@@ -8,6 +9,7 @@ import json
 import torch
 
 from dmlram.analysis.rollout.closed_loop import (
+    END_TO_END,
     LEARNED,
     initial_conditions,
     run_sets,
@@ -41,7 +43,9 @@ def main() -> None:
         raise ContractError(f"{path}: not found; run `dvc repro` (rollout_baselines writes it)")
     baselines = json.loads(path.read_text())
     conditions = initial_conditions(cfg, layout.raw_dir(d), layout.windows_dir(d), params.rollout.fresh_conditions)
-    rows, film, seconds = run_sets(cfg, conditions, load_policies(layout.headline_dir(d), LEARNED))
+    names = LEARNED + ((END_TO_END,) if params.end_to_end.enabled else ())
+    policies = load_policies(layout.headline_dir(d), names, layout.model_path(d, layout.END_TO_END))
+    rows, film, seconds = run_sets(cfg, conditions, policies)
     same_conditions(baselines, rows)
     result = summarize_sets(d, cfg, {key: {**baselines[key], **by_policy} for key, by_policy in rows.items()})
     write_rollouts(d, result, film, out_json, out_png)

@@ -36,6 +36,8 @@ def run(cmd, cwd, check=True):
 def sim_params() -> dict:
     p = tiny_params()
     p["image"]["compare"] = ["resnet", "vit"]
+    # the end-to-end baseline on (off in the default), tiny
+    p["end_to_end"].update({"enabled": True, "image_size": 16, "channels": [4, 4], "hidden": 8, "epochs": 3, "patience": 2})
     return p
 
 
@@ -94,6 +96,7 @@ def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
     assert m["pretraining"]["efficientnet"]["image"]["random_initialisations"] == 2
     tables = (repo / "metrics/tables.md").read_text()
     assert "bridge_debug (mirrors the paper's bridge data)" in tables and "| efficientnet | " in tables
+    assert "end_to_end" not in m and "Not run: end_to_end.enabled is false" in tables  # off: said, not an error
     assert "### Does pre-training help?" in tables
     assert (repo / "plots/bridge_debug/fig4_fusion_models.png").is_file()
 
@@ -115,7 +118,8 @@ def test_repro_writes_every_output(project):
         assert (repo / "models" / d / "headline" / "headline.json").is_file()
         # curves: one dvclive custom plot per trained model, nothing else in its folder
         curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
-        models = ["fusion/fusion-resnet+rf", "fusion/fusion-vit+rf", "image/image-resnet", "image/image-vit"] + [
+        models = ["end_to_end/end_to_end", "fusion/fusion-resnet+rf", "fusion/fusion-vit+rf", "image/image-resnet",
+                  "image/image-vit"] + [
             f"strategies/resnet/{s}" for s in ("early", "hybrid", "stack_state")]  # the headline backbone's only
         assert curves == sorted(f"{m}/plots/custom/loss.json" for m in models)
         # the fusion strategies of the headline pair, each against late and the best single model
@@ -125,6 +129,11 @@ def test_repro_writes_every_output(project):
         assert stacker["model"] == "stack_state" and stacker["ci95"][0] <= stacker["mse_difference"] <= stacker["ci95"][1]
         tables = (repo / "metrics/tables.md").read_text()
         assert "headline minus stack_state" in tables
+        # the end-to-end baseline from pixels, paired with the headline
+        e2e = m["headline"]["vs_end_to_end"]
+        assert e2e["model"] == "end_to_end" and e2e["ci95"][0] <= e2e["mse_difference"] <= e2e["ci95"][1]
+        assert m["end_to_end"]["end_to_end"]["seeds"]["replicates"] == 2
+        assert "headline minus end_to_end" in tables and "| end to end: end_to_end |" in tables
         # the closed loop in tables.md too, each comparison with its power
         closed = tables.split("### The closed loop", 1)[1].split("###", 1)[0]
         assert "| fresh conditions | headline |" in closed and "power at the effect" in closed
@@ -134,6 +143,8 @@ def test_repro_writes_every_output(project):
 
     windows = read_window_columns(repo / "data/windows/tiny", ["split", "fold"]).to_pandas()
     train = windows["split"] == "train"
+    e2e = pq.read_table(repo / "data/end_to_end/tiny/end_to_end.parquet").to_pandas()  # one fit on train, no cross-fit
+    assert sorted(e2e["replicate"].unique()) == [0, 1] and (e2e["produced_by_fold"] == -1).all()
     for path in ("data/image/tiny/image-resnet.parquet", "data/preds/tiny/state-rf.parquet",
                  "data/fusion/tiny/fusion-vit+rf.parquet", "data/strategies/tiny/resnet/early.parquet"):
         preds = pq.read_table(repo / path).to_pandas()
@@ -286,7 +297,7 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     test_eps = sorted(windows.loc[windows["split"] == "test", "episode"].unique())
     meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
     recorded = {e["source_id"]: e["success"] for e in meta["episode_info"] if e["episode"] in test_eps}
-    assert set(out) == {"scripted", "headline", "image_only", "state_only", "mean_action"}
+    assert set(out) == {"scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end"}
     for name, block in out.items():
         assert block["episodes"] == len(test_eps) and len(block["per_episode"]) == len(test_eps), name
         assert {r["source_id"] for r in block["per_episode"]} == set(recorded), name
@@ -297,14 +308,14 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert {r["source_id"]: r["success"] for r in out["scripted"]["per_episode"]} == recorded
     assert all(r["steps"] == 12 for r in out["headline"]["per_episode"])  # a learned policy plays the budget
     paired = out["headline"]["paired"]  # McNemar on the same initial conditions
-    assert set(paired) == {"vs_state_only", "vs_image_only"} and all(c["episodes"] == len(test_eps) for c in paired.values())
+    assert set(paired) == {"vs_state_only", "vs_image_only", "vs_end_to_end"} and all(c["episodes"] == len(test_eps) for c in paired.values())
     # fresh conditions: rollout.fresh_conditions of them, none a fetched episode's, the same for every policy
     fresh = result["fresh_conditions"]
     n_fresh = yaml.safe_load((repo / "params.yaml").read_text())["rollout"]["fresh_conditions"]
     ids = [r["source_id"] for r in fresh["scripted"]["per_episode"]]
     assert len(ids) == n_fresh > 0 and not set(ids) & {e["source_id"] for e in meta["episode_info"]}
     assert all([r["source_id"] for r in block["per_episode"]] == ids for block in fresh.values())
-    assert "reproduces_recorded" not in fresh["scripted"] and set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only"}
+    assert "reproduces_recorded" not in fresh["scripted"] and set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only", "vs_end_to_end"}
     assert (repo / "plots/tiny/rollouts.png").stat().st_size > 5000
     # the baselines (scripted, mean action, state model alone) in a stage of their own, which a
     # headline backbone change leaves alone
@@ -345,6 +356,27 @@ def test_batched_policies_predict_what_the_headline_predictor_does(project, monk
         got = together([0, 1, 3, 4, 5], rgbs + [rgbs[1]] + rgbs, obs + [obs[1]] + obs)
         assert np.allclose(np.stack(got[:2])[:, :6], want[:, :6], rtol=1e-3, atol=1e-4), t
         assert [a[6] for a in got[:2]] == [1.0 if g >= 0.5 else 0.0 for g in want[:, 6]]
+
+
+def test_the_end_to_end_policy_in_the_closed_loop_predicts_what_training_predicted(project, monkeypatch):
+    """Stepping the saved end-to-end model over a test episode's recorded frames and states (its
+    own frame and state histories) gives replicate 0's predictions of those rows."""
+    from dmlram.data.contract import decode_image, read_steps
+    from dmlram.data.preds import read_preds
+    from dmlram.data.windows import read_windows
+    from dmlram.models.end_to_end import EndToEndPolicy
+
+    monkeypatch.chdir(project[0])
+    windows = read_windows("data/windows/tiny")
+    preds = read_preds("data/end_to_end/tiny/end_to_end.parquet", windows, replicate=0)[0]
+    steps, _ = read_steps("data/raw/tiny", columns=["episode", "image", "state"])
+    policy = EndToEndPolicy.from_files("data/end_to_end/tiny/end_to_end.safetensors", windows.norm)
+    start = int(np.flatnonzero((windows.split == "test") & (windows.step == 0))[0])
+    images, states = steps["image"].to_pylist(), steps["state"].to_pylist()
+    policy.reset(1)
+    for row in range(start, start + 4):
+        action = policy.select_action([decode_image(images[row])], [np.array(states[row])])[0]
+        assert np.allclose(action, windows.to_raw(preds[row]), rtol=1e-4, atol=1e-5), row
 
 
 def test_rolling_out_again_gives_the_same_bytes_and_dvc_sees_nothing_to_do(project):

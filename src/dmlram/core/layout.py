@@ -91,8 +91,19 @@ def fusion_dir(dataset: str) -> Path:
     return DATA / "fusion" / dataset
 
 
+END_TO_END = "end_to_end"  # the end-to-end baseline's model id (dmlram.models.end_to_end)
+
+
+def end_to_end_dir(dataset: str) -> Path:
+    """The end-to-end baseline of a dataset (train_end_to_end@D): end_to_end.parquet
+    (predictions) and end_to_end.safetensors (replicate 0), or only NOT_RUN_FILE when it is off."""
+    return DATA / "end_to_end" / dataset
+
+
+NOT_RUN_FILE = "not_run.json"  # what a stage whose model is switched off writes instead (why, and how to turn it on)
+
 # the models whose stage writes all of a dataset's models of that kind into one folder
-_ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir}
+_ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir, END_TO_END: end_to_end_dir}
 
 
 def _kind(model: str) -> str:

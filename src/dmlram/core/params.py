@@ -225,6 +225,22 @@ class FusionParams(_Strict):
         return self
 
 
+class EndToEndParams(_Strict):
+    # the end-to-end baseline (dmlram.models.end_to_end): off by default, it costs more than the
+    # rest of a model row (tables and README say what, and how to turn it on)
+    enabled: bool
+    image_size: Annotated[int, Field(ge=16, le=256)]
+    channels: Annotated[list[PosInt], Field(min_length=1)]
+    hidden: PosInt
+    dropout: Annotated[float, Field(ge=0, lt=1)]
+    shift: Annotated[int, Field(ge=0)]  # random-shift augmentation, pixels
+    lr: Annotated[float, Field(gt=0)]
+    weight_decay: Annotated[float, Field(ge=0)]
+    epochs: PosInt
+    patience: PosInt
+    batch_size: PosInt
+
+
 class EvaluateParams(_Strict):
     bootstrap: PosInt
     ci: Fraction
@@ -247,6 +263,7 @@ class Params(_Strict):
     image: ImageParams
     state: StateParams
     fusion: FusionParams
+    end_to_end: EndToEndParams
     evaluate: EvaluateParams
     rollout: RolloutParams
 

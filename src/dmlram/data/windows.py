@@ -110,6 +110,14 @@ class Moments:
         return self.mean.astype(np.float32), np.where(std < MIN_STD, 1.0, std).astype(np.float32)
 
 
+def push_history(queue, item) -> None:
+    """Append one observation to a bounded history (a deque of maxlen steps) as the windows pad
+    it: an episode's first observation is its own history (the closed-loop policies' form)."""
+    if not queue:
+        queue.extend([item] * (queue.maxlen - 1))
+    queue.append(item)
+
+
 def history_index(episode: np.ndarray, length: int) -> np.ndarray:
     """(N, length) row numbers of steps t-length+1..t within each row's episode, padded at the start
     by repeating the episode's first row. Rows must be sorted by (episode, step)."""

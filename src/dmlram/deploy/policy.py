@@ -30,18 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
+from dmlram.data.windows import push_history
 from dmlram.deploy.folder import FILES, read_manifest, write_folder
 
 KINDS = ("headline", "image_only", "state_only")
 # what each kind runs (from_pretrained loads only that: the state model alone needs no backbone)
 NEEDS = {"headline": ("embedder", "image_head", "state_model", "fusion"), "image_only": ("embedder", "image_head"),
          "state_only": ("state_model",)}
-
-
-def _push(queue: deque, item) -> None:
-    if not queue:  # an episode's first observation is its own history
-        queue.extend([item] * (queue.maxlen - 1))
-    queue.append(item)
 
 
 def embed_frames(embedder, rgbs):
@@ -145,11 +140,11 @@ class HeadlinePolicy:
                 if embedded is None:
                     embedded = embed_frames(self.embedder, images)
                 for row, i in enumerate(which):
-                    _push(self.embeddings[i], embedded[row])
+                    push_history(self.embeddings[i], embedded[row])
                 image_pred = self.head(torch.stack([torch.stack(list(self.embeddings[i])) for i in which])).numpy()
             if self.kind != "image_only":
                 for state, i in zip(states, which):
-                    _push(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
+                    push_history(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
                 window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
                 state_pred = predict_few(self.state_model, state_features(window, self.manifest["state_history"]))
             if self.kind == "headline":

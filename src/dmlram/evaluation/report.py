@@ -15,7 +15,8 @@ BASELINES = ("mean", "previous_action")  # need nothing but the test rows
 FITTED_BASELINES = ("per_step_mean", "knn_state")  # fitted on the train rows (kNN's k chosen on val)
 KNN_CHOICES = (1, 2, 5, 10, 20, 50)
 STACKER = "stack_state"  # the late fusion without its image input (dmlram.models.fusion)
-GROUPS = ("image", "state", "fusion", "baseline")
+END_TO_END = layout.END_TO_END  # the end-to-end baseline from pixels (dmlram.models.end_to_end), when it ran
+GROUPS = ("image", "state", "fusion", "baseline", END_TO_END)
 
 
 def paper_counterpart(meta: dict) -> str:
@@ -122,6 +123,8 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
         stacker = scored["strategies"].get(b, {}).get(STACKER)
         if stacker is not None:  # the direct test of the paper's claim: is the gain multimodal?
             result["headline"]["vs_stacker"] = {"model": STACKER, **paired(head, stacker, draws, ci)}
+    if END_TO_END in scored:  # does the frozen-feature late fusion beat a policy trained from pixels?
+        result["headline"]["vs_end_to_end"] = {"model": END_TO_END, **paired(head, scored[END_TO_END][END_TO_END], draws, ci)}
     return result
 
 
@@ -197,6 +200,7 @@ def compact_summary(result: dict) -> dict:
         "best_pair": _best(result["fusion"]),
         "headline_vs_baseline": diff(h["vs_best_baseline"], "baseline"),
         "headline_vs_input": diff(h["vs_best_input"], "model"),
+        **({"headline_vs_end_to_end": diff(h["vs_end_to_end"], "model")} if "vs_end_to_end" in h else {}),
     }
 
 
@@ -263,6 +267,7 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict, ro
                                  + " | ".join(_fmt(v) for v in ref) + " |")
             lines.append("")
         lines += headline_markdown(result)
+        lines += end_to_end_markdown(result)
         lines += decision_markdown(result)
         if rollouts is not None:
             lines += closed_loop_markdown(rollouts.get(dataset))
@@ -286,12 +291,30 @@ def headline_markdown(result: dict) -> list[str]:
              "smallest true difference this run would detect with 80% power (two-sided, 5%): 2.8 bootstrap standard",
              "errors. A difference smaller than that can be real and still missed; no interval here rules it out.", "",
              "| comparison | difference | 95% CI | detectable at 80% power |", "|---|---|---|---|"]
-    for key, label in (("vs_best_baseline", "baseline"), ("vs_best_input", "model"), ("vs_stacker", "model")):
+    for key, label in (("vs_best_baseline", "baseline"), ("vs_best_input", "model"), ("vs_stacker", "model"),
+                       ("vs_end_to_end", "model")):
         if key not in h:
             continue
         c = h[key]
         lines.append(f"| headline minus {c[label]} | {_fmt(c['mse_difference'])} | {_ci(c['ci95'])} | "
                      f"{_fmt(c['detectable_80'])} |")
+    return lines + [""]
+
+
+def end_to_end_markdown(result: dict) -> list[str]:
+    """The end-to-end baseline's row, or the line saying why it is not in this run."""
+    lines = ["### The end-to-end baseline (trained from pixels)", ""]
+    if END_TO_END not in result:
+        return lines + [result.get("end_to_end_not_run", "Not run."), ""]
+    m = result[END_TO_END][END_TO_END]
+    c = result["headline"]["vs_end_to_end"]
+    lines += ["A CNN over frames t-2..t (end_to_end.image_size px, spatial softmax) and an MLP over the state window,",
+              "trained from pixels with the same splits, seeds and early stopping (models/end_to_end.py); no frozen",
+              "backbone. Test MSE, and the headline minus it (negative: the frozen-feature late fusion is better).", "",
+              "| model | MSE | 95% CI | seed SD | headline minus it | 95% CI | detectable at 80% power |",
+              "|---|---|---|---|---|---|---|",
+              f"| {END_TO_END} | {_fmt(m['mse'])} | {_ci(m['ci95']['mse'])} | {_fmt(m['seeds']['mse_sd'])} | "
+              f"{_fmt(c['mse_difference'])} | {_ci(c['ci95'])} | {_fmt(c['detectable_80'])} |"]
     return lines + [""]
 
 
@@ -327,7 +350,8 @@ def decision_markdown(result: dict) -> list[str]:
     rows = [(f"fusion: {m}", v) for m, v in result["fusion"].items()] + \
            [(f"state: {m}", v) for m, v in result["state"].items()] + \
            [(f"image: {m}", v) for m, v in result["image"].items()] + \
-           [(f"baseline: {m}", v) for m, v in result["baseline"].items()]
+           [(f"baseline: {m}", v) for m, v in result["baseline"].items()] + \
+           [(f"end to end: {m}", v) for m, v in result.get(END_TO_END, {}).items()]
     rows = [(label, m) for label, m in rows if "gripper" in m]
     if not rows:
         return []

@@ -106,6 +106,7 @@ NOTES = {
     "image_only": "the headline's image head alone",
     "state_only": "the headline's state regressor alone",
     "mean_action": "the train-split mean action at every step (baseline)",
+    "end_to_end": "the end-to-end baseline: a CNN over the frames and an MLP over the state, trained from pixels",
 }
 SETS = {"test_episodes": "the initial conditions of the held-out test episodes (scripted: must reproduce fetch's "
                          "recorded outcome)",
@@ -125,12 +126,13 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
             out[name]["gripper"] = f"open (1) if predicted >= {GRIPPER_THRESHOLD} else closed (0)"
     if "headline" in results:
         out["headline"]["paired"] = {f"vs_{other}": mcnemar(results["headline"], results[other])
-                                     for other in ("state_only", "image_only") if other in results}
+                                     for other in ("state_only", "image_only", "end_to_end") if other in results}
     return out
 
 
 BASELINES = ("scripted", "mean_action", "state_only")  # rollout_baselines@D: none reads the image backbone
 LEARNED = ("headline", "image_only")  # rollout@D, paired with the baselines' results
+END_TO_END = "end_to_end"  # rollout@D too, where the end-to-end baseline was trained (end_to_end.enabled)
 
 
 def initial_conditions(cfg, raw_dir, windows_dir, fresh: int) -> dict:

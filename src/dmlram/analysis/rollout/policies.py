@@ -12,9 +12,7 @@ from dmlram.core import layout
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import GRIPPER_THRESHOLD
 
-POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action")
-
-
+POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end")
 
 
 def gripper_command(value: float) -> float:
@@ -47,7 +45,8 @@ class MeanActionPolicy:
 
 class ModelPolicy:
     """The headline, or its image head or state regressor alone (a `dmlram.deploy.policy.HeadlinePolicy`
-    of that kind), as a rollout policy over several episodes stepped together
+    of that kind), or the end-to-end baseline (`dmlram.models.end_to_end.EndToEndPolicy`: images,
+    no embedder), as a rollout policy over several episodes stepped together
     (`dmlram.sources.scene.run_lockstep`): its raw actions played as the scene's commands. Each
     step embeds all episodes' new frames in one backbone call (on a CPU a batch of a few frames
     costs about what one does); the kinds share one loaded set of models."""
@@ -56,6 +55,7 @@ class ModelPolicy:
         self.policy = policy
         self.needs_images = policy.needs_images
         self.embedder = policy.embedder if self.needs_images else None
+        self.takes_embeddings = self.embedder is not None
 
     def reset(self, episodes: int) -> None:
         self.policy.reset(episodes)
@@ -63,6 +63,8 @@ class ModelPolicy:
     def predict(self, which: list[int], rgbs, states, embedded=None) -> np.ndarray:
         """(len(which), A) raw actions (`HeadlinePolicy.select_action`). `embedded`: the frames'
         embeddings when the caller has computed them (`Together`)."""
+        if not self.takes_embeddings:
+            return self.policy.select_action(rgbs, states, episodes=which)
         return self.policy.select_action(rgbs, states, episodes=which, embedded=embedded)
 
     def __call__(self, which: list[int], rgbs, states, embedded=None) -> list[np.ndarray]:
@@ -92,7 +94,7 @@ class Together:
     def __call__(self, which: list[int], rgbs, states) -> list:
         from dmlram.deploy.policy import embed_frames
 
-        imaged = [pos for pos, j in enumerate(which) if self.policies[j // self.n].needs_images]
+        imaged = [pos for pos, j in enumerate(which) if self.policies[j // self.n].embedder is not None]
         embedded = embed_frames(self.embedder, [rgbs[pos] for pos in imaged]) if imaged else None
         row_of = {pos: row for row, pos in enumerate(imaged)}
         out: list = [None] * len(which)
@@ -102,7 +104,7 @@ class Together:
                 continue
             episodes = [which[pos] % self.n for pos in mine]
             kwargs = {}
-            if policy.needs_images:
+            if policy.embedder is not None:
                 kwargs["embedded"] = embedded[[row_of[pos] for pos in mine]]
             actions = policy(episodes, [rgbs[pos] for pos in mine], [states[pos] for pos in mine], **kwargs)
             for pos, action in zip(mine, actions):
@@ -110,7 +112,7 @@ class Together:
         return out
 
 
-def load_policies(headline_dir, names=POLICIES) -> dict:
+def load_policies(headline_dir, names=POLICIES, end_to_end_model=None) -> dict:
     """{name: policy} for the learned and baseline policies among `names` (`scripted` is None:
     the scene's own). A policy has `reset(episodes)`, `needs_images` and
     `(which, rgbs, states) -> [raw action]`, the batched form `run_lockstep` calls."""
@@ -123,6 +125,13 @@ def load_policies(headline_dir, names=POLICIES) -> dict:
     for name in names:
         if name == "scripted":
             out[name] = None
+        elif name == "end_to_end":
+            from dmlram.models.end_to_end import EndToEndPolicy
+
+            if end_to_end_model is None or not Path(end_to_end_model).is_file():
+                raise ContractError(f"{end_to_end_model}: not found; run `dvc repro` with end_to_end.enabled: true")
+            norm = json.loads((folder / layout.NORM_FILE).read_text())
+            out[name] = ModelPolicy(EndToEndPolicy.from_files(end_to_end_model, norm))
         elif name == "mean_action":
             norm = folder / layout.NORM_FILE
             if not norm.is_file():

@@ -1,0 +1,181 @@
+"""The end-to-end baseline: a small policy trained from pixels, no frozen backbone (behaviour
+cloning, as a robot-learning reader expects the frozen-feature late fusion measured against).
+
+A CNN reads frames t-2, t-1, t stacked on the channel axis (3 x 3 channels at
+`end_to_end.image_size`), ending in a spatial softmax (each feature map's expected x and y, the
+keypoint layer of visuomotor policies since Levine et al. 2016), an MLP reads the state features
+the other models read (`windows.state_features`: the standardised state window and its
+differences), and one more MLP maps both to the standardised action. Trained with the project's
+protocol (`training.fit`: seeded AdamW, early stopping on the validation episodes) on the train
+episodes, with random-shift augmentation (each batch's frames padded and cropped back at a random
+offset, as DrQ and Diffusion Policy do: with a few thousand frames a CNN from scratch overfits
+without it). Nothing stacks on its predictions, so it is fitted once per replicate on all train
+episodes, not cross-fitted.
+
+`Pixels` holds every frame of a dataset at `image_size` as uint8 in memory (the sims: 2,400
+frames, 12 KiB each at 64 px); a dataset whose frames outgrow memory would need it read part by
+part, as the features are.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from dmlram.data.windows import FRAMES, push_history, state_features
+from dmlram.models.training import Fitted, SavedModule, fit, predict
+
+
+def resize_frames(rgbs, size: int) -> np.ndarray:
+    """(N, 3, size, size) uint8 from HxWx3 uint8 frames (PIL's bilinear resize, antialiased):
+    the one preprocessing of training and of the closed loop."""
+    from PIL import Image
+
+    out = np.empty((len(rgbs), 3, size, size), np.uint8)
+    for i, rgb in enumerate(rgbs):
+        img = Image.fromarray(np.asarray(rgb, np.uint8))
+        if img.size != (size, size):
+            img = img.resize((size, size), Image.BILINEAR)
+        out[i] = np.asarray(img).transpose(2, 0, 1)
+    return out
+
+
+class Pixels:
+    """Every frame of a raw folder at `size` px, uint8, by global row number (the windows'
+    frame_rows), decoded once."""
+
+    def __init__(self, raw_dir, size: int):
+        import pyarrow.parquet as pq
+
+        from dmlram.data.contract import decode_image, part_paths, read_meta
+
+        meta = read_meta(raw_dir)
+        chunks = []
+        for path in part_paths(raw_dir, meta):
+            images = pq.read_table(path, columns=["image"])["image"].to_pylist()
+            chunks.append(resize_frames([decode_image(b) for b in images], size))
+        self.frames = np.concatenate(chunks)
+        if len(self.frames) != meta["steps"]:
+            raise ValueError(f"{raw_dir}: {len(self.frames)} frames decoded, its index says {meta['steps']}")
+
+    def take(self, frame_rows: np.ndarray) -> np.ndarray:
+        """(B, FRAMES * 3, S, S) uint8: each window's frames stacked on the channel axis."""
+        x = self.frames[frame_rows]  # (B, FRAMES, 3, S, S)
+        return x.reshape(len(frame_rows), -1, *x.shape[-2:])
+
+
+class SpatialSoftmax(nn.Module):
+    """(B, C, H, W) feature maps -> (B, 2C): each map's softmax-weighted mean x and y in [-1, 1]."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        attention = torch.softmax(x.flatten(2), dim=-1).view(b, c, h, w)
+        ys = torch.linspace(-1, 1, h, dtype=x.dtype)
+        xs = torch.linspace(-1, 1, w, dtype=x.dtype)
+        return torch.cat([(attention.sum(2) * xs).sum(-1), (attention.sum(3) * ys).sum(-1)], dim=1)
+
+
+def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
+    """Each image of (N, C, H, W) padded by `pad` (edge pixels repeated) and cropped back at a
+    random offset (torch's generator: seeded by `training.fit`)."""
+    n, c, h, w = x.shape
+    padded = nn.functional.pad(x, (pad,) * 4, mode="replicate")
+    dy, dx = torch.randint(0, 2 * pad + 1, (2, n))
+    rows = (dy[:, None] + torch.arange(h))[:, None, :, None]
+    cols = (dx[:, None] + torch.arange(w))[:, None, None, :]
+    return padded[torch.arange(n)[:, None, None, None], torch.arange(c)[None, :, None, None], rows, cols]
+
+
+class EndToEndNet(SavedModule):
+    def __init__(self, *, image_size: int, state_dim: int, action_dim: int, channels: list[int], hidden: int,
+                 dropout: float, shift: int):
+        super().__init__()
+        self.config = {"image_size": image_size, "state_dim": state_dim, "action_dim": action_dim,
+                       "channels": list(channels), "hidden": hidden, "dropout": dropout, "shift": shift}
+        self.shift = shift  # the random-shift augmentation, in training mode only (like dropout)
+        layers, width = [], 3 * FRAMES
+        for i, c in enumerate(channels):  # the first layer halves the resolution, the others keep it
+            layers += [nn.Conv2d(width, c, 5 if i == 0 else 3, stride=2 if i == 0 else 1, padding=2 if i == 0 else 1),
+                       nn.ReLU()]
+            width = c
+        self.cnn = nn.Sequential(*layers, SpatialSoftmax())
+        self.state = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU())
+        self.head = nn.Sequential(nn.Linear(2 * width + hidden, hidden), nn.ReLU(), nn.Dropout(dropout),
+                                  nn.Linear(hidden, action_dim))
+
+    def forward(self, pixels: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """pixels: (B, FRAMES * 3, S, S) uint8 or float in [0, 255]; state: (B, state_dim)."""
+        x = pixels.float() / 127.5 - 1.0
+        if self.training and self.shift:
+            x = random_shift(x, self.shift)
+        return self.head(torch.cat([self.cnn(x), self.state(state)], dim=1))
+
+
+class EndToEndModel:
+    """Fit/predict over window rows like the other models: frame rows, states and targets from
+    the windows in memory (`windows.read_windows`), pixels from `Pixels`."""
+
+    def __init__(self, pixels: Pixels, windows, hp):
+        self.pixels, self.windows, self.hp = pixels, windows, hp
+        self.history = windows.norm["state_history"]
+
+    def _take(self, rows: np.ndarray) -> dict:
+        w = self.windows
+        return {"pixels": self.pixels.take(w.frame_rows[rows]), "state": state_features(w.state[rows], self.history),
+                "target": w.target[rows]}
+
+    @staticmethod
+    def _forward(model: EndToEndNet, batch: dict) -> torch.Tensor:
+        return model(torch.from_numpy(batch["pixels"]), torch.from_numpy(batch["state"]))
+
+    def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
+        torch.manual_seed(seed)
+        model = EndToEndNet(image_size=self.pixels.frames.shape[-1],
+                            state_dim=state_features(self.windows.state[:1], self.history).shape[1],
+                            action_dim=self.windows.target.shape[1], channels=self.hp.channels,
+                            hidden=self.hp.hidden, dropout=self.hp.dropout, shift=self.hp.shift)
+        return fit(model, self._forward, self._take, train_rows, val_rows, hp=self.hp, seed=seed)
+
+    def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:
+        return predict(fitted.model, self._forward, self._take, rows)
+
+
+class EndToEndPolicy:
+    """The saved end-to-end model as a policy batched over episodes, like
+    `dmlram.deploy.policy.HeadlinePolicy`: per episode the last FRAMES frames (resized as in
+    training) and the last `state_history` standardised states, an episode's first observation
+    repeated as its history, as the window stage pads it."""
+
+    needs_images = True
+    embedder = None  # it reads pixels, no frozen backbone
+
+    def __init__(self, model: EndToEndNet, norm: dict):
+        self.model, self.norm = model.eval(), norm
+        self.size, self.history = model.config["image_size"], norm["state_history"]
+        self.s_mean, self.s_std = np.asarray(norm["state_mean"]), np.asarray(norm["state_std"])
+        self.reset()
+
+    @classmethod
+    def from_files(cls, model_path, norm: dict) -> EndToEndPolicy:
+        return cls(EndToEndNet.load(model_path)[0], norm)
+
+    def reset(self, episodes: int = 1) -> None:
+        from collections import deque
+
+        self.frames = [deque(maxlen=FRAMES) for _ in range(episodes)]
+        self.states = [deque(maxlen=self.history) for _ in range(episodes)]
+
+    def select_action(self, images, states, episodes: list[int] | None = None) -> np.ndarray:
+        """(N, A) raw actions (float32) for N episodes' new HxWx3 uint8 frames and raw states."""
+        from dmlram.data.windows import raw_actions
+
+        which = list(range(len(states))) if episodes is None else list(episodes)
+        for frame, state, i in zip(resize_frames(images, self.size), states, which):
+            push_history(self.frames[i], frame)
+            push_history(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
+        pixels = np.stack([np.concatenate(list(self.frames[i])) for i in which])
+        window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
+        with torch.inference_mode():
+            z = self.model(torch.from_numpy(pixels), torch.from_numpy(state_features(window, self.history))).numpy()
+        return raw_actions(z, self.norm).astype(np.float32)
