@@ -76,6 +76,27 @@ stages:
       - metrics/timing/featurize@${item.dataset}-${item.backbone}.json:
           cache: false
 
+  embed_language:
+    # each distinct instruction embedded once by language.encoder and its random twin (nothing
+    # loaded where the instructions tell nothing apart: a line says so)
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/embed_language.py ${item.dataset}
+    deps:
+      - stages/embed_language.py
+      - src/dmlram/__init__.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/features
+      - data/raw/${item.dataset}
+    params:
+      - seed
+      - language.encoder
+    outs:
+      - data/language/${item.dataset}
+      - metrics/timing/embed_language@${item.dataset}.json:
+          cache: false
+
   train_image:
     # one process for every backbone of the dataset (a head's fit costs about what starting a
     # process that imports torch does); data/features/D holds every backbone's features
@@ -213,6 +234,7 @@ stages:
       - data/features/${item.dataset}/${image.backbone}
       - data/image/${item.dataset}/image-${image.backbone}.parquet
       - data/preds/${item.dataset}/state-${state.regressor}.parquet
+      - data/language/${item.dataset}
     params:
       - seed
       - seeds
@@ -220,6 +242,7 @@ stages:
       - image.backbone
       - state.regressor
       - image.buffer_parts
+      - language.encoder
     outs:
       - data/strategies/${item.dataset}
       - dvclive/${item.dataset}/strategies:
@@ -243,6 +266,7 @@ stages:
       - data/fusion
       - data/strategies
       - data/end_to_end
+      - data/language
       # the closed loop's results, for tables.md's closed-loop table (rollout@D writes them)
       - metrics/rollouts
     params:
@@ -255,6 +279,7 @@ stages:
       - state.compare
       - state.regressor
       - end_to_end.enabled
+      - language.encoder
       - evaluate
     metrics:
       # the compact headline numbers: what `dvc exp show` and `dvc metrics diff` compare
@@ -319,6 +344,8 @@ stages:
       - plots/${item.dataset}/fig4_fusion_models.png:
           cache: false
       - plots/${item.dataset}/fig5_fusion_strategies.png:
+          cache: false
+      - plots/${item.dataset}/fig6_language.png:
           cache: false
       - plots/${item.dataset}/headline_pred_vs_actual.png:
           cache: false
@@ -386,10 +413,15 @@ stages:
       - data/rollouts/${item.dataset}/baselines.json
       - models/${item.dataset}/headline
       - data/end_to_end/${item.dataset}
+      # the headline with language: the late-language fusion and whether it was fitted
+      - data/strategies/${item.dataset}
+      - data/language/${item.dataset}
     params:
       - data.${item.dataset}
       - rollout
       - end_to_end.enabled
+      - fusion.compare
+      - image.backbone
     outs:
       # closed-loop success of the headline and baseline policies from the test episodes' starts
       - metrics/rollouts/${item.dataset}.json:

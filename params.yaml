@@ -113,10 +113,13 @@ state:
     buffer_parts: 16            # streamed: window parts an epoch shuffles together (<= this many parts: one global shuffle)
 
 fusion:
-  compare: [late, early, hybrid, stack_state] # late = the paper's; stack_state: the late CNN without the image input (the stacking control); see src/dmlram/models/fusion.py
+  # late = the paper's; stack_state: the late CNN without the image input (the stacking control);
+  # late_language / early_language: late and early with the instruction as a third input (each
+  # also with the text encoder's random twin); see src/dmlram/models/fusion.py
+  compare: [late, early, hybrid, stack_state, late_language, early_language]
   hidden: 64                    # early fusion's layer width
   dropout: 0.1
-  projection: 8                 # hybrid: width of the embedding and state projections
+  projection: 8                 # hybrid and late_language: width of the embedding, state and instruction projections
   channels: 16
   kernel_size: 3
   lr: 0.003
@@ -124,6 +127,9 @@ fusion:
   epochs: 200
   patience: 10
   batch_size: 512
+
+language:                       # the instruction as a third modality (the paper's next step)
+  encoder: minilm               # frozen sentence encoder (src/dmlram/features/text.py); minilm_random, its random twin, is embedded beside it
 
 end_to_end:                     # the end-to-end baseline: a CNN over the 3 frames + an MLP over the state window, from pixels
   enabled: false                # off by default: +~3 min of a 2-core CPU (docs/performance.md); `-S end_to_end.enabled=true`

@@ -8,6 +8,7 @@ from dmlram.core.atomic import write_json, write_text
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.contract import read_meta
 from dmlram.data.features import embedded_with
+from dmlram.data.language import not_run_reason
 from dmlram.data.preds import read_preds, read_preds_info
 from dmlram.data.windows import read_windows
 from dmlram.evaluation.report import compact_summary, evaluate_dataset, load_paper_tables, paper_counterpart, tables_markdown
@@ -50,13 +51,15 @@ def main() -> None:
                 preds["fusion"][layout.pair(b, r)], _ = preds_on_test(layout.preds_path(d, layout.fusion_model(b, r)),
                                                                  windows, seeds)
         b = params.image.backbone  # the strategies are fitted for the headline pair only (fuse_strategies)
-        preds["strategies"] = {b: {s: preds_on_test(layout.strategies_dir(d, b) / layout.strategy_file(s), windows, seeds)[0]
-                                   for s in params.fusion.compare if s != "late"}}
+        language_skipped = not_run_reason(layout.language_dir(d))
+        fits = layout.strategy_fits(params.fusion.compare, params.language.encoder, language=language_skipped is None)
+        preds["strategies"] = {b: {name: preds_on_test(layout.strategies_dir(d, b) / layout.strategy_file(name), windows, seeds)[0]
+                                   for name, _, _ in fits}}
         if params.end_to_end.enabled:
             preds[layout.END_TO_END] = {layout.END_TO_END: preds_on_test(layout.preds_path(d, layout.END_TO_END), windows, seeds)[0]}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, embedded_with=precision, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed,
-                                      replicates=seeds, train=train, val=val)
+                                      replicates=seeds, train=train, val=val, language_skipped=language_skipped)
         if not params.end_to_end.enabled:
             metrics[d]["end_to_end_not_run"] = ("Not run: end_to_end.enabled is false (it costs more than the rest of a model "
                                                 "row; docs/performance.md). `dvc exp run -S end_to_end.enabled=true` adds it.")

@@ -1,4 +1,5 @@
-"""plot@D: Figures 2-4 per dataset, and the headline pair's predicted-vs-actual plot and data."""
+"""plot@D: Figures 2-4 per dataset, the strategies' and what language buys, and the headline pair's
+predicted-vs-actual plot and data."""
 
 import json
 
@@ -11,7 +12,7 @@ from dmlram.core.cli import stage_main, stage_setup
 from dmlram.core.errors import ContractError
 from dmlram.data.preds import read_preds
 from dmlram.data.windows import read_windows
-from dmlram.evaluation.plots import embedded_with_line, metric_bars, pred_vs_actual
+from dmlram.evaluation.plots import embedded_with_line, language_differences, metric_bars, pred_vs_actual
 
 
 @stage_main
@@ -28,6 +29,7 @@ def main() -> None:
     for group in layout.FIGURES:
         if group in metrics[d]:
             metric_bars(metrics[d], group, d, layout.figure_path(d, group), headlines[group])
+    language_differences(metrics[d].get("language"), d, layout.language_plot_path(d))
     windows = read_windows(layout.windows_dir(d), split="test")  # the test rows only
     # replicate 0: the model exported and rolled out (the tables average every replicate)
     preds, _ = read_preds(layout.preds_path(d, layout.fusion_model(b, r)), windows, split="test", replicate=0)

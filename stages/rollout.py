@@ -1,5 +1,6 @@
 """rollout@D: closed-loop rollouts of the headline and its image model alone (and the end-to-end
-baseline where end_to_end.enabled) from the same
+baseline where end_to_end.enabled, and the headline with language where the language models were
+fitted: each episode's instruction given before its first step) from the same
 initial conditions as rollout_baselines@D, paired with the baselines' results (McNemar):
 metrics/rollouts/<D>.json and plots/<D>/rollouts.png (for a non-sim dataset both say that
 rollouts are not available)."""
@@ -11,6 +12,7 @@ import torch
 from dmlram.analysis.rollout.closed_loop import (
     END_TO_END,
     LEARNED,
+    WITH_LANGUAGE,
     initial_conditions,
     run_sets,
     same_conditions,
@@ -23,6 +25,7 @@ from dmlram.core import layout, timing
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.core.errors import ContractError
 from dmlram.core.parallel import available_cpus
+from dmlram.data.language import not_run_reason
 
 
 @stage_main
@@ -43,8 +46,12 @@ def main() -> None:
         raise ContractError(f"{path}: not found; run `dvc repro` (rollout_baselines writes it)")
     baselines = json.loads(path.read_text())
     conditions = initial_conditions(cfg, layout.raw_dir(d), layout.windows_dir(d), params.rollout.fresh_conditions)
-    names = LEARNED + ((END_TO_END,) if params.end_to_end.enabled else ())
-    policies = load_policies(layout.headline_dir(d), names, layout.model_path(d, layout.END_TO_END))
+    # the headline with language where it was fitted (late_language compared, instructions that vary)
+    language = "late_language" in params.fusion.compare and not_run_reason(layout.language_dir(d)) is None
+    names = LEARNED + ((END_TO_END,) if params.end_to_end.enabled else ()) + ((WITH_LANGUAGE,) if language else ())
+    b = params.image.backbone
+    policies = load_policies(layout.headline_dir(d), names, layout.model_path(d, layout.END_TO_END),
+                             layout.strategies_dir(d, b) / layout.strategy_file("late_language", layout.NETWORK_SUFFIX))
     rows, film, seconds = run_sets(cfg, conditions, policies)
     same_conditions(baselines, rows)
     result = summarize_sets(d, cfg, {key: {**baselines[key], **by_policy} for key, by_policy in rows.items()})

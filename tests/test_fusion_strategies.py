@@ -1,5 +1,5 @@
-"""The early and hybrid fusion strategies: trained with the late fusion's protocol, seeded,
-saved and loaded beside their class."""
+"""The early, hybrid and language fusion strategies: trained with the late fusion's protocol,
+seeded, saved and loaded beside their class; the language ones learn what only the instruction tells."""
 
 import numpy as np
 import pytest
@@ -10,7 +10,18 @@ from dmlram.data.contract import read_steps
 from dmlram.data.features import FrameStore
 from dmlram.features.featurize import EmbedJob, featurize
 from dmlram.models.crossfit import crossfit
-from dmlram.models.fusion import STRATEGIES, EarlyFusionModel, EarlyFusionNet, HybridFusionModel, HybridFusionNet
+from dmlram.data.language import WindowInstructions
+from dmlram.models.fusion import (
+    STRATEGIES,
+    EarlyFusionModel,
+    EarlyFusionNet,
+    EarlyLanguageNet,
+    FusionModel,
+    HybridFusionModel,
+    HybridFusionNet,
+    LateLanguageModel,
+    LateLanguageNet,
+)
 from dmlram.models.image import ImageModel
 from dmlram.models.state import StateModel
 
@@ -63,7 +74,7 @@ def test_every_strategy_is_one_registered_class_built_by_name(data):
     windows, emb, image_pred, state_pred = data
     assert tuple(STRATEGIES) == FUSION_STRATEGIES
     available = {"image_pred": image_pred, "state_pred": state_pred, "target": windows.target, "frames": emb,
-                 "windows": windows}
+                 "windows": windows, "instruction": instructions_of(windows)[0]}
     built = {name: cls.build(available, FUSION, 2) for name, cls in STRATEGIES.items()}
     assert isinstance(built["early"], EarlyFusionModel) and isinstance(built["hybrid"], HybridFusionModel)
     rows = np.flatnonzero(windows.split == "train")
@@ -75,10 +86,44 @@ def test_every_strategy_is_one_registered_class_built_by_name(data):
         STRATEGIES["hybrid"].build({"image_pred": image_pred, "state_pred": state_pred}, FUSION, 2)
 
 
-@pytest.mark.parametrize("cls", [EarlyFusionNet, HybridFusionNet])
+def instructions_of(windows, dim: int = 6):
+    """Two instructions, by step parity (so that train, val and test each hold both: the tiny
+    set has one val episode), as random unit embeddings (an encoder's stand-in)."""
+    rng = np.random.default_rng(0)
+    table = rng.normal(size=(2, dim)).astype(np.float32)
+    ids = (windows.step % 2).astype(np.int64)
+    return WindowInstructions(ids, table / np.linalg.norm(table, axis=1, keepdims=True)), ids
+
+
+def test_the_late_fusion_with_language_learns_what_only_the_instruction_tells(data):
+    """A target whose first dimension the instruction alone decides (+3 or -3; the image and
+    state models' predictions are of the recorded target): late fusion cannot know it, the
+    late fusion with the instruction as a third input does."""
+    windows, _, image_pred, state_pred = data
+    instruction, ids = instructions_of(windows)
+    target = windows.target.copy()
+    target[:, 0] = np.where(ids == 1, -3.0, 3.0)
+    hp = section("fusion", epochs=150, patience=20, projection=4, lr=0.01, batch_size=8)
+    test = windows.split == "test"
+
+    def test_mse(model) -> float:
+        preds = crossfit(windows, model.fit, model.predict, seed=0).preds
+        return float(((preds[test, 0] - target[test, 0]) ** 2).mean())
+
+    with_language = test_mse(LateLanguageModel(image_pred, state_pred, target, instruction, hp))
+    without = test_mse(FusionModel(image_pred, state_pred, target, hp))
+    assert with_language < 0.5 * without, (with_language, without)
+
+
+@pytest.mark.parametrize("cls", [EarlyFusionNet, HybridFusionNet, LateLanguageNet, EarlyLanguageNet])
 def test_saved_beside_its_class_and_loaded_back(cls, tmp_path):
     kwargs = {"dim": 8, "state_dim": 5, "action_dim": 7}
     kwargs |= {"hidden": 4, "dropout": 0.0} if cls is EarlyFusionNet else {"channels": 3, "kernel_size": 3, "projection": 2}
+    if cls is LateLanguageNet:
+        kwargs = {"action_dim": 7, "channels": 3, "kernel_size": 3, "text_dim": 6, "projection": 2}
+    elif cls is EarlyLanguageNet:
+        kwargs |= {"hidden": 4, "dropout": 0.0, "text_dim": 6}
+        kwargs = {k: v for k, v in kwargs.items() if k not in ("channels", "kernel_size", "projection")}
     torch.manual_seed(0)
     net = cls(**kwargs).eval()
     net.save(tmp_path / "m.safetensors", {"note": "x"})

@@ -97,6 +97,7 @@ def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
     tables = (repo / "metrics/tables.md").read_text()
     assert "bridge_debug (mirrors the paper's bridge data)" in tables and "| efficientnet | " in tables
     assert "end_to_end" not in m and "Not run: end_to_end.enabled is false" in tables  # off: said, not an error
+    assert set(m["language"]) == {"late_language", "early_language"}  # the slice's four tasks
     assert "### Does pre-training help?" in tables
     assert (repo / "plots/bridge_debug/fig4_fusion_models.png").is_file()
 
@@ -120,10 +121,20 @@ def test_repro_writes_every_output(project):
         curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
         models = ["end_to_end/end_to_end", "fusion/fusion-resnet+rf", "fusion/fusion-vit+rf", "image/image-resnet",
                   "image/image-vit"] + [
-            f"strategies/resnet/{s}" for s in ("early", "hybrid", "stack_state")]  # the headline backbone's only
+            f"strategies/resnet/{s}" for s in ("early", "hybrid", "stack_state", "late_language", "late_language_random",
+                                               "early_language", "early_language_random")]  # the headline backbone's only
         assert curves == sorted(f"{m}/plots/custom/loss.json" for m in models)
         # the fusion strategies of the headline pair, each against late and the best single model
-        assert set(m["strategies"]) == {"late", "early", "hybrid", "stack_state"}
+        assert set(m["strategies"]) == {"late", "early", "hybrid", "stack_state", "late_language", "late_language_random",
+                                        "early_language", "early_language_random"}
+        # what language buys (the tiny bridge scene names one of two objects): with minus without
+        # the instruction, and the pre-trained minus the random-weight text encoder
+        for name, without in (("late_language", "late"), ("early_language", "early")):
+            lang = m["language"][name]
+            assert lang["without"] == without and lang["minus_without"]["ci95"][0] <= lang["minus_without"]["mse_difference"]
+            assert "minus_random_encoder" in lang
+        assert "### What language buys" in (repo / "metrics/tables.md").read_text()
+        assert (repo / "plots" / d / "fig6_language.png").stat().st_size > 1000
         # the stacking control: what the image adds beyond re-weighting the state model's prediction
         stacker = m["headline"]["vs_stacker"]
         assert stacker["model"] == "stack_state" and stacker["ci95"][0] <= stacker["mse_difference"] <= stacker["ci95"][1]
@@ -297,7 +308,10 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     test_eps = sorted(windows.loc[windows["split"] == "test", "episode"].unique())
     meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
     recorded = {e["source_id"]: e["success"] for e in meta["episode_info"] if e["episode"] in test_eps}
-    assert set(out) == {"scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end"}
+    assert set(out) == {"scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end", "headline_language"}
+    # each episode's instruction, the one the scene named (and the language policy was given)
+    assert all(r["instruction"] for r in out["headline_language"]["per_episode"])
+    assert [r["instruction"] for r in out["headline_language"]["per_episode"]] == [r["instruction"] for r in out["scripted"]["per_episode"]]
     for name, block in out.items():
         assert block["episodes"] == len(test_eps) and len(block["per_episode"]) == len(test_eps), name
         assert {r["source_id"] for r in block["per_episode"]} == set(recorded), name
@@ -308,14 +322,15 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert {r["source_id"]: r["success"] for r in out["scripted"]["per_episode"]} == recorded
     assert all(r["steps"] == 12 for r in out["headline"]["per_episode"])  # a learned policy plays the budget
     paired = out["headline"]["paired"]  # McNemar on the same initial conditions
-    assert set(paired) == {"vs_state_only", "vs_image_only", "vs_end_to_end"} and all(c["episodes"] == len(test_eps) for c in paired.values())
+    assert set(paired) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language"} and all(c["episodes"] == len(test_eps) for c in paired.values())
     # fresh conditions: rollout.fresh_conditions of them, none a fetched episode's, the same for every policy
     fresh = result["fresh_conditions"]
     n_fresh = yaml.safe_load((repo / "params.yaml").read_text())["rollout"]["fresh_conditions"]
     ids = [r["source_id"] for r in fresh["scripted"]["per_episode"]]
     assert len(ids) == n_fresh > 0 and not set(ids) & {e["source_id"] for e in meta["episode_info"]}
     assert all([r["source_id"] for r in block["per_episode"]] == ids for block in fresh.values())
-    assert "reproduces_recorded" not in fresh["scripted"] and set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only", "vs_end_to_end"}
+    assert "reproduces_recorded" not in fresh["scripted"] and set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only", "vs_end_to_end",
+                                                                                    "vs_headline_language"}
     assert (repo / "plots/tiny/rollouts.png").stat().st_size > 5000
     # the baselines (scripted, mean action, state model alone) in a stage of their own, which a
     # headline backbone change leaves alone

@@ -60,6 +60,8 @@ def test_real_bridge_slice_matches_tfds(tmp_path):
     assert np.array_equal(state[:10], np.stack([s["observation"]["state"] for s in steps]))
     assert np.array_equal(action[:10], np.stack([s["action"] for s in steps]))
     assert table["instruction"][0].as_py() == steps[0]["language_instruction"].decode()
+    # the slice's 4 tasks, in the meta that tells the language models whether to run
+    assert meta["instructions"]["episodes_with_instruction"] == 25 and meta["instructions"]["distinct"] >= 4
     diff = np.abs(decode_image(table["image"][3].as_py()).astype(int) - steps[3]["observation"]["image_0"].astype(int))
     assert diff.mean() < 3  # the same picture, re-encoded as JPEG
     windows = build_windows(*read_steps(tmp_path / "raw"), section("window", folds=3), seed=0)

@@ -107,3 +107,33 @@ def test_the_panda_is_drawn_with_its_collision_meshes_and_a_wrong_copy_is_rewrit
     with open(path, "w") as f:
         f.write("<robot/>")
     assert panda_urdf() == path and open(path).read() == text
+
+
+def test_the_bridge_scene_names_one_of_two_objects_and_the_script_takes_that_one():
+    """Two objects of other colours and shapes; the instruction names the one the scripted
+    policy lifts (the other stays on the table); the kuka scene has one instruction."""
+    from dmlram.sources.scene import COLOURS, SHAPES, Scene, episode_rng
+
+    scene = Scene("bridge", 32, 45, 0.1)
+    try:
+        said = []
+        for index in range(4):
+            ep = scene.run_episode(episode_rng(3, index))
+            said.append(ep.instruction)
+            c = scene.client
+            named_z = c.getBasePositionAndOrientation(scene.obj)[0][2]
+            other_z = c.getBasePositionAndOrientation(scene.distractor)[0][2]
+            colours = [w for w in COLOURS if w in ep.instruction.split()]
+            shapes = [s for s, words in SHAPES.items() if any(w in ep.instruction.split() for w in words)]
+            assert len(colours) == 1 and len(shapes) == 1, ep.instruction
+            assert ep.info["success"] and abs(other_z - scene.surface_z - 0.025 * scene.obj_size) < 0.01, index
+            assert named_z != other_z
+            rgba = [tuple(np.round(v[7][:3], 2)) for v in (c.getVisualShapeData(scene.obj)[0], c.getVisualShapeData(scene.distractor)[0])]
+            named_colour = np.array(COLOURS[colours[0]])
+            assert np.abs(np.array(rgba[0]) - named_colour).max() <= 0.081  # the named object wears the named colour
+            assert np.abs(np.array(rgba[1]) - named_colour).max() > 0.081
+        assert len(set(said)) > 1
+    finally:
+        scene.close()
+    kuka = next(iter_sim_episodes(cfg("kuka", 1, max_steps=4)))
+    assert kuka.instruction == "pick up the block and drop it in the tray"

@@ -79,6 +79,15 @@ def table(root: Path = ROOT) -> str:
             lo, hi = ablation["ci95"]
             add(f"{backbone} image model, ImageNet minus random weights (paired)",
                 f"{ablation['pretrained_minus_random']:+.3f} [{lo:+.3f}, {hi:+.3f}]")
+        language = m.get("language", {})
+        for name, r in language.items():
+            if name == "skipped":
+                add("language (late and early fusion with the instruction)", "not fitted: one instruction for every episode"
+                    if "one instruction" in r else r)
+            elif r.get("minus_without"):
+                add(f"{name} minus {r['without']}, i.e. with minus without the instruction (paired)", paired(r["minus_without"]))
+                if r.get("minus_random_encoder"):
+                    add(f"{name}: pre-trained minus random-weight text encoder (paired)", paired(r["minus_random_encoder"]))
         policies = ("scripted", "headline", "image_only", "state_only", "mean_action")
         for key, label in (("test_episodes", "test episodes"), ("fresh_conditions", "fresh conditions")):
             block = rollouts.get(key)
@@ -86,6 +95,10 @@ def table(root: Path = ROOT) -> str:
                 continue
             add(f"closed loop, {label}: successes of scripted / headline / image only / state only / mean action",
                 " / ".join(str(block[p]["successes"]) for p in policies) + f" of {block['headline']['episodes']}")
+            mc = block["headline"].get("paired", {}).get("vs_headline_language")
+            add(f"closed loop, {label}: the headline with language, successes (headline vs it: McNemar p)",
+                f"{block['headline_language']['successes']} of {block['headline_language']['episodes']} "
+                f"(p {mc['mcnemar_exact_p']:.2f})" if mc else "-")
             mc = block["headline"].get("paired", {}).get("vs_state_only")
             if mc:
                 power = (f"; power at this effect {mc['power_at_observed']:.2f}, 80% needs "

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dmlram.core.params import backbone_architecture
+from dmlram.core.params import LANGUAGE_STRATEGIES, TEXT_RANDOM_SUFFIX, backbone_architecture
 
 DATA = Path("data")
 METRICS = Path("metrics")
@@ -75,8 +75,8 @@ def pair(backbone: str, regressor: str) -> str:
 
 
 def strategy_model(strategy: str, backbone: str, regressor: str) -> str:
-    """A fusion strategy's model id: early reads no regressor's predictions, hybrid does."""
-    return f"{strategy}-{backbone}" if strategy == "early" else f"{strategy}-{pair(backbone, regressor)}"
+    """A fusion strategy's model id: early (and early_language) reads no regressor's predictions, hybrid does."""
+    return f"{strategy}-{backbone}" if strategy.startswith("early") else f"{strategy}-{pair(backbone, regressor)}"
 
 
 def image_dir(dataset: str) -> Path:
@@ -98,6 +98,11 @@ def end_to_end_dir(dataset: str) -> Path:
     """The end-to-end baseline of a dataset (train_end_to_end@D): end_to_end.parquet
     (predictions) and end_to_end.safetensors (replicate 0), or only NOT_RUN_FILE when it is off."""
     return DATA / "end_to_end" / dataset
+
+
+def language_dir(dataset: str) -> Path:
+    """The instructions' embeddings of a dataset (embed_language@D; dmlram.data.language)."""
+    return DATA / "language" / dataset
 
 
 NOT_RUN_FILE = "not_run.json"  # what a stage whose model is switched off writes instead (why, and how to turn it on)
@@ -133,6 +138,17 @@ def strategies_dir(dataset: str, backbone: str) -> Path:
     """The fusion strategies other than late for backbone B: <strategy>.parquet (predictions)
     and <strategy>.safetensors (the refit model)."""
     return strategies_root(dataset) / backbone
+
+
+def strategy_fits(compare: list[str], encoder: str, language: bool) -> list[tuple[str, str, str | None]]:
+    """(name, strategy, text encoder or None) of every strategy fuse_strategies fits besides late:
+    a language strategy S twice, on `encoder`'s embeddings (S) and its random twin's (S_random),
+    where the dataset's instructions tell something apart (`language`); skipped otherwise."""
+    fits = [(s, s, None) for s in compare if s != "late" and s not in LANGUAGE_STRATEGIES]
+    if language:
+        fits += [(s + suffix, s, encoder + suffix) for s in compare if s in LANGUAGE_STRATEGIES
+                 for suffix in ("", TEXT_RANDOM_SUFFIX)]
+    return fits
 
 
 def strategy_file(strategy: str, suffix: str = ".parquet") -> str:
@@ -172,6 +188,11 @@ def episodes_plot_path(dataset: str) -> Path:
 
 def figure_path(dataset: str, group: str) -> Path:
     return plots_dir(dataset) / FIGURES[group]
+
+
+def language_plot_path(dataset: str) -> Path:
+    """What language buys: the paired differences with and without the instruction."""
+    return plots_dir(dataset) / "fig6_language.png"
 
 
 def headline_scatter_paths(dataset: str) -> tuple[Path, Path]:

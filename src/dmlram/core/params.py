@@ -200,7 +200,10 @@ class StateParams(_Strict):
         return self
 
 
-FUSION_STRATEGIES = ("late", "early", "hybrid", "stack_state")  # dmlram.models.fusion documents each
+FUSION_STRATEGIES = ("late", "early", "hybrid", "stack_state", "late_language", "early_language")  # dmlram.models.fusion documents each
+LANGUAGE_STRATEGIES = ("late_language", "early_language")  # those reading the instruction
+TEXT_ENCODERS = ("minilm",)  # dmlram.features.text.TEXT_ENCODERS holds each one's spec (checked against this)
+TEXT_RANDOM_SUFFIX = "_random"  # a text encoder's random-weight twin, and a language strategy fitted on its embeddings
 
 
 class FusionParams(_Strict):
@@ -223,6 +226,12 @@ class FusionParams(_Strict):
             raise ValueError("fusion.compare: must hold late, the paper's strategy (the headline and its export use it); "
                              f"got {self.compare}")
         return self
+
+
+class LanguageParams(_Strict):
+    # the frozen sentence encoder of the instructions (dmlram.features.text); its random-weight
+    # twin `<encoder>_random` is embedded beside it (the ablation), so name the pre-trained one
+    encoder: Literal[TEXT_ENCODERS]
 
 
 class EndToEndParams(_Strict):
@@ -264,6 +273,7 @@ class Params(_Strict):
     state: StateParams
     fusion: FusionParams
     end_to_end: EndToEndParams
+    language: LanguageParams
     evaluate: EvaluateParams
     rollout: RolloutParams
 

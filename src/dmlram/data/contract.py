@@ -59,7 +59,7 @@ class Episode:
     images: list[bytes]  # encoded JPEG/PNG, one per step
     state: np.ndarray  # (T, S)
     action: np.ndarray  # (T, A): the action taken at each step
-    instruction: str = ""
+    instruction: str | list[str] = ""  # the task in words: one for the episode, or one per step where it varies
     source_split: str = "train"
     source_id: str = ""  # the source's own name for it, kept in meta
     info: dict = field(default_factory=dict)  # e.g. {"success": True}
@@ -87,6 +87,8 @@ def episode_problem(ep: Episode, state_dim: int, action_dim: int, image_shape: t
         return f"state has shape {state.shape}, expected ({n}, {state_dim})"
     if action.ndim != 2 or action.shape != (n, action_dim):
         return f"action has shape {action.shape}, expected ({n}, {action_dim})"
+    if not isinstance(ep.instruction, str) and len(ep.instruction) != n:
+        return f"{len(ep.instruction)} per-step instructions for {n} steps"
     for name, arr in (("state", state), ("action", action)):
         bad = ~np.isfinite(arr.astype(np.float64))
         if bad.any():
@@ -139,12 +141,28 @@ def write_part(out_dir: str | Path, index: int, meta: dict, episodes: Iterable[t
                 n = len(ep.images)
                 writer.write_table(_episode_table(episode_id, ep, schema), row_group_size=ROW_GROUP_ROWS)
                 kept.append({"episode": int(episode_id), "source_id": source_id, "steps": n,
-                             "source_split": ep.source_split, **ep.info})
+                             "source_split": ep.source_split, "instruction": step_instructions(ep)[0], **ep.info})
                 rows += n
             summary = {"part": index, "file": part_name(index), "fingerprint": fingerprint, "rows": rows,
                        "image_shape": list(image_shape) if image_shape else None, "kept": kept, "dropped": dropped}
             writer.add_key_value_metadata({PART_META_KEY: json.dumps(summary)})
     return summary
+
+
+def step_instructions(ep: Episode) -> list[str]:
+    """The instruction at each step (an episode's one instruction repeated)."""
+    return [ep.instruction] * len(ep.images) if isinstance(ep.instruction, str) else list(ep.instruction)
+
+
+def instructions_summary(episode_info: list[dict]) -> dict:
+    """What a dataset's meta says of its language: how many episodes carry an instruction and how
+    many distinct ones (each episode's first step's); the language models need two or more."""
+    said = [e.get("instruction", "") for e in episode_info]
+    with_text = [t for t in said if t.strip()]
+    return {"episodes_with_instruction": len(with_text), "distinct": len(set(with_text)),
+            "note": ("no episode carries an instruction: the language models are skipped" if not with_text else
+                     "one instruction for every episode: it tells nothing apart, the language models are skipped"
+                     if len(set(with_text)) < 2 else "instructions vary by episode")}
 
 
 def _episode_table(episode_id: int, ep: Episode, schema: pa.Schema) -> pa.Table:
@@ -156,7 +174,7 @@ def _episode_table(episode_id: int, ep: Episode, schema: pa.Schema) -> pa.Table:
             "image": pa.array(ep.images, pa.binary()),
             "state": to_fixed_list(ep.state, np.float32),
             "action": to_fixed_list(ep.action, np.float32),
-            "instruction": pa.array([ep.instruction] * n, pa.string()),
+            "instruction": pa.array(step_instructions(ep), pa.string()),
             "source_split": pa.array([ep.source_split] * n, pa.string()),
         },
         schema=schema,
@@ -211,7 +229,7 @@ def finish_parts(out_dir: str | Path, meta: dict, summaries: list[dict]) -> dict
     (out_dir / layout.OLD_STEPS_FILE).unlink(missing_ok=True)
     shape = meta.get("image_shape") or next(s["image_shape"] for s in summaries if s["image_shape"])
     full = {**meta, "image_shape": list(shape), "episodes": len(kept), "steps": row, "dropped": dropped,
-            "parts": parts, "episode_info": episode_info}
+            "instructions": instructions_summary(episode_info), "parts": parts, "episode_info": episode_info}
     write_json(out_dir / layout.INDEX_FILE, full)
     return full
 

@@ -129,8 +129,23 @@ class HeadlinePolicy:
         backbone call)."""
         import torch
 
-        from dmlram.data.windows import state_features
         from dmlram.models.fusion import stack_inputs
+
+        image_pred, state_pred = self.input_predictions(images, states, episodes, embedded)
+        if self.kind == "headline":
+            with torch.inference_mode():
+                z = self.fusion(torch.from_numpy(stack_inputs(image_pred, state_pred))).numpy()
+        else:
+            z = image_pred if self.kind == "image_only" else state_pred
+        return self.to_raw(z)
+
+    def input_predictions(self, images, states, episodes: list[int] | None = None, embedded=None):
+        """(image model's, state model's) standardised predictions for the new observations (as
+        `select_action` takes them; None for a model this kind does not run), the episodes'
+        histories advanced: what the fusion reads (a language fusion too)."""
+        import torch
+
+        from dmlram.data.windows import state_features
         from dmlram.models.state import predict_few
 
         which = list(range(len(states))) if episodes is None else list(episodes)
@@ -147,11 +162,7 @@ class HeadlinePolicy:
                     push_history(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
                 window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
                 state_pred = predict_few(self.state_model, state_features(window, self.manifest["state_history"]))
-            if self.kind == "headline":
-                z = self.fusion(torch.from_numpy(stack_inputs(image_pred, state_pred))).numpy()
-            else:
-                z = image_pred if self.kind == "image_only" else state_pred
-        return self.to_raw(z)
+        return image_pred, state_pred
 
     def to_raw(self, standardised) -> np.ndarray:
         """Actions in raw units (float32) from the models' standardised scale."""

@@ -78,3 +78,41 @@ def pred_vs_actual(actual: np.ndarray, predicted: np.ndarray, names: list[str], 
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     save_figure(fig, out_png)
+
+
+def language_differences(language: dict | None, dataset: str, out_png) -> None:
+    """What language buys, as a forest plot: for each language strategy, the paired test-MSE
+    difference with minus without the instruction (pre-trained encoder, and its random twin), and
+    pre-trained minus random encoder, each with its 95% two-level interval; or a line saying why
+    there are no language models for this dataset."""
+    plt = pyplot()
+    if not language or "skipped" in language:
+        fig, ax = plt.subplots(figsize=(7, 1.4))
+        ax.axis("off")
+        reason = (language or {}).get("skipped", "no language strategy in fusion.compare")
+        ax.text(0.5, 0.5, f"{dataset}: no language models\n{reason}", ha="center", va="center", fontsize=9, wrap=True)
+        save_figure(fig, out_png)
+        return
+    rows = []
+    for name, r in language.items():
+        base = r["without"]
+        for label, key in ((f"{name} minus {base}", "minus_without"),
+                           (f"{name}_random minus {base}", "random_encoder_minus_without"),
+                           (f"{name} minus {name}_random", "minus_random_encoder")):
+            if r.get(key):
+                rows.append((label, r[key]["mse_difference"], r[key]["ci95"]))
+    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(rows) + 1.4))
+    y = np.arange(len(rows))[::-1]
+    diffs = np.array([d for _, d, _ in rows])
+    lo = np.array([c[0] for _, _, c in rows])
+    hi = np.array([c[1] for _, _, c in rows])
+    colours = ["tab:green" if h < 0 else "tab:red" if l > 0 else "tab:gray" for l, h in zip(lo, hi)]
+    for yi, d, l, h, c in zip(y, diffs, lo, hi, colours):
+        ax.errorbar([d], [yi], xerr=[[d - l], [h - d]], fmt="o", color=c, ecolor=c, capsize=4, lw=1.5)
+    ax.axvline(0, color="black", lw=0.8)
+    ax.set_yticks(y, [label for label, _, _ in rows], fontsize=8)
+    ax.set_xlabel("paired test-MSE difference (standardised; negative: the first is better)", fontsize=8)
+    ax.set_title(f"{dataset}: what language buys (95% two-level bootstrap intervals)", fontsize=9)
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, out_png)

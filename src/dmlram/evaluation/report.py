@@ -7,7 +7,7 @@ import json
 import numpy as np
 
 from dmlram.core import layout
-from dmlram.core.params import RANDOM_SUFFIX, backbone_architecture
+from dmlram.core.params import LANGUAGE_STRATEGIES, RANDOM_SUFFIX, TEXT_RANDOM_SUFFIX, backbone_architecture
 from dmlram.evaluation.metrics import Scored, as_replicates, bootstrap_draws, paired, score_errors
 
 PAPER_TABLES = layout.PAPER_TABLES
@@ -64,7 +64,7 @@ def knn_state(train, val, windows) -> np.ndarray:
 
 def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline: tuple[str, str],
                      n_boot: int, ci: float, seed: int, embedded_with: dict | None = None,
-                     replicates: int = 1, train=None, val=None) -> dict:
+                     replicates: int = 1, train=None, val=None, language_skipped: str | None = None) -> dict:
     """preds: {group: {model: predictions}}, each (R, N, A) (R training replicates, at most
     `replicates`) or (N, A), standardised, for every row of `windows` (which may hold the test
     rows only), or a function returning them: then each model's are loaded when it is scored and
@@ -123,9 +123,33 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
         stacker = scored["strategies"].get(b, {}).get(STACKER)
         if stacker is not None:  # the direct test of the paper's claim: is the gain multimodal?
             result["headline"]["vs_stacker"] = {"model": STACKER, **paired(head, stacker, draws, ci)}
+    if "strategies" in scored:  # what language buys, and whether the text encoder's pre-training matters
+        result["language"] = ({"skipped": language_skipped} if language_skipped else
+                              language_ablation(scored["strategies"].get(b, {}), scored["fusion"][pair], draws, ci))
     if END_TO_END in scored:  # does the frozen-feature late fusion beat a policy trained from pixels?
         result["headline"]["vs_end_to_end"] = {"model": END_TO_END, **paired(head, scored[END_TO_END][END_TO_END], draws, ci)}
     return result
+
+
+def language_ablation(strategies: dict[str, Scored], late: Scored, draws, ci) -> dict:
+    """For each language strategy L fitted (late_language, early_language): its test MSE, L minus
+    the same strategy without the instruction (late, early), and L minus L fitted on the text
+    encoder's random twin's embeddings (L_random), paired, with two-level intervals."""
+    out = {}
+    for name in LANGUAGE_STRATEGIES:
+        if name not in strategies:
+            continue
+        base_name = name.removesuffix("_language")
+        base = late if base_name == "late" else strategies.get(base_name)
+        twin = strategies.get(name + TEXT_RANDOM_SUFFIX)
+        out[name] = {"mse": float(strategies[name].mse), "without": base_name}
+        if base is not None:
+            out[name]["minus_without"] = paired(strategies[name], base, draws, ci)
+        if twin is not None:
+            out[name]["mse_random_encoder"] = float(twin.mse)
+            out[name]["random_encoder_minus_without"] = paired(twin, base, draws, ci) if base is not None else None
+            out[name]["minus_random_encoder"] = paired(strategies[name], twin, draws, ci)
+    return out
 
 
 def compare_strategies(scored: dict[str, dict[str, Scored]], headline, draws, ci):
@@ -201,6 +225,10 @@ def compact_summary(result: dict) -> dict:
         "headline_vs_baseline": diff(h["vs_best_baseline"], "baseline"),
         "headline_vs_input": diff(h["vs_best_input"], "model"),
         **({"headline_vs_end_to_end": diff(h["vs_end_to_end"], "model")} if "vs_end_to_end" in h else {}),
+        **({"language_minus_without": {name: {"vs": r["without"], "mse_diff": r["minus_without"]["mse_difference"],
+                                              "lo": r["minus_without"]["ci95"][0], "hi": r["minus_without"]["ci95"][1]}
+                                       for name, r in language.items() if r.get("minus_without")}}
+           if (language := result.get("language")) and "skipped" not in language else {}),
     }
 
 
@@ -273,6 +301,7 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict, ro
             lines += closed_loop_markdown(rollouts.get(dataset))
         lines += pretraining_markdown(result.get("pretraining", {}))
         lines += strategies_markdown(result)
+        lines += language_markdown(result)
         dims = result.get("action_dims")
         if dims:
             lines += [f"Averages are over all {len(dims['averaged_over'])} action dimensions; {dims['note']}.", ""]
@@ -367,6 +396,28 @@ def decision_markdown(result: dict) -> list[str]:
         g, mo = m["gripper"], m["motion"]
         lines.append(f"| {label} | {_fmt(mo['mse'])} | {_ci(mo['ci95'])} | {g['accuracy']:.3f} | {_ci(g['accuracy_ci95'])} | "
                      f"{g['balanced_accuracy']:.3f} | {_ci(g['balanced_accuracy_ci95'])} |")
+    return lines + [""]
+
+
+def language_markdown(result: dict) -> list[str]:
+    """What language buys: each language strategy against itself without the instruction, and
+    against the same fitted on the random-weight text encoder's embeddings."""
+    lang = result.get("language")
+    if lang is None:
+        return []
+    lines = ["### What language buys", ""]
+    if "skipped" in lang:
+        return lines + [f"Language models not fitted: {lang['skipped']}.", ""]
+    lines += ["Late and early fusion with the instruction's embedding as a third input (the frozen sentence encoder,",
+              "and its random-weight twin), paired with the same strategy without it: test MSE differences with 95%",
+              "two-level intervals and the smallest difference this run detects at 80% power (negative: language helps).", "",
+              "| model | MSE | without language | with minus without | 95% CI | detectable | random encoder MSE | "
+              "pre-trained minus random encoder | 95% CI |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in lang.items():
+        w, t = r.get("minus_without"), r.get("minus_random_encoder")
+        cells = [_fmt(w["mse_difference"]), _ci(w["ci95"]), _fmt(w["detectable_80"])] if w else ["-", "-", "-"]
+        twin = [_fmt(r["mse_random_encoder"]), _fmt(t["mse_difference"]), _ci(t["ci95"])] if t else ["-", "-", "-"]
+        lines.append(f"| {name} | {_fmt(r['mse'])} | {r['without']} | " + " | ".join(cells + twin) + " |")
     return lines + [""]
 
 

@@ -15,6 +15,12 @@
   low-dimensional (`fusion.projection`) linear projection of frame t's embedding and of the state
   features: the predictions carry each modality's verdict, the projections what they left out.
 
+- `late_language` and `early_language`: late and early fusion with the instruction as a third
+  input (its embedding by the frozen sentence encoder `language.encoder`, projected), each fitted
+  with the pre-trained encoder's embeddings and with its random-weight twin's; "with minus
+  without language" is each against late and early. A dataset whose instructions tell nothing
+  apart has them skipped.
+
 Whatever reads the other models' predictions (late, hybrid) is fitted on their out-of-fold
 predictions only (`crossfit` made them), so it never learns from a prediction made on a row the
 producing model had been fitted on. All are trained with the same protocol: crossfit by episode
@@ -28,7 +34,7 @@ import torch
 from torch import nn
 
 from dmlram.core import layout
-from dmlram.core.params import FUSION_STRATEGIES
+from dmlram.core.params import FUSION_STRATEGIES, LANGUAGE_STRATEGIES
 from dmlram.data.parts import buffered_order
 from dmlram.data.windows import FRAMES, last_frames, state_features
 from dmlram.models.training import Fitted, SavedModule, fit, predict, project_windows, robust_standardiser
@@ -255,7 +261,115 @@ class StateStackModel(FusionModel):
         super().__init__(np.zeros_like(state_pred), state_pred, target, hp)
 
 
+class LateLanguageNet(SavedModule):
+    """The late CNN over the two models' predictions whose output layer also reads the
+    instruction's embedding, projected to `projection` (the instruction as a third input)."""
+
+    def __init__(self, *, action_dim: int, channels: int, kernel_size: int, text_dim: int, projection: int):
+        super().__init__()
+        self.config = {"action_dim": action_dim, "channels": channels, "kernel_size": kernel_size,
+                       "text_dim": text_dim, "projection": projection}
+        pad = kernel_size // 2
+        self.conv = nn.Sequential(
+            nn.Conv1d(2, channels, kernel_size, padding=pad), nn.ReLU(),
+            nn.Conv1d(channels, channels, kernel_size, padding=pad), nn.ReLU(),
+        )
+        self.text = nn.Sequential(nn.Linear(text_dim, projection), nn.ReLU())
+        self.out = nn.Linear(channels * action_dim + projection, action_dim)
+
+    def forward(self, preds: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        """preds: (B, 2, A) as FusionCNN's; text: (B, text_dim) the instruction's embedding."""
+        return self.out(torch.cat([self.conv(preds).flatten(1), self.text(text)], dim=1))
+
+
+class LateLanguageModel(FusionStrategy):
+    """`late_language`: the late fusion with the instruction as a third input, fitted as late is."""
+
+    name, needs, uses_regressor = "late_language", ("image_pred", "state_pred", "target", "instruction"), True
+
+    @staticmethod
+    def inputs(backbone: str, regressor: str) -> list[str]:
+        return [layout.image_model(backbone), layout.state_model(regressor), "instruction"]
+
+    def __init__(self, image_pred, state_pred, target, instruction, hp):
+        self.x = stack_inputs(image_pred, state_pred)
+        self.target = np.asarray(target, np.float32)
+        self.instruction, self.hp = instruction, hp
+
+    def _take(self, idx) -> dict:
+        return {"x": self.x[idx], "text": self.instruction.take(idx), "target": self.target[idx]}
+
+    @staticmethod
+    def _forward(model, batch):
+        return model(torch.from_numpy(batch["x"]), torch.from_numpy(batch["text"]))
+
+    def fit(self, train_rows, val_rows, seed) -> Fitted:
+        torch.manual_seed(seed)
+        model = LateLanguageNet(action_dim=self.target.shape[1], channels=self.hp.channels, kernel_size=self.hp.kernel_size,
+                                text_dim=self.instruction.dim, projection=self.hp.projection)
+        return fit(model, self._forward, self._take, train_rows, val_rows, hp=self.hp, seed=seed)
+
+    def predict(self, fitted: Fitted, rows):
+        return predict(fitted.model, self._forward, self._take, rows)
+
+
+class EarlyLanguageNet(EarlyFusionNet):
+    """Early fusion with a third input: the instruction's embedding, projected like the state, so
+    that the MLP can condition what it reads of the frames and the state on the instruction."""
+
+    def __init__(self, *, dim: int, state_dim: int, action_dim: int, hidden: int, dropout: float, text_dim: int):
+        super().__init__(dim=dim, state_dim=state_dim, action_dim=action_dim, hidden=hidden, dropout=dropout)
+        self.config["text_dim"] = text_dim
+        self.text = nn.Sequential(nn.Linear(text_dim, hidden), nn.ReLU(), nn.Dropout(dropout))
+        self.mlp = nn.Sequential(nn.Linear((FRAMES + 2) * hidden, hidden), nn.ReLU(), nn.Dropout(dropout),
+                                 nn.Linear(hidden, action_dim))
+
+    def from_projections(self, z: torch.Tensor, state: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([z.flatten(1), self.state(state), self.text(text)], dim=1))
+
+    def forward(self, frames: torch.Tensor, state: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        return self.from_projections(self.project_frames(frames), state, text)
+
+
+class EarlyLanguageModel(EarlyFusionModel):
+    """`early_language`: early fusion over the frames, the state window and the instruction."""
+
+    name, needs, uses_regressor = "early_language", ("frames", "windows", "instruction"), False
+
+    @staticmethod
+    def inputs(backbone: str, regressor: str) -> list[str]:
+        return [f"features {backbone}", "state window", "instruction"]
+
+    def __init__(self, frames, windows, instruction, hp, buffer_parts: int):
+        super().__init__(frames, windows, hp, buffer_parts)
+        self.instruction = instruction
+
+    def _take(self, idx) -> dict:
+        return {**self.windows.take(idx), "text": self.instruction.take(idx)}
+
+    def _forward(self, model: EarlyLanguageNet, batch: dict) -> torch.Tensor:
+        z = project_windows(model, self.frames, batch["frame_rows"])
+        return model.from_projections(z, torch.from_numpy(state_features(batch["state"], self.history)),
+                                      torch.from_numpy(batch["text"]))
+
+    def fit(self, train_rows, val_rows, seed) -> Fitted:
+        torch.manual_seed(seed)
+        model = EarlyLanguageNet(dim=self.frames.dim, state_dim=state_dim(self.windows),
+                                 action_dim=len(self.windows.norm["action_mean"]), hidden=self.hp.hidden,
+                                 dropout=self.hp.dropout, text_dim=self.instruction.dim)
+        mean, std = robust_standardiser(self.frames, self.windows, train_rows)
+        model.mean.copy_(mean)
+        model.std.copy_(std)
+        return fit(model, self._forward, self._take, train_rows, val_rows, hp=self.hp, seed=seed, order=self.order)
+
+    def predict(self, fitted: Fitted, rows):
+        return predict(fitted.model, self._forward, self._take, rows)
+
+
 STRATEGIES: dict[str, type[FusionStrategy]] = {c.name: c for c in (FusionModel, EarlyFusionModel, HybridFusionModel,
-                                                                    StateStackModel)}
+                                                                    StateStackModel, LateLanguageModel,
+                                                                    EarlyLanguageModel)}
+if tuple(n for n, c in STRATEGIES.items() if "instruction" in c.needs) != LANGUAGE_STRATEGIES:
+    raise ImportError(f"the strategies reading the instruction are not params LANGUAGE_STRATEGIES {LANGUAGE_STRATEGIES}")
 if tuple(STRATEGIES) != FUSION_STRATEGIES:
     raise ImportError(f"dmlram.models.fusion.STRATEGIES {tuple(STRATEGIES)} != params FUSION_STRATEGIES {FUSION_STRATEGIES}")

@@ -7,6 +7,10 @@ Each layout maps its features onto the steps contract with named dimensions:
   oxe_kuka:       image (512x640); state = clip_function_input/base_pose_tool_reached[7] + gripper_closed[1]
                   (zlib-compressed float32 bytes); action = world_vector[3] + rotation_delta[3] +
                   gripper_closedness_action[1] (base displacement and terminate_episode are not arm actions)
+Every layout reads the step's instruction into the contract's `instruction` (per step where it
+varies within an episode): bridge_dataset's `language_instruction` (its 4 tasks in the slice the
+tests use), OXE bridge's and kuka's `observation/natural_language_instruction` (kuka's is one
+phrase for every episode, "pick anything": the language models skip it, and the tables say so).
 Images are made square at `image_size` by `resize`: `pad` letterboxes the whole frame (black
 bars, nothing lost), `crop` takes the central square (fills the frame, loses the sides).
 """
@@ -97,6 +101,10 @@ def _feature_paths(features, prefix: str = "") -> set[str]:
         if isinstance(feat, tfds.features.FeaturesDict):
             paths |= _feature_paths(feat, path + "/")
     return paths
+
+
+def _text(value) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value or "")
 
 
 def _get(step: dict, path: str):
@@ -250,7 +258,7 @@ def _shard_episodes(name, cfg, builder, layout: Layout, camera: str, part: dict)
             images.append(encode_image(square(rgb, cfg.image_size, cfg.resize)))
             states.append(layout.state(step))
             actions.append(layout.action(step))
-        instruction_text = _get(steps[0], layout.instruction_key) if steps else b""
+        said = [_text(_get(step, layout.instruction_key)) for step in steps]  # per step: a dataset may vary it
         meta = episode.get("episode_metadata", {})
         source_id = meta.get("file_path", b"") if isinstance(meta, dict) else b""
         source_id = source_id.decode() if isinstance(source_id, bytes) else str(source_id)
@@ -259,7 +267,7 @@ def _shard_episodes(name, cfg, builder, layout: Layout, camera: str, part: dict)
             images=images,
             state=np.stack(states) if states else np.zeros((0, len(layout.state_names)), np.float32),
             action=np.stack(actions) if actions else np.zeros((0, len(layout.action_names)), np.float32),
-            instruction=instruction_text.decode() if isinstance(instruction_text, bytes) else str(instruction_text or ""),
+            instruction=said[0] if said and len(set(said)) == 1 else said if said else "",
             source_split=split,
             source_id=where + (f" ({source_id})" if source_id else ""),
         )

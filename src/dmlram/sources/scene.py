@@ -6,7 +6,10 @@ reference policy of the rollouts).
   pybullet's KukaGymEnv) picks a block out of a tray and drops it at another spot in the tray,
   from a fixed camera, like the Kuka/QT-Opt data.
 - `bridge`: a Franka Panda does tabletop pick-and-place; object colour, size and pose, the
-  place target and the camera pose vary per episode, like BridgeData's many scenes. The Panda is
+  place target and the camera pose vary per episode, like BridgeData's many scenes. Two objects
+  stand on the table, of different colours and shapes (cube, cylinder), and the episode's
+  instruction names the one to put on the disc ("grab the red block", "put the green cylinder on
+  the disc", ...: `TEMPLATES`): the language scene, where only the instruction tells which. The Panda is
   drawn with its collision meshes (`panda_urdf`): its visual meshes hold ~20x the triangles,
   which made each 128 px frame cost ~33 ms instead of ~5.5 ms and each world build 0.4 s, for a
   look that differs only in fine detail at these sizes (the physics uses the collision meshes
@@ -209,15 +212,18 @@ class Scene:
             self.obj_half_height = 0.009  # block.urdf is a 0.10 x 0.018 x 0.018 m bar
             target = np.array([0.62, 0.12]) + rng.uniform(-0.04, 0.04, 2)
             self.camera = dict(target=[0.6, 0.05, -0.15], distance=0.95, yaw=90.0, pitch=-55.0)
+            self.distractor, self.instruction = None, KUKA_INSTRUCTION
         else:
             self.arm = c.loadURDF(panda_urdf(), [0.0, 0.0, self.table_z], useFixedBase=True)
             self.surface_z = self.table_z
             size = float(rng.uniform(0.8, 1.1))
             xy = np.array([0.5, 0.0]) + rng.uniform([-0.08, -0.15], [0.08, 0.15])
-            self.obj = c.loadURDF("cube_small.urdf", [xy[0], xy[1], self.surface_z + 0.03 * size],
-                                  c.getQuaternionFromEuler([0, 0, rng.uniform(-math.pi / 2, math.pi / 2)]),
-                                  globalScaling=size)
-            c.changeVisualShape(self.obj, -1, rgbaColor=[*rng.uniform(0.1, 1.0, 3), 1.0])
+            # two objects of other colours and shapes; the instruction names the one to take
+            (shape, colour), (other_shape, other_colour) = _two_objects(rng)
+            self.obj = self._object(shape, colour, xy, size, rng)
+            other_xy = _apart(xy, rng)
+            self.distractor = self._object(other_shape, other_colour, other_xy, size, rng)
+            self.instruction = instruction_text(shape, colour, rng)
             self.obj_half_height = 0.025 * size
             side = -1.0 if xy[1] > 0 else 1.0  # place on the other side of the table
             target = np.array([0.5, side * 0.18]) + rng.uniform(-0.05, 0.05, 2)
@@ -229,8 +235,9 @@ class Scene:
                 distance=float(rng.uniform(0.9, 1.2)), yaw=float(90 + rng.uniform(-30, 30)),
                 pitch=float(rng.uniform(-60, -35)),
             )
-        for link in (-1, *range(c.getNumJoints(self.obj))):
-            c.changeDynamics(self.obj, link, lateralFriction=1.5, spinningFriction=0.01)
+        for body in (b for b in (self.obj, self.distractor) if b is not None):
+            for link in (-1, *range(c.getNumJoints(body))):
+                c.changeDynamics(body, link, lateralFriction=1.5, spinningFriction=0.01)
         for j in self.robot.finger_joints:
             c.changeDynamics(self.arm, j, lateralFriction=1.5)
         self.target_xy = target
@@ -250,6 +257,23 @@ class Scene:
         self._drive()
         for _ in range(PHYSICS_HZ // 4):  # let objects settle
             c.stepSimulation()
+
+    def _object(self, shape: str, colour: str, xy: np.ndarray, size: float, rng: np.random.Generator) -> int:
+        """A 5 cm cube (pybullet_data's cube_small) or a cylinder of the same height and mass, at
+        `xy` on the table, turned at random, in `colour` (its hue jittered per episode)."""
+        c = self.client
+        rgba = [*np.clip(np.array(COLOURS[colour]) + rng.uniform(-0.08, 0.08, 3), 0, 1), 1.0]
+        z = self.surface_z + 0.03 * size
+        orn = c.getQuaternionFromEuler([0, 0, rng.uniform(-math.pi / 2, math.pi / 2)])
+        if shape == "cube":
+            body = c.loadURDF("cube_small.urdf", [xy[0], xy[1], z], orn, globalScaling=size)
+        else:
+            radius, height = 0.022 * size, 0.05 * size
+            body = c.createMultiBody(0.1, c.createCollisionShape(pb.GEOM_CYLINDER, radius=radius, height=height),
+                                     c.createVisualShape(pb.GEOM_CYLINDER, radius=radius, length=height),
+                                     [xy[0], xy[1], z], orn)
+        c.changeVisualShape(body, -1, rgbaColor=rgba)
+        return body
 
     def _level_orn(self, yaw: float) -> tuple[float, ...]:
         """The top-down gripper orientation at `yaw` (gripper z axis pointing down)."""
@@ -414,8 +438,7 @@ class Scene:
             images=images,
             state=np.stack(states),
             action=np.stack(actions),
-            instruction="pick up the block and drop it in the tray" if self.scene == "kuka"
-            else "put the cube on the disc",
+            instruction=KUKA_INSTRUCTION if self.scene == "kuka" else self.instruction,
             source_split="train",
             info={**self.outcome(lifted_max), "completed_plan": script.done},
         )
@@ -443,7 +466,8 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
     returns one action (or None: that episode stops) for each. Each episode's outcome is what
     `run_policy` on its own gives with the same actions. `policy=None`: each scene's scripted
     policy. `images` (one for all, or one per scene): whether that episode's frames are rendered
-    for the policy (its rgb is None otherwise)."""
+    for the policy (its rgb is None otherwise). A policy with an `instruct(instructions)` method
+    is given each episode's instruction (one per scene) before the first step."""
     if len(scenes) != len(rngs) or len({id(s) for s in scenes}) != len(scenes):
         raise ValueError("one distinct scene per episode")
     keep = list(keep_frames) if keep_frames is not None else [False] * len(scenes)
@@ -451,6 +475,8 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
     if len(keep) != len(scenes) or len(render) != len(scenes):
         raise ValueError("images and keep_frames need one entry per scene")
     loops = [_ClosedLoop(scene, rng, k) for scene, rng, k in zip(scenes, rngs, keep)]
+    if policy is not None and hasattr(policy, "instruct"):  # a policy that reads the instruction gets each episode's
+        policy.instruct([loop.instruction for loop in loops])
     active = list(range(len(loops)))
     while active:
         observed = [loops[i].observe(render[i]) for i in active]
@@ -474,6 +500,7 @@ class _ClosedLoop:
     def __init__(self, scene: Scene, rng: np.random.Generator, keep_frames: bool):
         self.scene, self.keep_frames = scene, keep_frames
         self.script = scene.start_episode(rng)
+        self.instruction = scene.instruction
         self.frames, self.actions = [], []
         self.lifted_max, self.lift_step = 0.0, None
         self.finished = scene.max_steps <= 0
@@ -507,7 +534,8 @@ class _ClosedLoop:
         return Rollout(success=info["success"], lift_m=info["lift_m"], place_error_m=info["place_error_m"],
                        steps=len(self.actions), steps_to_lift=self.lift_step,
                        action=np.stack(self.actions) if self.actions else np.zeros((0, len(ACTION_NAMES)), np.float32),
-                       frames=self.frames, completed_plan=self.script.done if scripted else None)
+                       frames=self.frames, completed_plan=self.script.done if scripted else None,
+                       instruction=self.instruction)
 
 
 @dataclass
@@ -522,6 +550,7 @@ class Rollout:
     action: np.ndarray  # (steps, 7) float32, as played
     frames: list = field(default_factory=list)  # with keep_frames: observed frames and the last
     completed_plan: bool | None = None  # the scripted policy only
+    instruction: str = ""  # the episode's instruction (the bridge scene names the object to take)
 
 
 class ScriptedPolicy:
@@ -576,6 +605,40 @@ class ScriptedPolicy:
 
     def __call__(self, rgb, state) -> np.ndarray | None:
         return self.next_action()
+
+# The bridge scene's language: two objects per episode, of two different colours and shapes, and
+# an instruction naming the one to take, from paraphrase templates, so that neither the frames
+# nor the state tell which (the scripted policy takes the named one; success is it lifted).
+# The kuka scene has one block and one instruction.
+KUKA_INSTRUCTION = "pick up the block and drop it in the tray"
+COLOURS = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.7, 0.15), "blue": (0.12, 0.25, 0.9), "yellow": (0.9, 0.82, 0.1)}
+SHAPES = {"cube": ("cube", "block"), "cylinder": ("cylinder", "can")}  # each shape's words
+TEMPLATES = ("pick up the {colour} {shape}", "grab the {colour} {shape}", "lift the {colour} {shape}",
+             "put the {colour} {shape} on the disc", "move the {colour} {shape} onto the disc",
+             "take the {colour} {shape} to the disc")
+MIN_APART_M = 0.11  # centre to centre: the open gripper over one does not touch the other
+
+
+def _two_objects(rng: np.random.Generator) -> tuple[tuple[str, str], tuple[str, str]]:
+    """(shape, colour) of the named object and of the other one: different shapes and colours."""
+    shapes, colours = list(SHAPES), list(COLOURS)
+    first, second = rng.permutation(len(shapes))[:2], rng.permutation(len(colours))[:2]
+    return (shapes[first[0]], colours[second[0]]), (shapes[first[1]], colours[second[1]])
+
+
+def _apart(xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A spot for the other object on the same half of the table, MIN_APART_M or more from `xy`."""
+    for _ in range(100):
+        other = np.array([0.5, 0.0]) + rng.uniform([-0.1, -0.2], [0.1, 0.2])
+        if np.linalg.norm(other - xy) >= MIN_APART_M and np.sign(other[1]) == np.sign(xy[1]):
+            return other
+    raise RuntimeError("no spot for the second object")  # does not happen: the half-table is 0.2 x 0.2 m
+
+
+def instruction_text(shape: str, colour: str, rng: np.random.Generator) -> str:
+    words = SHAPES[shape]
+    return TEMPLATES[rng.integers(len(TEMPLATES))].format(colour=colour, shape=words[rng.integers(len(words))])
+
 
 def _wrap(angle: float, period: float) -> float:
     """The equivalent turn of smallest size, for an object symmetric under `period`."""

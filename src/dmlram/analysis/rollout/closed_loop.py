@@ -79,7 +79,7 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
             for k, name in enumerate(names):
                 results[name] = []
                 for ep, r in zip(episodes, rollouts[k * n:(k + 1) * n]):
-                    row = {"episode": ep.episode, "source_id": ep.source_id, "success": r.success,
+                    row = {"episode": ep.episode, "source_id": ep.source_id, "instruction": r.instruction, "success": r.success,
                            "lift_m": r.lift_m, "steps_to_success": r.steps_to_lift if r.success else None,
                            "final_distance_m": r.place_error_m, "steps": r.steps}
                     if name == "scripted" and ep.recorded_success is not None:
@@ -87,7 +87,7 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
                     results[name].append(row)
                 if name == film_policy:
                     r, row = rollouts[k * n], results[name][0]
-                    film = {"policy": name, "source_id": row["source_id"], "frames": r.frames,
+                    film = {"policy": name, "source_id": row["source_id"], "instruction": r.instruction, "frames": r.frames,
                             "success": r.success, "steps_to_success": row["steps_to_success"],
                             "final_distance_m": r.place_error_m}
             seconds["scripted" if policy is None else "learned"] = round(time.perf_counter() - start, 2)
@@ -107,6 +107,7 @@ NOTES = {
     "state_only": "the headline's state regressor alone",
     "mean_action": "the train-split mean action at every step (baseline)",
     "end_to_end": "the end-to-end baseline: a CNN over the frames and an MLP over the state, trained from pixels",
+    "headline_language": "the headline's image and state models with the late fusion that also reads the instruction",
 }
 SETS = {"test_episodes": "the initial conditions of the held-out test episodes (scripted: must reproduce fetch's "
                          "recorded outcome)",
@@ -126,13 +127,15 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
             out[name]["gripper"] = f"open (1) if predicted >= {GRIPPER_THRESHOLD} else closed (0)"
     if "headline" in results:
         out["headline"]["paired"] = {f"vs_{other}": mcnemar(results["headline"], results[other])
-                                     for other in ("state_only", "image_only", "end_to_end") if other in results}
+                                     for other in ("state_only", "image_only", "end_to_end", "headline_language")
+                                     if other in results}
     return out
 
 
 BASELINES = ("scripted", "mean_action", "state_only")  # rollout_baselines@D: none reads the image backbone
 LEARNED = ("headline", "image_only")  # rollout@D, paired with the baselines' results
 END_TO_END = "end_to_end"  # rollout@D too, where the end-to-end baseline was trained (end_to_end.enabled)
+WITH_LANGUAGE = "headline_language"  # and where the language models were fitted (instructions that vary)
 
 
 def initial_conditions(cfg, raw_dir, windows_dir, fresh: int) -> dict:

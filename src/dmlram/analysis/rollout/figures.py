@@ -66,7 +66,8 @@ def plot_rollouts(dataset: str, summary: dict, film: dict | None, out_png, frame
         if film["steps_to_success"]:
             outcome += f", lifted at step {film['steps_to_success']}"
         first, last = shots_axes[0].get_position(), shots_axes[-1].get_position()
+        said = f"\ninstruction: \"{film['instruction']}\"" if film.get("instruction") else ""
         fig.text((first.x0 + last.x1) / 2, first.y0 - 0.02, f"{film['policy']} policy from the initial conditions "
-                 f"of {film['source_id']}: {outcome}, final distance to target {100 * film['final_distance_m']:.1f} cm",
-                 ha="center", va="top", fontsize=8)
+                 f"of {film['source_id']}: {outcome}, final distance to target {100 * film['final_distance_m']:.1f} cm"
+                 + said, ha="center", va="top", fontsize=8)
     save_figure(fig, out_png)

@@ -12,7 +12,7 @@ from dmlram.core import layout
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import GRIPPER_THRESHOLD
 
-POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end")
+POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end", "headline_language")
 
 
 def gripper_command(value: float) -> float:
@@ -60,6 +60,10 @@ class ModelPolicy:
     def reset(self, episodes: int) -> None:
         self.policy.reset(episodes)
 
+    def instruct(self, instructions: list[str]) -> None:
+        if hasattr(self.policy, "instruct"):
+            self.policy.instruct(instructions)
+
     def predict(self, which: list[int], rgbs, states, embedded=None) -> np.ndarray:
         """(len(which), A) raw actions (`HeadlinePolicy.select_action`). `embedded`: the frames'
         embeddings when the caller has computed them (`Together`)."""
@@ -91,6 +95,12 @@ class Together:
         for policy in self.policies:
             policy.reset(self.n)
 
+    def instruct(self, instructions: list[str]) -> None:
+        """One instruction per world (policy k's episodes are worlds k*n .. k*n + n - 1)."""
+        for k, policy in enumerate(self.policies):
+            if hasattr(policy, "instruct"):
+                policy.instruct(instructions[k * self.n:(k + 1) * self.n])
+
     def __call__(self, which: list[int], rgbs, states) -> list:
         from dmlram.deploy.policy import embed_frames
 
@@ -112,7 +122,39 @@ class Together:
         return out
 
 
-def load_policies(headline_dir, names=POLICIES, end_to_end_model=None) -> dict:
+class LanguageHeadlinePolicy:
+    """The headline with language: the exported image and state models (a HeadlinePolicy's
+    `input_predictions`) and the late fusion with the instruction as a third input
+    (`dmlram.models.fusion.LateLanguageNet`), the instruction embedded by the frozen text encoder
+    it was trained on. `instruct` gives each episode's instruction before its first step."""
+
+    def __init__(self, headline, net, encoder):
+        self.headline, self.net, self.encoder = headline, net.eval(), encoder
+        self.needs_images, self.embedder = True, headline.embedder
+        self.text = None
+
+    def reset(self, episodes: int = 1) -> None:
+        self.headline.reset(episodes)
+        self.text = None
+
+    def instruct(self, instructions: list[str]) -> None:
+        self.text = self.encoder.embed(instructions)
+
+    def select_action(self, images, states, episodes: list[int] | None = None, embedded=None) -> np.ndarray:
+        import torch
+
+        from dmlram.models.fusion import stack_inputs
+
+        if self.text is None:
+            raise ValueError("a language policy needs each episode's instruction first (instruct)")
+        which = list(range(len(states))) if episodes is None else list(episodes)
+        image_pred, state_pred = self.headline.input_predictions(images, states, which, embedded)
+        with torch.inference_mode():
+            z = self.net(torch.from_numpy(stack_inputs(image_pred, state_pred)), torch.from_numpy(self.text[which])).numpy()
+        return self.headline.to_raw(z)
+
+
+def load_policies(headline_dir, names=POLICIES, end_to_end_model=None, language_model=None) -> dict:
     """{name: policy} for the learned and baseline policies among `names` (`scripted` is None:
     the scene's own). A policy has `reset(episodes)`, `needs_images` and
     `(which, rgbs, states) -> [raw action]`, the batched form `run_lockstep` calls."""
@@ -142,7 +184,23 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_model=None) -> dict:
 
             if loaded is None:
                 # one set of models for every learned policy; the state model alone needs no backbone
-                whole = any(n in ("headline", "image_only") for n in names)
+                whole = any(n in ("headline", "image_only", "headline_language") for n in names)
                 loaded = HeadlinePolicy.from_pretrained(folder, "headline" if whole else "state_only")
-            out[name] = ModelPolicy(loaded.view(name))
+            if name == "headline_language":
+                out[name] = ModelPolicy(language_policy(loaded.view("headline"), language_model))
+            else:
+                out[name] = ModelPolicy(loaded.view(name))
     return out
+
+
+def language_policy(headline, model_path) -> LanguageHeadlinePolicy:
+    """The headline's models with the late-language fusion saved at `model_path` (fuse_strategies'
+    replicate 0) and the text encoder its info names."""
+    from dmlram.features.text import TextEncoder
+    from dmlram.models.fusion import LateLanguageNet
+
+    if model_path is None or not Path(model_path).is_file():
+        raise ContractError(f"{model_path}: not found; run `dvc repro` (fuse_strategies writes it)")
+    net, info = LateLanguageNet.load(model_path)
+    text = info["text_encoder"]
+    return LanguageHeadlinePolicy(headline, net, TextEncoder(text["encoder"], seed=text.get("seed", 0)))

@@ -1,0 +1,42 @@
+"""embed_language@D: each distinct instruction of data/raw/<D>/ embedded once with
+`language.encoder` and with its random-weight twin (the ablation) into data/language/<D>/
+(dmlram.data.language). A dataset whose instructions tell nothing apart (none, or one for every
+episode: sim_kuka, OXE kuka) gets only a line saying so, and no encoder is loaded."""
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from dmlram.core import layout, timing
+from dmlram.core.atomic import atomic_path, write_json
+from dmlram.core.cli import stage_main, stage_setup
+from dmlram.data.contract import part_paths, read_meta
+from dmlram.data.language import write_embeddings, write_ids
+from dmlram.features.text import RANDOM_SUFFIX, encoder_spec
+
+
+@stage_main
+def main() -> None:
+    args, params = stage_setup(__doc__, "dataset")
+    d, encoder = args.dataset, params.language.encoder
+    encoder_spec(encoder)  # a name the registry knows, before any work
+    meta = read_meta(layout.raw_dir(d))
+    summary = meta.get("instructions", {})
+    texts = [t for path in part_paths(layout.raw_dir(d), meta) for t in pq.read_table(path, columns=["instruction"])["instruction"].to_pylist()]
+    distinct = sorted(set(texts))
+    with atomic_path(layout.language_dir(d), is_dir=True) as out:
+        if len([t for t in distinct if t.strip()]) < 2:
+            write_json(out / layout.NOT_RUN_FILE, {"reason": f"{d}: {summary.get('note', 'fewer than two distinct instructions')}"})
+            timing.record(instructions=len(distinct), encoders=0)
+            return
+        from dmlram.features.text import TextEncoder
+
+        ids = {t: i for i, t in enumerate(distinct)}
+        write_ids(out, np.array([ids[t] for t in texts]))
+        for name in (encoder, encoder + RANDOM_SUFFIX):
+            model = TextEncoder(name, seed=params.seed)
+            write_embeddings(out, name, distinct, model.embed(distinct), model.describe())
+    timing.record(instructions=len(distinct), encoders=2)
+
+
+if __name__ == "__main__":
+    main()
