@@ -13,7 +13,7 @@ export DVC_NO_ANALYTICS := 1
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
-	$(BIN)/python -c "import dmlram, torch, torchvision, timm, dvc, pybullet, tensorflow_datasets, ray.data"
+	$(BIN)/python -c "import dmlram, torch, torchvision, timm, dvc, pybullet, tensorflow_datasets, ray.data, sentence_transformers, all_minilm_l6_v2"
 	touch $(STAMP)
 
 install: $(STAMP)

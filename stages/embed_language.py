@@ -21,7 +21,8 @@ def main() -> None:
     encoder_spec(encoder)  # a name the registry knows, before any work
     meta = read_meta(layout.raw_dir(d))
     summary = meta.get("instructions", {})
-    texts = [t for path in part_paths(layout.raw_dir(d), meta) for t in pq.read_table(path, columns=["instruction"])["instruction"].to_pylist()]
+    texts = [t for path in part_paths(layout.raw_dir(d), meta)
+             for t in pq.read_table(path, columns=["instruction"])["instruction"].to_pylist()]
     distinct = sorted(set(texts))
     with atomic_path(layout.language_dir(d), is_dir=True) as out:
         if len([t for t in distinct if t.strip()]) < 2:

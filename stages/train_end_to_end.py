@@ -10,8 +10,8 @@ import torch
 from dmlram.core import layout, timing
 from dmlram.core.atomic import atomic_path, write_json
 from dmlram.core.cli import stage_main, stage_setup
-from dmlram.core.params import replicate_seed
 from dmlram.core.parallel import available_cpus, parallel_map
+from dmlram.core.params import replicate_seed
 from dmlram.data.preds import write_preds
 from dmlram.data.windows import read_windows
 from dmlram.models.crossfit import CrossFitResult

@@ -8,9 +8,9 @@ import torch
 from dmlram.core.params import FUSION_STRATEGIES
 from dmlram.data.contract import read_steps
 from dmlram.data.features import FrameStore
+from dmlram.data.language import WindowInstructions
 from dmlram.features.featurize import EmbedJob, featurize
 from dmlram.models.crossfit import crossfit
-from dmlram.data.language import WindowInstructions
 from dmlram.models.fusion import (
     STRATEGIES,
     EarlyFusionModel,

@@ -311,7 +311,8 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert set(out) == {"scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end", "headline_language"}
     # each episode's instruction, the one the scene named (and the language policy was given)
     assert all(r["instruction"] for r in out["headline_language"]["per_episode"])
-    assert [r["instruction"] for r in out["headline_language"]["per_episode"]] == [r["instruction"] for r in out["scripted"]["per_episode"]]
+    said = [r["instruction"] for r in out["scripted"]["per_episode"]]
+    assert [r["instruction"] for r in out["headline_language"]["per_episode"]] == said
     for name, block in out.items():
         assert block["episodes"] == len(test_eps) and len(block["per_episode"]) == len(test_eps), name
         assert {r["source_id"] for r in block["per_episode"]} == set(recorded), name
@@ -322,15 +323,16 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert {r["source_id"]: r["success"] for r in out["scripted"]["per_episode"]} == recorded
     assert all(r["steps"] == 12 for r in out["headline"]["per_episode"])  # a learned policy plays the budget
     paired = out["headline"]["paired"]  # McNemar on the same initial conditions
-    assert set(paired) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language"} and all(c["episodes"] == len(test_eps) for c in paired.values())
+    assert set(paired) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language"}
+    assert all(c["episodes"] == len(test_eps) for c in paired.values())
     # fresh conditions: rollout.fresh_conditions of them, none a fetched episode's, the same for every policy
     fresh = result["fresh_conditions"]
     n_fresh = yaml.safe_load((repo / "params.yaml").read_text())["rollout"]["fresh_conditions"]
     ids = [r["source_id"] for r in fresh["scripted"]["per_episode"]]
     assert len(ids) == n_fresh > 0 and not set(ids) & {e["source_id"] for e in meta["episode_info"]}
     assert all([r["source_id"] for r in block["per_episode"]] == ids for block in fresh.values())
-    assert "reproduces_recorded" not in fresh["scripted"] and set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only", "vs_end_to_end",
-                                                                                    "vs_headline_language"}
+    assert "reproduces_recorded" not in fresh["scripted"]
+    assert set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language"}
     assert (repo / "plots/tiny/rollouts.png").stat().st_size > 5000
     # the baselines (scripted, mean action, state model alone) in a stage of their own, which a
     # headline backbone change leaves alone

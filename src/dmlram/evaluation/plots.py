@@ -106,9 +106,9 @@ def language_differences(language: dict | None, dataset: str, out_png) -> None:
     diffs = np.array([d for _, d, _ in rows])
     lo = np.array([c[0] for _, _, c in rows])
     hi = np.array([c[1] for _, _, c in rows])
-    colours = ["tab:green" if h < 0 else "tab:red" if l > 0 else "tab:gray" for l, h in zip(lo, hi)]
-    for yi, d, l, h, c in zip(y, diffs, lo, hi, colours):
-        ax.errorbar([d], [yi], xerr=[[d - l], [h - d]], fmt="o", color=c, ecolor=c, capsize=4, lw=1.5)
+    colours = ["tab:green" if top < 0 else "tab:red" if bottom > 0 else "tab:gray" for bottom, top in zip(lo, hi)]
+    for yi, d, bottom, top, c in zip(y, diffs, lo, hi, colours):
+        ax.errorbar([d], [yi], xerr=[[d - bottom], [top - d]], fmt="o", color=c, ecolor=c, capsize=4, lw=1.5)
     ax.axvline(0, color="black", lw=0.8)
     ax.set_yticks(y, [label for label, _, _ in rows], fontsize=8)
     ax.set_xlabel("paired test-MSE difference (standardised; negative: the first is better)", fontsize=8)
