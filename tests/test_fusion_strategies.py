@@ -103,12 +103,12 @@ def test_the_late_fusion_with_language_learns_what_only_the_instruction_tells(da
     instruction, ids = instructions_of(windows)
     target = windows.target.copy()
     target[:, 0] = np.where(ids == 1, -3.0, 3.0)
-    hp = section("fusion", epochs=150, patience=20, projection=4, lr=0.01, batch_size=8)
-    test = windows.split == "test"
+    hp = section("fusion", epochs=150, patience=20, projection=4, channels=4, lr=0.01, batch_size=8)
+    train, val, test = (np.flatnonzero(windows.split == s) for s in ("train", "val", "test"))
 
-    def test_mse(model) -> float:
-        preds = crossfit(windows, model.fit, model.predict, seed=0).preds
-        return float(((preds[test, 0] - target[test, 0]) ** 2).mean())
+    def test_mse(model) -> float:  # one fit on train (early stopping on val), scored on test
+        preds = model.predict(model.fit(train, val, seed=0), test)
+        return float(((preds[:, 0] - target[test, 0]) ** 2).mean())
 
     with_language = test_mse(LateLanguageModel(image_pred, state_pred, target, instruction, hp))
     without = test_mse(FusionModel(image_pred, state_pred, target, hp))

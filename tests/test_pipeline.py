@@ -47,6 +47,8 @@ def bridge_params() -> dict:
     p["datasets"] = ["bridge_debug"]
     p["image"].update({"compare": ["efficientnet", "efficientnet_random"], "backbone": "efficientnet",
                        "weights": "auto", "input_size": {"efficientnet": 64}})
+    # the strategies the sim project does not already cover on real data: the control and language
+    p["fusion"]["compare"] = ["late", "stack_state", "late_language"]
     p["data"]["bridge_debug"] = {"source": "rlds", "path": str(BRIDGE_SLICE), "layout": "bridge_dataset",
                                  "splits": ["train"], "max_episodes": 25, "camera": "image_0",
                                  "image_size": None, "resize": "pad"}
@@ -97,7 +99,8 @@ def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
     tables = (repo / "metrics/tables.md").read_text()
     assert "bridge_debug (mirrors the paper's bridge data)" in tables and "| efficientnet | " in tables
     assert "end_to_end" not in m and "Not run: end_to_end.enabled is false" in tables  # off: said, not an error
-    assert set(m["language"]) == {"late_language", "early_language"}  # the slice's four tasks
+    assert set(m["language"]) == {"late_language"}  # fitted on the slice's four tasks
+    assert m["language"]["late_language"]["minus_without"]["ci95"][0] <= m["language"]["late_language"]["minus_without"]["mse_difference"]
     assert "### Does pre-training help?" in tables
     assert (repo / "plots/bridge_debug/fig4_fusion_models.png").is_file()
 
@@ -239,7 +242,9 @@ def test_dvc_metrics_and_plots_commands_work(project):
     assert "WARNING" not in plots.stdout + plots.stderr and "error" not in (plots.stdout + plots.stderr).lower()
     charts = json.loads(run(["dvc", "plots", "show", "--json"], repo).stdout)["data"]
     curves = {k: v for k, v in charts.items() if k.startswith("dvclive/")}
-    assert len(curves) == 7  # one chart per model (4 late-pipeline, the headline's 3 strategies), train and val loss together
+    # one chart per model, train and val loss together: 4 late-pipeline, the headline's 7 strategies (3, and the
+    # two language ones with each text encoder), the end-to-end baseline
+    assert len(curves) == 12
     for chart in curves.values():
         fields = {row["field"] for row in chart[0]["content"]["data"]["values"]}
         assert fields == {"train_loss", "val_loss"}

@@ -1,5 +1,6 @@
 """docs/design.md's registry tables, made from the registries themselves (the backbones of
-dmlram.features.backbones.SPECS, the fusion strategies of dmlram.models.fusion.STRATEGIES), so
+dmlram.features.backbones.SPECS, the fusion strategies of dmlram.models.fusion.STRATEGIES, the
+text encoders of dmlram.features.text.TEXT_ENCODERS), so
 that the page lists exactly what params accept.
 
     python tools/registry_docs.py            # rewrite the tables in docs/design.md
@@ -18,6 +19,7 @@ START, END = "<!-- registries: tools/registry_docs.py -->", "<!-- /registries --
 
 def tables() -> str:
     from dmlram.features.backbones import SPECS
+    from dmlram.features.text import TEXT_ENCODERS
     from dmlram.models.fusion import STRATEGIES
 
     lines = ["| backbone (`image.compare`) | library, builder | embedding | ImageNet weights |",
@@ -29,6 +31,10 @@ def tables() -> str:
     lines += ["", "| fusion strategy (`fusion.compare`) | class | needs | reads the regressor's predictions |", "|---|---|---|---|"]
     for name, cls in STRATEGIES.items():
         lines.append(f"| `{name}` | `{cls.__name__}` | {', '.join(cls.needs)} | {'yes' if cls.uses_regressor else 'no'} |")
+    lines += ["", "| text encoder (`language.encoder`) | weights | dim | sha256 of the weights (checked before use) |",
+              "|---|---|---|---|"]
+    for name, t in TEXT_ENCODERS.items():
+        lines.append(f"| `{name}` (and `{name}_random`) | {t.source}: `{t.weights_file}` in `{t.archive}` | {t.dim} | `{t.sha256}` |")
     return "\n".join(lines)
 
 
