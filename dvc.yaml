@@ -136,12 +136,16 @@ stages:
       - src/dmlram/core
       - src/dmlram/data
       - src/dmlram/models
+      - src/dmlram/features/__init__.py
+      - src/dmlram/features/text.py      # the language-conditioned twin's encoder (the policy loads it)
       - data/raw/${item.dataset}
       - data/windows/${item.dataset}
+      - data/language/${item.dataset}
     params:
       - seed
       - seeds
       - end_to_end
+      - language.encoder
     outs:
       - data/end_to_end/${item.dataset}
       - dvclive/${item.dataset}/end_to_end:

@@ -55,8 +55,9 @@ def main() -> None:
         fits = layout.strategy_fits(params.fusion.compare, params.language.encoder, language=language_skipped is None)
         preds["strategies"] = {b: {name: preds_on_test(layout.strategies_dir(d, b) / layout.strategy_file(name), windows, seeds)[0]
                                    for name, _, _ in fits}}
-        if params.end_to_end.enabled:
-            preds[layout.END_TO_END] = {layout.END_TO_END: preds_on_test(layout.preds_path(d, layout.END_TO_END), windows, seeds)[0]}
+        if params.end_to_end.enabled:  # and its language-conditioned twin where the instructions vary
+            e2e = [layout.END_TO_END] + ([layout.END_TO_END_LANGUAGE] if language_skipped is None else [])
+            preds[layout.END_TO_END] = {n: preds_on_test(layout.preds_path(d, n), windows, seeds)[0] for n in e2e}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, embedded_with=precision, headline=headline,
                                       n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed,
                                       replicates=seeds, train=train, val=val, language_skipped=language_skipped)

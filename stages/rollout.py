@@ -1,6 +1,7 @@
 """rollout@D: closed-loop rollouts of the headline and its image model alone (and the end-to-end
 baseline where end_to_end.enabled, and the headline with language where the language models were
-fitted: each episode's instruction given before its first step) from the same
+fitted, and the end-to-end baseline with language where both: each episode's instruction given
+before its first step) from the same
 initial conditions as rollout_baselines@D, paired with the baselines' results (McNemar):
 metrics/rollouts/<D>.json and plots/<D>/rollouts.png (for a non-sim dataset both say that
 rollouts are not available)."""
@@ -11,6 +12,7 @@ import torch
 
 from dmlram.analysis.rollout.closed_loop import (
     END_TO_END,
+    END_TO_END_LANGUAGE,
     LEARNED,
     WITH_LANGUAGE,
     initial_conditions,
@@ -47,10 +49,13 @@ def main() -> None:
     baselines = json.loads(path.read_text())
     conditions = initial_conditions(cfg, layout.raw_dir(d), layout.windows_dir(d), params.rollout.fresh_conditions)
     # the headline with language where it was fitted (late_language compared, instructions that vary)
-    language = "late_language" in params.fusion.compare and not_run_reason(layout.language_dir(d)) is None
-    names = LEARNED + ((END_TO_END,) if params.end_to_end.enabled else ()) + ((WITH_LANGUAGE,) if language else ())
+    varies = not_run_reason(layout.language_dir(d)) is None  # the instructions tell episodes apart
+    e2e = params.end_to_end.enabled
+    names = (LEARNED + ((END_TO_END,) if e2e else ()) + ((WITH_LANGUAGE,) if varies and "late_language" in params.fusion.compare else ())
+             + ((END_TO_END_LANGUAGE,) if e2e and varies else ()))
     b = params.image.backbone
-    policies = load_policies(layout.headline_dir(d), names, layout.model_path(d, layout.END_TO_END),
+    policies = load_policies(layout.headline_dir(d), names,
+                             {n: layout.model_path(d, n) for n in (END_TO_END, END_TO_END_LANGUAGE)},
                              layout.strategies_dir(d, b) / layout.strategy_file("late_language", layout.NETWORK_SUFFIX))
     rows, film, seconds = run_sets(cfg, conditions, policies)
     same_conditions(baselines, rows)

@@ -122,8 +122,8 @@ def test_repro_writes_every_output(project):
         assert (repo / "models" / d / "headline" / "headline.json").is_file()
         # curves: one dvclive custom plot per trained model, nothing else in its folder
         curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
-        models = ["end_to_end/end_to_end", "fusion/fusion-resnet+rf", "fusion/fusion-vit+rf", "image/image-resnet",
-                  "image/image-vit"] + [
+        models = ["end_to_end/end_to_end", "end_to_end/end_to_end_language", "fusion/fusion-resnet+rf", "fusion/fusion-vit+rf",
+                  "image/image-resnet", "image/image-vit"] + [
             f"strategies/resnet/{s}" for s in ("early", "hybrid", "stack_state", "late_language", "late_language_random",
                                                "early_language", "early_language_random")]  # the headline backbone's only
         assert curves == sorted(f"{m}/plots/custom/loss.json" for m in models)
@@ -147,6 +147,8 @@ def test_repro_writes_every_output(project):
         e2e = m["headline"]["vs_end_to_end"]
         assert e2e["model"] == "end_to_end" and e2e["ci95"][0] <= e2e["mse_difference"] <= e2e["ci95"][1]
         assert m["end_to_end"]["end_to_end"]["seeds"]["replicates"] == 2
+        assert set(m["end_to_end"]) == {"end_to_end", "end_to_end_language"}  # the tiny bridge scene's instructions vary
+        assert m["language"]["end_to_end_language"]["without"] == "end_to_end"
         assert "headline minus end_to_end" in tables and "| end to end: end_to_end |" in tables
         # the closed loop in tables.md too, each comparison with its power
         closed = tables.split("### The closed loop", 1)[1].split("###", 1)[0]
@@ -243,8 +245,8 @@ def test_dvc_metrics_and_plots_commands_work(project):
     charts = json.loads(run(["dvc", "plots", "show", "--json"], repo).stdout)["data"]
     curves = {k: v for k, v in charts.items() if k.startswith("dvclive/")}
     # one chart per model, train and val loss together: 4 late-pipeline, the headline's 7 strategies (3, and the
-    # two language ones with each text encoder), the end-to-end baseline
-    assert len(curves) == 12
+    # two language ones with each text encoder), the end-to-end baseline and its language-conditioned twin
+    assert len(curves) == 13
     for chart in curves.values():
         fields = {row["field"] for row in chart[0]["content"]["data"]["values"]}
         assert fields == {"train_loss", "val_loss"}
@@ -313,7 +315,9 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     test_eps = sorted(windows.loc[windows["split"] == "test", "episode"].unique())
     meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
     recorded = {e["source_id"]: e["success"] for e in meta["episode_info"] if e["episode"] in test_eps}
-    assert set(out) == {"scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end", "headline_language"}
+    assert set(out) == {"scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end", "headline_language",
+                        "end_to_end_language"}
+    assert set(out["end_to_end_language"]["paired"]) == {"vs_end_to_end"}  # with minus without language, paired
     # each episode's instruction, the one the scene named (and the language policy was given)
     assert all(r["instruction"] for r in out["headline_language"]["per_episode"])
     said = [r["instruction"] for r in out["scripted"]["per_episode"]]
@@ -328,7 +332,7 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert {r["source_id"]: r["success"] for r in out["scripted"]["per_episode"]} == recorded
     assert all(r["steps"] == 12 for r in out["headline"]["per_episode"])  # a learned policy plays the budget
     paired = out["headline"]["paired"]  # McNemar on the same initial conditions
-    assert set(paired) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language"}
+    assert set(paired) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language", "vs_end_to_end_language"}
     assert all(c["episodes"] == len(test_eps) for c in paired.values())
     # fresh conditions: rollout.fresh_conditions of them, none a fetched episode's, the same for every policy
     fresh = result["fresh_conditions"]
@@ -337,7 +341,8 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert len(ids) == n_fresh > 0 and not set(ids) & {e["source_id"] for e in meta["episode_info"]}
     assert all([r["source_id"] for r in block["per_episode"]] == ids for block in fresh.values())
     assert "reproduces_recorded" not in fresh["scripted"]
-    assert set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language"}
+    assert set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language",
+                                                "vs_end_to_end_language"}
     assert (repo / "plots/tiny/rollouts.png").stat().st_size > 5000
     # the baselines (scripted, mean action, state model alone) in a stage of their own, which a
     # headline backbone change leaves alone
@@ -390,15 +395,17 @@ def test_the_end_to_end_policy_in_the_closed_loop_predicts_what_training_predict
 
     monkeypatch.chdir(project[0])
     windows = read_windows("data/windows/tiny")
-    preds = read_preds("data/end_to_end/tiny/end_to_end.parquet", windows, replicate=0)[0]
-    steps, _ = read_steps("data/raw/tiny", columns=["episode", "image", "state"])
-    policy = EndToEndPolicy.from_files("data/end_to_end/tiny/end_to_end.safetensors", windows.norm)
+    steps, _ = read_steps("data/raw/tiny", columns=["episode", "image", "state", "instruction"])
     start = int(np.flatnonzero((windows.split == "test") & (windows.step == 0))[0])
     images, states = steps["image"].to_pylist(), steps["state"].to_pylist()
-    policy.reset(1)
-    for row in range(start, start + 4):
-        action = policy.select_action([decode_image(images[row])], [np.array(states[row])])[0]
-        assert np.allclose(action, windows.to_raw(preds[row]), rtol=1e-4, atol=1e-5), row
+    for name in ("end_to_end", "end_to_end_language"):  # the language one embeds the episode's instruction itself
+        preds = read_preds(f"data/end_to_end/tiny/{name}.parquet", windows, replicate=0)[0]
+        policy = EndToEndPolicy.from_files(f"data/end_to_end/tiny/{name}.safetensors", windows.norm)
+        policy.reset(1)
+        policy.instruct([steps["instruction"][int(windows.frame_rows[start, -1])].as_py()])
+        for row in range(start, start + 4):
+            action = policy.select_action([decode_image(images[row])], [np.array(states[row])])[0]
+            assert np.allclose(action, windows.to_raw(preds[row]), rtol=1e-4, atol=1e-5), (name, row)
 
 
 def test_rolling_out_again_gives_the_same_bytes_and_dvc_sees_nothing_to_do(project):

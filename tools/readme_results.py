@@ -1,8 +1,11 @@
 """README's results table, made from the committed outputs (metrics/*.json), so that a number in
 README is always what `dvc repro` wrote.
 
-    python tools/readme_results.py            # rewrite the table in README.md
-    python tools/readme_results.py --check    # exit 1 if README's table differs (tests run this)
+    python tools/readme_results.py            # rewrite the tables in README.md
+    python tools/readme_results.py --check    # exit 1 if README's tables differ (tests run this)
+
+The second table is the real Bridge slice's, from the committed outputs of its experiment
+(`bench/results/real-bridge_debug/metrics/`, copied from the run README's command makes).
 """
 
 import json
@@ -14,6 +17,8 @@ import generated_block
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 START, END = "<!-- results: tools/readme_results.py -->", "<!-- /results -->"
+REAL = ROOT / "bench" / "results" / "real-bridge_debug"  # its metrics/ folder, as the experiment wrote it
+REAL_START, REAL_END = "<!-- real results: tools/readme_results.py -->", "<!-- /real results -->"
 
 
 def interval(block: dict) -> str:
@@ -72,6 +77,11 @@ def table(root: Path = ROOT) -> str:
             add("headline: motion MSE (6 dims) / gripper balanced accuracy",
                 f"{fused['motion']['mse']:.3f} / {g['balanced_accuracy']:.3f} [{g['balanced_accuracy_ci95'][0]:.3f}, "
                 f"{g['balanced_accuracy_ci95'][1]:.3f}]")
+        e2e = m.get("end_to_end", {}).get("end_to_end")
+        add("end-to-end baseline from pixels (a small CNN + state MLP, no frozen backbone)",
+            interval(e2e) if e2e else "not run in the default (`-S end_to_end.enabled=true`)")
+        if "vs_end_to_end" in head:
+            add("headline minus the end-to-end baseline (paired)", paired(head["vs_end_to_end"]))
         pair = best(m["fusion"])
         add("best pair", f"{pair} ({weights(m, pair.split('+')[0])}): {interval(m['fusion'][pair])}")
         ablation = m.get("pretraining", {}).get(backbone, {}).get("image")
@@ -113,4 +123,5 @@ def table(root: Path = ROOT) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(generated_block.main(__doc__, README, START, END, table, "tools/readme_results.py"))
+    sys.exit(generated_block.main(__doc__, README, START, END, table, "tools/readme_results.py",
+                                  more=[(REAL_START, REAL_END, lambda: table(REAL))]))

@@ -92,11 +92,13 @@ def fusion_dir(dataset: str) -> Path:
 
 
 END_TO_END = "end_to_end"  # the end-to-end baseline's model id (dmlram.models.end_to_end)
+END_TO_END_LANGUAGE = "end_to_end_language"  # its language-conditioned twin, where the instructions vary
 
 
 def end_to_end_dir(dataset: str) -> Path:
     """The end-to-end baseline of a dataset (train_end_to_end@D): end_to_end.parquet
-    (predictions) and end_to_end.safetensors (replicate 0), or only NOT_RUN_FILE when it is off."""
+    (predictions) and end_to_end.safetensors (replicate 0), likewise end_to_end_language.* where
+    the instructions vary, or only NOT_RUN_FILE when it is off."""
     return DATA / "end_to_end" / dataset
 
 
@@ -112,7 +114,7 @@ _ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir, END_TO_END: end
 
 
 def _kind(model: str) -> str:
-    return model.split("-", 1)[0]
+    return END_TO_END if model.startswith(END_TO_END) else model.split("-", 1)[0]
 
 
 def preds_path(dataset: str, model: str) -> Path:

@@ -125,17 +125,26 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
             result["headline"]["vs_stacker"] = {"model": STACKER, **paired(head, stacker, draws, ci)}
     if "strategies" in scored:  # what language buys, and whether the text encoder's pre-training matters
         result["language"] = ({"skipped": language_skipped} if language_skipped else
-                              language_ablation(scored["strategies"].get(b, {}), scored["fusion"][pair], draws, ci))
+                              language_ablation(scored["strategies"].get(b, {}), scored["fusion"][pair], draws, ci,
+                                                end_to_end=scored.get(END_TO_END, {})))
     if END_TO_END in scored:  # does the frozen-feature late fusion beat a policy trained from pixels?
         result["headline"]["vs_end_to_end"] = {"model": END_TO_END, **paired(head, scored[END_TO_END][END_TO_END], draws, ci)}
+        if layout.END_TO_END_LANGUAGE in scored[END_TO_END]:
+            result["headline"]["vs_end_to_end_language"] = {
+                "model": layout.END_TO_END_LANGUAGE, **paired(head, scored[END_TO_END][layout.END_TO_END_LANGUAGE], draws, ci)}
     return result
 
 
-def language_ablation(strategies: dict[str, Scored], late: Scored, draws, ci) -> dict:
+def language_ablation(strategies: dict[str, Scored], late: Scored, draws, ci, end_to_end: dict | None = None) -> dict:
     """For each language strategy L fitted (late_language, early_language): its test MSE, L minus
     the same strategy without the instruction (late, early), and L minus L fitted on the text
-    encoder's random twin's embeddings (L_random), paired, with two-level intervals."""
+    encoder's random twin's embeddings (L_random), paired, with two-level intervals; and, where
+    the end-to-end baselines ran, end_to_end_language minus end_to_end."""
     out = {}
+    e2e = end_to_end or {}
+    if layout.END_TO_END_LANGUAGE in e2e and END_TO_END in e2e:
+        out[layout.END_TO_END_LANGUAGE] = {"mse": float(e2e[layout.END_TO_END_LANGUAGE].mse), "without": END_TO_END,
+                                           "minus_without": paired(e2e[layout.END_TO_END_LANGUAGE], e2e[END_TO_END], draws, ci)}
     for name in LANGUAGE_STRATEGIES:
         if name not in strategies:
             continue
@@ -321,7 +330,7 @@ def headline_markdown(result: dict) -> list[str]:
              "errors. A difference smaller than that can be real and still missed; no interval here rules it out.", "",
              "| comparison | difference | 95% CI | detectable at 80% power |", "|---|---|---|---|"]
     for key, label in (("vs_best_baseline", "baseline"), ("vs_best_input", "model"), ("vs_stacker", "model"),
-                       ("vs_end_to_end", "model")):
+                       ("vs_end_to_end", "model"), ("vs_end_to_end_language", "model")):
         if key not in h:
             continue
         c = h[key]
@@ -335,15 +344,16 @@ def end_to_end_markdown(result: dict) -> list[str]:
     lines = ["### The end-to-end baseline (trained from pixels)", ""]
     if END_TO_END not in result:
         return lines + [result.get("end_to_end_not_run", "Not run."), ""]
-    m = result[END_TO_END][END_TO_END]
-    c = result["headline"]["vs_end_to_end"]
     lines += ["A CNN over frames t-2..t (end_to_end.image_size px, spatial softmax) and an MLP over the state window,",
               "trained from pixels with the same splits, seeds and early stopping (models/end_to_end.py); no frozen",
-              "backbone. Test MSE, and the headline minus it (negative: the frozen-feature late fusion is better).", "",
+              "backbone (end_to_end_language: the same, conditioned on the instruction by FiLM). Test MSE, and the",
+              "headline minus it (negative: the frozen-feature late fusion is better).", "",
               "| model | MSE | 95% CI | seed SD | headline minus it | 95% CI | detectable at 80% power |",
-              "|---|---|---|---|---|---|---|",
-              f"| {END_TO_END} | {_fmt(m['mse'])} | {_ci(m['ci95']['mse'])} | {_fmt(m['seeds']['mse_sd'])} | "
-              f"{_fmt(c['mse_difference'])} | {_ci(c['ci95'])} | {_fmt(c['detectable_80'])} |"]
+              "|---|---|---|---|---|---|---|"]
+    for name, m in result[END_TO_END].items():
+        c = result["headline"][f"vs_{name}"]
+        lines.append(f"| {name} | {_fmt(m['mse'])} | {_ci(m['ci95']['mse'])} | {_fmt(m['seeds']['mse_sd'])} | "
+                     f"{_fmt(c['mse_difference'])} | {_ci(c['ci95'])} | {_fmt(c['detectable_80'])} |")
     return lines + [""]
 
 

@@ -10,7 +10,8 @@ protocol (`training.fit`: seeded AdamW, early stopping on the validation episode
 episodes, with random-shift augmentation (each batch's frames padded and cropped back at a random
 offset, as DrQ and Diffusion Policy do: with a few thousand frames a CNN from scratch overfits
 without it). Nothing stacks on its predictions, so it is fitted once per replicate on all train
-episodes, not cross-fitted.
+episodes, not cross-fitted. Where the instructions vary, a language-conditioned twin
+(`end_to_end_language`: FiLM from the instruction's embedding) is fitted beside it.
 
 `Pixels` holds every frame of a dataset at `image_size` as uint8 in memory (the sims: 2,400
 frames, 12 KiB each at 64 px); a dataset whose frames outgrow memory would need it read part by
@@ -88,53 +89,76 @@ def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
 
 
 class EndToEndNet(SavedModule):
+    """With `text_dim` > 0, conditioned on the instruction's embedding as language-conditioned
+    behaviour cloning does (BC-Z, RT-1): FiLM on the last feature maps (a per-channel scale and
+    shift computed from the instruction, before the keypoints, so that the instruction can pick
+    which object's keypoints to read), and its projection beside the state in the head."""
+
     def __init__(self, *, image_size: int, state_dim: int, action_dim: int, channels: list[int], hidden: int,
-                 dropout: float, shift: int):
+                 dropout: float, shift: int, text_dim: int = 0):
         super().__init__()
         self.config = {"image_size": image_size, "state_dim": state_dim, "action_dim": action_dim,
-                       "channels": list(channels), "hidden": hidden, "dropout": dropout, "shift": shift}
+                       "channels": list(channels), "hidden": hidden, "dropout": dropout, "shift": shift,
+                       "text_dim": text_dim}
         self.shift = shift  # the random-shift augmentation, in training mode only (like dropout)
         layers, width = [], 3 * FRAMES
         for i, c in enumerate(channels):  # the first layer halves the resolution, the others keep it
             layers += [nn.Conv2d(width, c, 5 if i == 0 else 3, stride=2 if i == 0 else 1, padding=2 if i == 0 else 1),
                        nn.ReLU()]
             width = c
-        self.cnn = nn.Sequential(*layers, SpatialSoftmax())
+        self.conv = nn.Sequential(*layers)
+        self.keypoints = SpatialSoftmax()
         self.state = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU())
-        self.head = nn.Sequential(nn.Linear(2 * width + hidden, hidden), nn.ReLU(), nn.Dropout(dropout),
-                                  nn.Linear(hidden, action_dim))
+        self.film = nn.Linear(text_dim, 2 * width) if text_dim else None
+        self.text = nn.Sequential(nn.Linear(text_dim, hidden), nn.ReLU()) if text_dim else None
+        self.head = nn.Sequential(nn.Linear(2 * width + hidden * (2 if text_dim else 1), hidden), nn.ReLU(),
+                                  nn.Dropout(dropout), nn.Linear(hidden, action_dim))
 
-    def forward(self, pixels: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """pixels: (B, FRAMES * 3, S, S) uint8 or float in [0, 255]; state: (B, state_dim)."""
+    def forward(self, pixels: torch.Tensor, state: torch.Tensor, text: torch.Tensor | None = None) -> torch.Tensor:
+        """pixels: (B, FRAMES * 3, S, S) uint8 or float in [0, 255]; state: (B, state_dim);
+        text: (B, text_dim) the instruction's embedding, for a net built with text_dim."""
         x = pixels.float() / 127.5 - 1.0
         if self.training and self.shift:
             x = random_shift(x, self.shift)
-        return self.head(torch.cat([self.cnn(x), self.state(state)], dim=1))
+        maps = self.conv(x)
+        parts = [self.state(state)]
+        if self.film is not None:
+            scale, offset = self.film(text).chunk(2, dim=1)
+            maps = maps * (1 + scale[:, :, None, None]) + offset[:, :, None, None]
+            parts.append(self.text(text))
+        return self.head(torch.cat([self.keypoints(maps), *parts], dim=1))
 
 
 class EndToEndModel:
     """Fit/predict over window rows like the other models: frame rows, states and targets from
     the windows in memory (`windows.read_windows`), pixels from `Pixels`."""
 
-    def __init__(self, pixels: Pixels, windows, hp):
-        self.pixels, self.windows, self.hp = pixels, windows, hp
+    def __init__(self, pixels: Pixels, windows, hp, instruction=None):
+        """`instruction`: the window rows' instruction embeddings (`data.language.WindowInstructions`),
+        for the language-conditioned variant."""
+        self.pixels, self.windows, self.hp, self.instruction = pixels, windows, hp, instruction
         self.history = windows.norm["state_history"]
 
     def _take(self, rows: np.ndarray) -> dict:
         w = self.windows
-        return {"pixels": self.pixels.take(w.frame_rows[rows]), "state": state_features(w.state[rows], self.history),
-                "target": w.target[rows]}
+        batch = {"pixels": self.pixels.take(w.frame_rows[rows]), "state": state_features(w.state[rows], self.history),
+                 "target": w.target[rows]}
+        if self.instruction is not None:
+            batch["text"] = self.instruction.take(rows)
+        return batch
 
     @staticmethod
     def _forward(model: EndToEndNet, batch: dict) -> torch.Tensor:
-        return model(torch.from_numpy(batch["pixels"]), torch.from_numpy(batch["state"]))
+        text = torch.from_numpy(batch["text"]) if "text" in batch else None
+        return model(torch.from_numpy(batch["pixels"]), torch.from_numpy(batch["state"]), text)
 
     def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
         torch.manual_seed(seed)
         model = EndToEndNet(image_size=self.pixels.frames.shape[-1],
                             state_dim=state_features(self.windows.state[:1], self.history).shape[1],
                             action_dim=self.windows.target.shape[1], channels=self.hp.channels,
-                            hidden=self.hp.hidden, dropout=self.hp.dropout, shift=self.hp.shift)
+                            hidden=self.hp.hidden, dropout=self.hp.dropout, shift=self.hp.shift,
+                            text_dim=0 if self.instruction is None else self.instruction.dim)
         return fit(model, self._forward, self._take, train_rows, val_rows, hp=self.hp, seed=seed)
 
     def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:
@@ -150,21 +174,35 @@ class EndToEndPolicy:
     needs_images = True
     embedder = None  # it reads pixels, no frozen backbone
 
-    def __init__(self, model: EndToEndNet, norm: dict):
-        self.model, self.norm = model.eval(), norm
+    def __init__(self, model: EndToEndNet, norm: dict, encoder=None):
+        """`encoder`: the text encoder (`features.text.TextEncoder`) of a language-conditioned
+        model; `instruct` then embeds each episode's instruction before its first step."""
+        self.model, self.norm, self.encoder, self.text = model.eval(), norm, encoder, None
         self.size, self.history = model.config["image_size"], norm["state_history"]
         self.s_mean, self.s_std = np.asarray(norm["state_mean"]), np.asarray(norm["state_std"])
         self.reset()
 
     @classmethod
     def from_files(cls, model_path, norm: dict) -> EndToEndPolicy:
-        return cls(EndToEndNet.load(model_path)[0], norm)
+        """The saved model; a language-conditioned one with the text encoder its info names."""
+        model, info = EndToEndNet.load(model_path)
+        encoder = None
+        if model.config.get("text_dim"):
+            from dmlram.features.text import TextEncoder
+
+            encoder = TextEncoder(info["text_encoder"]["encoder"], seed=info["text_encoder"].get("seed", 0))
+        return cls(model, norm, encoder)
+
+    def instruct(self, instructions: list[str]) -> None:
+        if self.encoder is not None:
+            self.text = self.encoder.embed(instructions)
 
     def reset(self, episodes: int = 1) -> None:
         from collections import deque
 
         self.frames = [deque(maxlen=FRAMES) for _ in range(episodes)]
         self.states = [deque(maxlen=self.history) for _ in range(episodes)]
+        self.text = None
 
     def select_action(self, images, states, episodes: list[int] | None = None) -> np.ndarray:
         """(N, A) raw actions (float32) for N episodes' new HxWx3 uint8 frames and raw states."""
@@ -176,6 +214,11 @@ class EndToEndPolicy:
             push_history(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
         pixels = np.stack([np.concatenate(list(self.frames[i])) for i in which])
         window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
+        text = None
+        if self.encoder is not None:
+            if self.text is None:
+                raise ValueError("a language-conditioned policy needs each episode's instruction first (instruct)")
+            text = torch.from_numpy(self.text[which])
         with torch.inference_mode():
-            z = self.model(torch.from_numpy(pixels), torch.from_numpy(state_features(window, self.history))).numpy()
+            z = self.model(torch.from_numpy(pixels), torch.from_numpy(state_features(window, self.history)), text).numpy()
         return raw_actions(z, self.norm).astype(np.float32)

@@ -108,7 +108,12 @@ NOTES = {
     "mean_action": "the train-split mean action at every step (baseline)",
     "end_to_end": "the end-to-end baseline: a CNN over the frames and an MLP over the state, trained from pixels",
     "headline_language": "the headline's image and state models with the late fusion that also reads the instruction",
+    "end_to_end_language": "the end-to-end baseline conditioned on the instruction (FiLM)",
 }
+# the McNemar pairs of each set: the headline against every other learned policy, and each
+# language-conditioned policy against itself without language
+PAIRS = {"headline": ("state_only", "image_only", "end_to_end", "headline_language", "end_to_end_language"),
+         "end_to_end_language": ("end_to_end",)}
 SETS = {"test_episodes": "the initial conditions of the held-out test episodes (scripted: must reproduce fetch's "
                          "recorded outcome)",
         "fresh_conditions": "initial conditions no episode of any split used (sim episode indices from "
@@ -125,10 +130,9 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
             check_scripted(dataset, out[name])
         else:
             out[name]["gripper"] = f"open (1) if predicted >= {GRIPPER_THRESHOLD} else closed (0)"
-    if "headline" in results:
-        out["headline"]["paired"] = {f"vs_{other}": mcnemar(results["headline"], results[other])
-                                     for other in ("state_only", "image_only", "end_to_end", "headline_language")
-                                     if other in results}
+    for first, others in PAIRS.items():
+        if first in results:
+            out[first]["paired"] = {f"vs_{other}": mcnemar(results[first], results[other]) for other in others if other in results}
     return out
 
 
@@ -136,6 +140,7 @@ BASELINES = ("scripted", "mean_action", "state_only")  # rollout_baselines@D: no
 LEARNED = ("headline", "image_only")  # rollout@D, paired with the baselines' results
 END_TO_END = "end_to_end"  # rollout@D too, where the end-to-end baseline was trained (end_to_end.enabled)
 WITH_LANGUAGE = "headline_language"  # and where the language models were fitted (instructions that vary)
+END_TO_END_LANGUAGE = "end_to_end_language"  # both: the end-to-end baseline conditioned on the instruction
 
 
 def initial_conditions(cfg, raw_dir, windows_dir, fresh: int) -> dict:

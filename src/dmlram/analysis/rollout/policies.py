@@ -12,7 +12,8 @@ from dmlram.core import layout
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import GRIPPER_THRESHOLD
 
-POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end", "headline_language")
+POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end", "headline_language",
+            "end_to_end_language")
 
 
 def gripper_command(value: float) -> float:
@@ -154,7 +155,7 @@ class LanguageHeadlinePolicy:
         return self.headline.to_raw(z)
 
 
-def load_policies(headline_dir, names=POLICIES, end_to_end_model=None, language_model=None) -> dict:
+def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None = None, language_model=None) -> dict:
     """{name: policy} for the learned and baseline policies among `names` (`scripted` is None:
     the scene's own). A policy has `reset(episodes)`, `needs_images` and
     `(which, rgbs, states) -> [raw action]`, the batched form `run_lockstep` calls."""
@@ -167,13 +168,14 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_model=None, language_
     for name in names:
         if name == "scripted":
             out[name] = None
-        elif name == "end_to_end":
+        elif name in ("end_to_end", "end_to_end_language"):
             from dmlram.models.end_to_end import EndToEndPolicy
 
-            if end_to_end_model is None or not Path(end_to_end_model).is_file():
-                raise ContractError(f"{end_to_end_model}: not found; run `dvc repro` with end_to_end.enabled: true")
+            path = (end_to_end_models or {}).get(name)
+            if path is None or not Path(path).is_file():
+                raise ContractError(f"{path}: not found; run `dvc repro` with end_to_end.enabled: true")
             norm = json.loads((folder / layout.NORM_FILE).read_text())
-            out[name] = ModelPolicy(EndToEndPolicy.from_files(end_to_end_model, norm))
+            out[name] = ModelPolicy(EndToEndPolicy.from_files(path, norm))
         elif name == "mean_action":
             norm = folder / layout.NORM_FILE
             if not norm.is_file():
