@@ -51,10 +51,10 @@ def table(root: Path = ROOT) -> str:
     backbone, regressor = summary["headline"].split("+")
     rows = {}
 
-    def add(label, cell):
-        rows.setdefault(label, []).append(cell)
-
     for d in datasets:
+        def add(label, cell, d=d):  # a row's cell for this dataset ("-" where another has no such row)
+            rows.setdefault(label, {})[d] = cell
+
         m, s = metrics[d], summary[d]
         rollouts = json.loads((root / f"metrics/rollouts/{d}.json").read_text())[d]
         add("test episodes (windows)", f"{m['test']['episodes']} ({m['test']['rows']})")
@@ -90,14 +90,15 @@ def table(root: Path = ROOT) -> str:
             add(f"{backbone} image model, ImageNet minus random weights (paired)",
                 f"{ablation['pretrained_minus_random']:+.3f} [{lo:+.3f}, {hi:+.3f}]")
         language = m.get("language", {})
-        for name, r in language.items():
-            if name == "skipped":
-                add("language (late and early fusion with the instruction)", "not fitted: one instruction for every episode"
-                    if "one instruction" in r else r)
-            elif r.get("minus_without"):
-                add(f"{name} minus {r['without']}, i.e. with minus without the instruction (paired)", paired(r["minus_without"]))
-                if r.get("minus_random_encoder"):
-                    add(f"{name}: pre-trained minus random-weight text encoder (paired)", paired(r["minus_random_encoder"]))
+        for name, without in (("late_language", "late"), ("early_language", "early"), ("end_to_end_language", "end_to_end")):
+            r = language.get(name, {})
+            said = ("not fitted: one instruction for every episode" if "one instruction" in language["skipped"]
+                    else language["skipped"]) if "skipped" in language else "-"
+            add(f"{name} minus {without}, i.e. with minus without the instruction (paired)",
+                paired(r["minus_without"]) if r.get("minus_without") else said)
+            if name != "end_to_end_language":
+                add(f"{name}: pre-trained minus random-weight text encoder (paired)",
+                    paired(r["minus_random_encoder"]) if r.get("minus_random_encoder") else "-")
         policies = ("scripted", "headline", "image_only", "state_only", "mean_action")
         for key, label in (("test_episodes", "test episodes"), ("fresh_conditions", "fresh conditions")):
             block = rollouts.get(key)
@@ -105,10 +106,11 @@ def table(root: Path = ROOT) -> str:
                 continue
             add(f"closed loop, {label}: successes of scripted / headline / image only / state only / mean action",
                 " / ".join(str(block[p]["successes"]) for p in policies) + f" of {block['headline']['episodes']}")
-            mc = block["headline"].get("paired", {}).get("vs_headline_language")
-            add(f"closed loop, {label}: the headline with language, successes (headline vs it: McNemar p)",
-                f"{block['headline_language']['successes']} of {block['headline_language']['episodes']} "
-                f"(p {mc['mcnemar_exact_p']:.2f})" if mc else "-")
+            for name, vs in (("headline_language", "headline"), ("end_to_end", "headline"),
+                             ("end_to_end_language", "end_to_end")):
+                mc = block.get(vs, {}).get("paired", {}).get(f"vs_{name}")
+                add(f"closed loop, {label}: {name.replace('_', ' ')}, successes ({vs.replace('_', ' ')} vs it: McNemar p)",
+                    f"{block[name]['successes']} of {block[name]['episodes']} (p {mc['mcnemar_exact_p']:.2f})" if mc else "-")
             mc = block["headline"].get("paired", {}).get("vs_state_only")
             if mc:
                 power = (f"; power at this effect {mc['power_at_observed']:.2f}, 80% needs "
@@ -118,7 +120,8 @@ def table(root: Path = ROOT) -> str:
     lines = [f"| test MSE (standardised actions), mean over {seeds} training seeds, 95% interval over test episodes "
              f"and seeds | {' | '.join(datasets)} |",
              "|---|" + "---|" * len(datasets)]
-    lines += [f"| {label} | {' | '.join(cells)} |" for label, cells in rows.items()]
+    lines += [f"| {label} | {' | '.join(cells.get(d, '-') for d in datasets)} |" for label, cells in rows.items()
+              if any(cell != "-" for cell in cells.values())]  # a row no dataset of this run has is left out
     return "\n".join(lines)
 
 
