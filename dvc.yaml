@@ -88,10 +88,13 @@ stages:
       - src/dmlram/core
       - src/dmlram/data
       - src/dmlram/features
+      - src/dmlram/sources/__init__.py
+      - src/dmlram/sources/scene.py      # a sim scene's instructions (instruction_vocabulary)
       - data/raw/${item.dataset}
     params:
       - seed
       - language.encoder
+      - data.${item.dataset}
     outs:
       - data/language/${item.dataset}
       - metrics/timing/embed_language@${item.dataset}.json:

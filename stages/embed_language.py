@@ -1,6 +1,6 @@
-"""embed_language@D: each distinct instruction of data/raw/<D>/ embedded once with
-`language.encoder` and with its random-weight twin (the ablation) into data/language/<D>/
-(dmlram.data.language). A dataset whose instructions tell nothing apart (none, or one for every
+"""embed_language@D: each distinct instruction of data/raw/<D>/ (and, for a sim dataset, every
+instruction its scene can give) embedded once with `language.encoder` and with its random-weight
+twin (the ablation) into data/language/<D>/ (dmlram.data.language). A dataset whose instructions tell nothing apart (none, or one for every
 episode: sim_kuka, OXE kuka) gets only a line saying so, and no encoder is loaded."""
 
 import numpy as np
@@ -12,6 +12,7 @@ from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.contract import part_paths, read_meta
 from dmlram.data.language import write_embeddings, write_ids
 from dmlram.features.text import RANDOM_SUFFIX, encoder_spec
+from dmlram.sources.scene import instruction_vocabulary
 
 
 @stage_main
@@ -23,11 +24,14 @@ def main() -> None:
     summary = meta.get("instructions", {})
     texts = [t for path in part_paths(layout.raw_dir(d), meta)
              for t in pq.read_table(path, columns=["instruction"])["instruction"].to_pylist()]
-    distinct = sorted(set(texts))
+    said = sorted(set(texts))
+    cfg = params.dataset(d)
+    # a sim scene's every instruction too: its closed loop then looks fresh conditions' ones up
+    distinct = sorted(set(said) | set(instruction_vocabulary(cfg.scene) if cfg.source == "sim" else ()))
     with atomic_path(layout.language_dir(d), is_dir=True) as out:
-        if len([t for t in distinct if t.strip()]) < 2:
+        if len([t for t in said if t.strip()]) < 2:
             write_json(out / layout.NOT_RUN_FILE, {"reason": f"{d}: {summary.get('note', 'fewer than two distinct instructions')}"})
-            timing.record(instructions=len(distinct), encoders=0)
+            timing.record(instructions=len(said), encoders=0)
             return
         from dmlram.features.text import TextEncoder
 
@@ -36,7 +40,7 @@ def main() -> None:
         for name in (encoder, encoder + RANDOM_SUFFIX):
             model = TextEncoder(name, seed=params.seed)
             write_embeddings(out, name, distinct, model.embed(distinct), model.describe())
-    timing.record(instructions=len(distinct), encoders=2)
+    timing.record(instructions=len(said), embedded=len(distinct), encoders=2)
 
 
 if __name__ == "__main__":

@@ -56,7 +56,8 @@ def main() -> None:
     b = params.image.backbone
     policies = load_policies(layout.headline_dir(d), names,
                              {n: layout.model_path(d, n) for n in (END_TO_END, END_TO_END_LANGUAGE)},
-                             layout.strategies_dir(d, b) / layout.strategy_file("late_language", layout.NETWORK_SUFFIX))
+                             layout.strategies_dir(d, b) / layout.strategy_file("late_language", layout.NETWORK_SUFFIX),
+                             layout.language_dir(d))  # the instructions' embeddings looked up: no text encoder loaded
     rows, film, seconds = run_sets(cfg, conditions, policies)
     same_conditions(baselines, rows)
     result = summarize_sets(d, cfg, {key: {**baselines[key], **by_policy} for key, by_policy in rows.items()})

@@ -16,6 +16,7 @@ import yaml
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import instructions_summary
 from dmlram.features import text
+from dmlram.sources.scene import instruction_vocabulary
 
 from conftest import tiny_params
 
@@ -104,11 +105,15 @@ def test_embed_language_embeds_each_instruction_once_or_says_why_not(tiny_steps,
     assert not_run_reason(folder) is None
     trained, random = Instructions(folder, "minilm"), Instructions(folder, "minilm_random")
     said = [e["instruction"] for e in tiny_steps[1]["episode_info"]]
-    assert sorted(trained.texts) == sorted(set(said)) and trained.dim == 384
+    # the dataset's instructions and every one its scene can give (the closed loop looks them up)
+    assert trained.texts == sorted(set(said) | set(instruction_vocabulary("bridge"))) and trained.dim == 384
+    assert np.array_equal(trained.embed([said[0]])[0], trained.of_rows(np.array([0]))[0])
+    with pytest.raises(ContractError, match=r"instruction 'fly to the moon' was not embedded by embed_language"):
+        trained.embed(["fly to the moon"])
     assert trained.info["weights"] == "pre-trained" and random.info["weights"] == "random"
     first_rows = [e["offset"] for e in tiny_steps[1]["episode_info"]]
     got = trained.of_rows(np.array(first_rows))
     assert np.array_equal(got, text.TextEncoder("minilm").embed(said))  # each row's own instruction
     assert not np.allclose(trained.embeddings, random.embeddings)
     timing = json.loads((tmp_path / "metrics/timing/embed_language@tiny.json").read_text())
-    assert timing["instructions"] == len(set(said))
+    assert timing["instructions"] == len(set(said)) and timing["embedded"] == len(trained.texts)

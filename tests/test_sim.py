@@ -112,7 +112,7 @@ def test_the_panda_is_drawn_with_its_collision_meshes_and_a_wrong_copy_is_rewrit
 def test_the_bridge_scene_names_one_of_two_objects_and_the_script_takes_that_one():
     """Two objects of other colours and shapes; the instruction names the one the scripted
     policy lifts (the other stays on the table); the kuka scene has one instruction."""
-    from dmlram.sources.scene import COLOURS, SHAPES, Scene, episode_rng
+    from dmlram.sources.scene import COLOURS, SHAPES, Scene, episode_rng, instruction_vocabulary
 
     scene = Scene("bridge", 32, 45, 0.1)
     try:
@@ -132,8 +132,9 @@ def test_the_bridge_scene_names_one_of_two_objects_and_the_script_takes_that_one
             named_colour = np.array(COLOURS[colours[0]])
             assert np.abs(np.array(rgba[0]) - named_colour).max() <= 0.081  # the named object wears the named colour
             assert np.abs(np.array(rgba[1]) - named_colour).max() > 0.081
-        assert len(set(said)) > 1
+        assert len(set(said)) > 1 and set(said) <= set(instruction_vocabulary("bridge"))  # all embedded ahead
     finally:
         scene.close()
     kuka = next(iter_sim_episodes(cfg("kuka", 1, max_steps=4)))
-    assert kuka.instruction == "pick up the block and drop it in the tray"
+    assert [kuka.instruction] == instruction_vocabulary("kuka") == ["pick up the block and drop it in the tray"]
+    assert len(instruction_vocabulary("bridge")) == 6 * 4 * 4  # templates x colours x shape words

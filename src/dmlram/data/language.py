@@ -2,7 +2,8 @@
 each distinct instruction embedded once per encoder, and which instruction every raw row holds.
 
   instructions.parquet   one row per raw row (global order): instruction_id
-  <encoder>.parquet      one row per distinct instruction: instruction, embedding (float32);
+  <encoder>.parquet      one row per distinct instruction (and, for a sim dataset, every one
+                         its scene can give): instruction, embedding (float32);
                          the encoder's description in its metadata
   not_run.json           instead of both, where the dataset's instructions tell nothing apart
                          (none, or one for every episode): why (the tables say it)
@@ -63,6 +64,16 @@ class Instructions:
     def of_rows(self, raw_rows: np.ndarray) -> np.ndarray:
         """(N, dim) embeddings of the instructions at these global raw row numbers."""
         return self.embeddings[self.ids[np.asarray(raw_rows)]]
+
+    def embed(self, texts: list[str]) -> np.ndarray:
+        """(N, dim): the embeddings of these instructions, looked up (the closed loop's, for a sim
+        scene every one it can give was embedded); a text the table lacks is one clear error."""
+        row = {t: i for i, t in enumerate(self.texts)}
+        missing = [t for t in texts if t not in row]
+        if missing:
+            raise ContractError(f"instruction {missing[0]!r} was not embedded by embed_language (its table holds the "
+                                "dataset's instructions and its sim scene's); run `dvc repro`")
+        return self.embeddings[[row[t] for t in texts]]
 
     def for_windows(self, frame_rows: np.ndarray) -> WindowInstructions:
         """The instructions of window rows (each window's at its step t, its last frame's row),

@@ -183,15 +183,12 @@ class EndToEndPolicy:
         self.reset()
 
     @classmethod
-    def from_files(cls, model_path, norm: dict) -> EndToEndPolicy:
-        """The saved model; a language-conditioned one with the text encoder its info names."""
+    def from_files(cls, model_path, norm: dict, language_dir=None) -> EndToEndPolicy:
+        """The saved model; a language-conditioned one with the embeddings of the text encoder its
+        info names: looked up in `language_dir` (embed_language's table) when given, else
+        computed by the encoder."""
         model, info = EndToEndNet.load(model_path)
-        encoder = None
-        if model.config.get("text_dim"):
-            from dmlram.features.text import TextEncoder
-
-            encoder = TextEncoder(info["text_encoder"]["encoder"], seed=info["text_encoder"].get("seed", 0))
-        return cls(model, norm, encoder)
+        return cls(model, norm, text_embedder(info["text_encoder"], language_dir) if model.config.get("text_dim") else None)
 
     def instruct(self, instructions: list[str]) -> None:
         if self.encoder is not None:
@@ -222,3 +219,15 @@ class EndToEndPolicy:
         with torch.inference_mode():
             z = self.model(torch.from_numpy(pixels), torch.from_numpy(state_features(window, self.history)), text).numpy()
         return raw_actions(z, self.norm).astype(np.float32)
+
+
+def text_embedder(text_encoder: dict, language_dir=None):
+    """What embeds a language model's instructions (`.embed(texts)`): embed_language's table of
+    the encoder its info names (`language_dir`), or that encoder itself."""
+    if language_dir is not None:
+        from dmlram.data.language import Instructions
+
+        return Instructions(language_dir, text_encoder["encoder"])
+    from dmlram.features.text import TextEncoder
+
+    return TextEncoder(text_encoder["encoder"], seed=text_encoder.get("seed", 0))

@@ -635,6 +635,14 @@ def _apart(xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     raise RuntimeError("no spot for the second object")  # does not happen: the half-table is 0.2 x 0.2 m
 
 
+def instruction_vocabulary(scene: str) -> list[str]:
+    """Every instruction the scene can give (embed_language embeds them all, so that a closed loop
+    from fresh conditions looks its instructions up instead of loading the text encoder)."""
+    if scene == "kuka":
+        return [KUKA_INSTRUCTION]
+    return sorted({t.format(colour=c, shape=w) for t in TEMPLATES for c in COLOURS for words in SHAPES.values() for w in words})
+
+
 def instruction_text(shape: str, colour: str, rng: np.random.Generator) -> str:
     words = SHAPES[shape]
     return TEMPLATES[rng.integers(len(TEMPLATES))].format(colour=colour, shape=words[rng.integers(len(words))])

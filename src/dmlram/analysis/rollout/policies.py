@@ -127,7 +127,8 @@ class LanguageHeadlinePolicy:
     """The headline with language: the exported image and state models (a HeadlinePolicy's
     `input_predictions`) and the late fusion with the instruction as a third input
     (`dmlram.models.fusion.LateLanguageNet`), the instruction embedded by the frozen text encoder
-    it was trained on. `instruct` gives each episode's instruction before its first step."""
+    it was trained on (looked up in embed_language's table in the rollouts). `instruct` gives
+    each episode's instruction before its first step."""
 
     def __init__(self, headline, net, encoder):
         self.headline, self.net, self.encoder = headline, net.eval(), encoder
@@ -155,7 +156,8 @@ class LanguageHeadlinePolicy:
         return self.headline.to_raw(z)
 
 
-def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None = None, language_model=None) -> dict:
+def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None = None, language_model=None,
+                  language_dir=None) -> dict:
     """{name: policy} for the learned and baseline policies among `names` (`scripted` is None:
     the scene's own). A policy has `reset(episodes)`, `needs_images` and
     `(which, rgbs, states) -> [raw action]`, the batched form `run_lockstep` calls."""
@@ -175,7 +177,7 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
             if path is None or not Path(path).is_file():
                 raise ContractError(f"{path}: not found; run `dvc repro` with end_to_end.enabled: true")
             norm = json.loads((folder / layout.NORM_FILE).read_text())
-            out[name] = ModelPolicy(EndToEndPolicy.from_files(path, norm))
+            out[name] = ModelPolicy(EndToEndPolicy.from_files(path, norm, language_dir))
         elif name == "mean_action":
             norm = folder / layout.NORM_FILE
             if not norm.is_file():
@@ -189,20 +191,20 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
                 whole = any(n in ("headline", "image_only", "headline_language") for n in names)
                 loaded = HeadlinePolicy.from_pretrained(folder, "headline" if whole else "state_only")
             if name == "headline_language":
-                out[name] = ModelPolicy(language_policy(loaded.view("headline"), language_model))
+                out[name] = ModelPolicy(language_policy(loaded.view("headline"), language_model, language_dir))
             else:
                 out[name] = ModelPolicy(loaded.view(name))
     return out
 
 
-def language_policy(headline, model_path) -> LanguageHeadlinePolicy:
+def language_policy(headline, model_path, language_dir=None) -> LanguageHeadlinePolicy:
     """The headline's models with the late-language fusion saved at `model_path` (fuse_strategies'
-    replicate 0) and the text encoder its info names."""
-    from dmlram.features.text import TextEncoder
+    replicate 0) and the embeddings of the text encoder its info names (`end_to_end.text_embedder`:
+    embed_language's table in `language_dir`, or the encoder)."""
+    from dmlram.models.end_to_end import text_embedder
     from dmlram.models.fusion import LateLanguageNet
 
     if model_path is None or not Path(model_path).is_file():
         raise ContractError(f"{model_path}: not found; run `dvc repro` (fuse_strategies writes it)")
     net, info = LateLanguageNet.load(model_path)
-    text = info["text_encoder"]
-    return LanguageHeadlinePolicy(headline, net, TextEncoder(text["encoder"], seed=text.get("seed", 0)))
+    return LanguageHeadlinePolicy(headline, net, text_embedder(info["text_encoder"], language_dir))
