@@ -4,12 +4,11 @@ twin (the ablation) into data/language/<D>/ (dmlram.data.language). A dataset wh
 episode: sim_kuka, OXE kuka) gets only a line saying so, and no encoder is loaded."""
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from dmlram.core import layout, timing
 from dmlram.core.atomic import atomic_path, write_json
 from dmlram.core.cli import stage_main, stage_setup
-from dmlram.data.contract import part_paths, read_meta
+from dmlram.data.contract import read_steps
 from dmlram.data.language import write_embeddings, write_ids
 from dmlram.features.text import RANDOM_SUFFIX, encoder_spec
 from dmlram.sources.scene import instruction_vocabulary
@@ -20,10 +19,9 @@ def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
     d, encoder = args.dataset, params.language.encoder
     encoder_spec(encoder)  # a name the registry knows, before any work
-    meta = read_meta(layout.raw_dir(d))
+    steps, meta = read_steps(layout.raw_dir(d), ["instruction"])  # validated parts, the instructions only
     summary = meta.get("instructions", {})
-    texts = [t for path in part_paths(layout.raw_dir(d), meta)
-             for t in pq.read_table(path, columns=["instruction"])["instruction"].to_pylist()]
+    texts = steps["instruction"].to_pylist()
     said = sorted(set(texts))
     cfg = params.dataset(d)
     # a sim scene's every instruction too: its closed loop then looks fresh conditions' ones up

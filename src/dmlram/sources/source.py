@@ -54,7 +54,7 @@ def open_source(name: str, cfg) -> Source:
 # in a way that the params do not show (a new column, another rendering). The code itself is not
 # hashed: DVC re-runs fetch when it changes (the code is the stage's deps), and a re-run whose
 # parts come out the same bytes stops there.
-PARTS_FORMAT = 2
+PARTS_FORMAT = 3  # 3: each step's instruction, each episode's in its part summary, the two-object bridge scene
 
 
 def fingerprint(cfg, on_bad: str) -> str:
