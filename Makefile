@@ -61,5 +61,7 @@ bench-scale: $(STAMP)
 check-plots: $(STAMP)
 	$(BIN)/python tools/check_plots_page.py
 
+# what the pipeline made that git does not track (data, models, timings, tracebacks, and the
+# dvclive folders an experiment left); the committed outputs and data/README.md stay
 clean:
-	rm -rf data models dvclive
+	git clean -fdxq -- data models dvclive metrics plots logs

@@ -4,8 +4,8 @@
 # functions included: tests/test_dvc_deps.py checks that they cover every module, and that each
 # stage's `params:` cover the params its code reads. Editing a module re-runs the stages that use
 # its layer; a stage whose outputs come out unchanged stops the re-run there. Every stage also
-# writes metrics/timing/<stage>.json (wall times, throughput): uncached, so that timings never
-# change the hash of the data that later stages read.
+# writes metrics/timing/<stage>.json (wall times, throughput), which is not an output (git ignores
+# it): a re-run whose data come out byte-identical leaves dvc.lock as it was.
 # Each command is the stage's script, run as it stands: `python stages/X.py ARGS`.
 stages:
   fetch:
@@ -22,13 +22,11 @@ stages:
       - data.${item.dataset}
       - data.on_bad_episode
     outs:
-      # persist: a killed fetch leaves its finished parts for the re-run to skip (each part
-      # carries the fingerprint of the params and the parts' format that made it; dmlram.sources.fetch)
+      # persist: a killed fetch leaves its finished parts for its re-run to skip; any other run
+      # re-makes every part (a run marker holds the params and the code; dmlram.sources.fetch)
       - data/raw/${item.dataset}:
           persist: true
       - plots/${item.dataset}/episodes.png:
-          cache: false
-      - metrics/timing/fetch@${item.dataset}.json:
           cache: false
 
   window:
@@ -46,8 +44,6 @@ stages:
       - window
     outs:
       - data/windows/${item.dataset}
-      - metrics/timing/window@${item.dataset}.json:
-          cache: false
 
   featurize:
     matrix:
@@ -73,8 +69,6 @@ stages:
       - image.feature_dtype
     outs:
       - data/features/${item.dataset}/${item.backbone}
-      - metrics/timing/featurize@${item.dataset}-${item.backbone}.json:
-          cache: false
 
   embed_language:
     # each distinct instruction embedded once by language.encoder and its random twin (nothing
@@ -89,7 +83,7 @@ stages:
       - src/dmlram/data
       - src/dmlram/features
       - src/dmlram/sources/__init__.py
-      - src/dmlram/sources/scene.py      # a sim scene's instructions (instruction_vocabulary)
+      - src/dmlram/sources/tasks.py      # a sim scene's instructions (instruction_vocabulary), no physics
       - data/raw/${item.dataset}
     params:
       - seed
@@ -97,8 +91,6 @@ stages:
       - data.${item.dataset}
     outs:
       - data/language/${item.dataset}
-      - metrics/timing/embed_language@${item.dataset}.json:
-          cache: false
 
   train_image:
     # one process for every backbone of the dataset (a head's fit costs about what starting a
@@ -123,8 +115,6 @@ stages:
     outs:
       - data/image/${item.dataset}
       - dvclive/${item.dataset}/image:
-          cache: false
-      - metrics/timing/train_image@${item.dataset}.json:
           cache: false
 
   train_end_to_end:
@@ -153,8 +143,6 @@ stages:
       - data/end_to_end/${item.dataset}
       - dvclive/${item.dataset}/end_to_end:
           cache: false
-      - metrics/timing/train_end_to_end@${item.dataset}.json:
-          cache: false
 
   train_state:
     matrix:
@@ -175,8 +163,6 @@ stages:
     outs:
       - data/preds/${item.dataset}/state-${item.regressor}.parquet
       - data/models/${item.dataset}/state-${item.regressor}.skops
-      - metrics/timing/train_state@${item.dataset}-${item.regressor}.json:
-          cache: false
 
   fuse:
     # one process for every pair (B, R) of the dataset (a pair's fit is cheaper than starting a
@@ -203,8 +189,6 @@ stages:
       - data/fusion/${item.dataset}
       - dvclive/${item.dataset}/fusion:
           cache: false
-      - metrics/timing/fuse@${item.dataset}.json:
-          cache: false
 
   headline:
     # the headline pair checked against image.compare and state.compare (a one-line error naming
@@ -222,8 +206,6 @@ stages:
       - state.compare
     outs:
       - data/headline.json
-      - metrics/timing/headline.json:
-          cache: false
 
   fuse_strategies:
     # the headline pair's strategies only (the strategy table's), every replicate in one process
@@ -253,8 +235,6 @@ stages:
     outs:
       - data/strategies/${item.dataset}
       - dvclive/${item.dataset}/strategies:
-          cache: false
-      - metrics/timing/fuse_strategies@${item.dataset}.json:
           cache: false
 
   evaluate:
@@ -298,8 +278,6 @@ stages:
           cache: false
       - metrics/tables.md:
           cache: false
-      - metrics/timing/evaluate.json:
-          cache: false
 
   export:
     matrix:
@@ -323,8 +301,6 @@ stages:
       - state.regressor
     outs:
       - models/${item.dataset}/headline
-      - metrics/timing/export@${item.dataset}.json:
-          cache: false
 
   plot:
     matrix:
@@ -361,9 +337,6 @@ stages:
           template: scatter
           x: actual
           y: predicted
-    outs:
-      - metrics/timing/plot@${item.dataset}.json:
-          cache: false
 
   rollout_baselines:
     # the policies that do not read the image backbone (scripted, mean action, the state model
@@ -378,6 +351,10 @@ stages:
       - src/dmlram/data
       - src/dmlram/sources/__init__.py
       - src/dmlram/sources/scene.py
+      - src/dmlram/sources/robots.py
+      - src/dmlram/sources/expert.py
+      - src/dmlram/sources/lockstep.py
+      - src/dmlram/sources/tasks.py
       - src/dmlram/features
       - src/dmlram/models
       - src/dmlram/deploy
@@ -394,8 +371,6 @@ stages:
     outs:
       # per-episode results on the test episodes' starts and the fresh conditions
       - data/rollouts/${item.dataset}/baselines.json
-      - metrics/timing/rollout_baselines@${item.dataset}.json:
-          cache: false
 
   rollout:
     # the headline and its image model alone, on the same initial conditions, paired with the
@@ -410,6 +385,10 @@ stages:
       - src/dmlram/data
       - src/dmlram/sources/__init__.py
       - src/dmlram/sources/scene.py
+      - src/dmlram/sources/robots.py
+      - src/dmlram/sources/expert.py
+      - src/dmlram/sources/lockstep.py
+      - src/dmlram/sources/tasks.py
       - src/dmlram/features
       - src/dmlram/models
       - src/dmlram/deploy
@@ -432,8 +411,6 @@ stages:
     outs:
       # closed-loop success of the headline and baseline policies from the test episodes' starts
       - metrics/rollouts/${item.dataset}.json:
-          cache: false
-      - metrics/timing/rollout@${item.dataset}.json:
           cache: false
     plots:
       - plots/${item.dataset}/rollouts.png:
@@ -468,8 +445,6 @@ stages:
     outs:
       # per-modality occlusion, state-group importance, saliency summary (an ordinary output)
       - metrics/explain/${item.dataset}.json:
-          cache: false
-      - metrics/timing/explain@${item.dataset}.json:
           cache: false
     plots:
       - plots/${item.dataset}/explain_modalities.png:

@@ -1,4 +1,4 @@
-# Every key is validated by src/dmlram/params.py at the start of each stage.
+# Every key is validated by src/dmlram/core/params.py at the start of each stage.
 seed: 0
 # Every trained model (image heads, state regressors, fusions, strategies) is trained this many
 # times with different seeds; tables give the mean over them and intervals that resample test
@@ -65,12 +65,19 @@ image:
   # backbones featurized and trained (Tables II and V): the paper's vgg16, resnet (ResNet-50) and
   # vit (ViT-B/16), efficientnet_lite2 (EfficientNet-Lite2, ImageNet weights bundled in its wheel:
   # pre-trained offline, the headline) and <arch>_random, the pretraining ablation: the same
-  # architecture with seeded random weights ("Does pre-training help?"). Offline, vgg16, resnet
-  # and vit have no ImageNet file to load (`weights: auto` uses torchvision's where its cache has
-  # them, and says RANDOM in the tables otherwise). efficientnet (Lite0) is one entry away.
+  # architecture with seeded random weights ("Does pre-training help?"). efficientnet (Lite0) is
+  # one entry away.
   compare: [vgg16, resnet, vit, efficientnet_lite2, efficientnet_lite2_random]
   backbone: efficientnet_lite2  # the headline pair's backbone (must be in compare): pre-trained offline
-  weights: auto                 # auto | imagenet | random | path/to/state_dict.pth
+  # stated per architecture, never guessed from what the machine has: no stage downloads. The
+  # paper's three are random here because their ImageNet files are not in a wheel; after
+  # `python -m dmlram.features.weights fetch vit` (once, online), `-S image.weights.vit=imagenet`
+  weights:                      # imagenet | random | path/to/state_dict.pth
+    vgg16: random
+    resnet: random
+    vit: random
+    efficientnet: imagenet
+    efficientnet_lite2: imagenet
   precision: auto               # auto | fp32 | bf16 (auto: bf16 where the hardware has it)
   device: auto                  # auto | cpu | cuda
   compile: auto                 # auto | always | never: torch.compile (auto: where it was measured to pay, for runs big enough to repay its compile time)

@@ -11,7 +11,7 @@ from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.contract import read_steps
 from dmlram.data.language import write_embeddings, write_ids
 from dmlram.features.text import RANDOM_SUFFIX, encoder_spec
-from dmlram.sources.scene import instruction_vocabulary
+from dmlram.sources.tasks import instruction_vocabulary
 
 
 @stage_main

@@ -20,7 +20,7 @@ def main() -> None:
     engine = engine_from_env()
 
     def job(seed: int) -> EmbedJob:
-        return EmbedJob(b, img.weights, img.input_size_for(b), img.precision, img.device, seed,
+        return EmbedJob(b, img.weights_for(b), img.input_size_for(b), img.precision, img.device, seed,
                         batch_size=img.batch_size, compile=img.compile, feature_dtype=img.feature_dtype)
 
     if not backbone_architecture(b)[1]:

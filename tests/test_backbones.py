@@ -1,4 +1,3 @@
-import logging
 
 import numpy as np
 import pytest
@@ -41,7 +40,7 @@ def test_state_dict_in_cache_is_really_loaded(torch_cache):
     path = checkpoint_path("resnet")
     path.parent.mkdir(parents=True)
     torch.save(reference.state_dict(), path)
-    weights = resolve_weights("resnet", "auto")
+    weights = resolve_weights("resnet", "imagenet")
     assert weights.used == "imagenet"
     model = build_embedder("resnet", weights, 32, seed=0)
     assert torch.equal(model.conv1.weight, reference.conv1.weight)
@@ -50,14 +49,38 @@ def test_state_dict_in_cache_is_really_loaded(torch_cache):
     assert not any(t.is_meta for t in [*model.parameters(), *model.buffers()])
 
 
-def test_auto_falls_back_to_random_and_says_so(torch_cache, caplog):
-    with caplog.at_level(logging.WARNING):
-        weights = resolve_weights("vgg16", "auto")
-    assert weights.used == "random" and "auto fallback" in weights.detail
-    assert "RANDOM weights" in caplog.text
-    # the recorded detail (hashed with the features) names no machine-specific directory; the log does
-    cache_dir = str(checkpoint_path("vgg16").parent)
-    assert cache_dir not in weights.detail and cache_dir in caplog.text
+def test_imagenet_without_its_file_is_an_error_that_says_how_to_get_it_and_downloads_nothing(torch_cache, monkeypatch):
+    """No stage downloads: online or offline, the same params give the same outcome."""
+    def download(*a, **k):
+        raise AssertionError("a stage must not download weights")
+
+    monkeypatch.setattr(torch.hub, "download_url_to_file", download)
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", download)
+    with pytest.raises(WeightsError, match=r"python -m dmlram.features.weights fetch vgg16") as err:
+        resolve_weights("vgg16", "imagenet")
+    assert "\n" not in str(err.value) and checkpoint_path("vgg16").name in str(err.value)
+
+
+def test_auto_weights_are_refused_in_params_with_the_fix():
+    from dmlram.core.params import validate_params
+
+    from conftest import tiny_params
+
+    with pytest.raises(Exception, match="`auto` is gone"):
+        validate_params(tiny_params(**{"image.weights": "auto"}))
+    with pytest.raises(Exception, match="has no entry for resnet"):
+        validate_params(tiny_params(**{"image.weights": {"vit": "random"}}))
+    ok = validate_params(tiny_params(**{"image.weights": {"resnet": "imagenet"}}))
+    assert ok.image.weights_for("resnet") == "imagenet" and ok.image.weights_for("resnet_random") == "imagenet"
+
+
+def test_the_weights_command_says_where_a_file_goes(torch_cache, capsys):
+    from dmlram.features.weights import main
+
+    assert main(["where", "vit", "efficientnet"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("vit: ") and out[0].endswith("(absent)") and str(torch_cache) in out[0]
+    assert "efficientnet-lite0" in out[1] and out[1].endswith("(present)")
 
 
 def test_wrong_architecture_file_is_rejected(tmp_path):
@@ -140,14 +163,14 @@ def test_random_variant_reads_no_file_whatever_is_requested(arch, tmp_path, monk
         raise AssertionError("a _random backbone must not read weights")
 
     monkeypatch.setattr(torch, "load", no_load)
-    for requested in ("auto", "imagenet", "random", str(tmp_path / "missing.pth")):
+    for requested in ("imagenet", "random", str(tmp_path / "missing.pth")):
         w = resolve_weights(arch + "_random", requested)
         assert (w.requested, w.used, w.state) == (requested, "random", None)
         assert "pretraining ablation" in w.detail
 
 
 def test_random_variant_is_the_architecture_with_seeded_weights():
-    a = build_embedder("efficientnet_random", resolve_weights("efficientnet_random", "auto"), 32, seed=3)
+    a = build_embedder("efficientnet_random", resolve_weights("efficientnet_random", "imagenet"), 32, seed=3)
     b = build_embedder("efficientnet", resolve_weights("efficientnet", "random"), 32, seed=3)
     sa, sb = a.state_dict(), b.state_dict()
     assert list(sa) == list(sb) and all(torch.equal(sa[k], sb[k]) for k in sa)

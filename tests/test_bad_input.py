@@ -140,3 +140,25 @@ def test_bad_input(project, case):
     assert len(lines) == 1 and expected in lines[0], proc.stderr[-2000:]
     assert not (project / output).exists()
     assert not list(project.rglob("*.tmp-*"))
+
+
+def test_a_bug_in_a_stage_keeps_its_traceback_in_a_file_the_line_names(tmp_path, monkeypatch, capsys):
+    """An unexpected error prints one line, exits 1, and leaves the whole traceback in a file, so
+    a long run that hit it need not be repeated to report it."""
+    from dmlram.core.cli import stage_main
+
+    @stage_main
+    def broken():
+        raise RuntimeError("a bug deep inside")
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("DMLRAM_DEBUG", raising=False)
+    with pytest.raises(SystemExit) as exited:
+        broken()
+    assert exited.value.code == 1
+    line = capsys.readouterr().err.strip()
+    assert "\n" not in line and line.startswith("internal error: RuntimeError: a bug deep inside")
+    kept = Path(line.split("traceback in ")[1].split(";")[0])
+    assert kept.is_file() and kept.parent == tmp_path / "logs"
+    text = kept.read_text()
+    assert "Traceback (most recent call last)" in text and 'raise RuntimeError("a bug deep inside")' in text

@@ -80,9 +80,8 @@ def test_bundled_file_resolves_without_network(arch, monkeypatch):
     monkeypatch.setattr(torch.hub, "download_url_to_file", offline)
     monkeypatch.setattr(torch.hub, "load_state_dict_from_url", offline)
     file = spec(arch).bundled.file
-    for requested in ("auto", "imagenet"):
-        w = resolve_weights(arch, requested)
-        assert w.used == "imagenet" and file in w.detail and "bundled" in w.detail
+    w = resolve_weights(arch, "imagenet")
+    assert w.used == "imagenet" and file in w.detail and "bundled" in w.detail
     assert checkpoint_path(arch).name == file
 
 
@@ -107,13 +106,13 @@ def test_random_weights_do_not(arch):
 
 @pytest.mark.parametrize("size", ["native", "default"])
 def test_bundled_embeddings_of_different_photos_are_far_apart(arch, size):
-    emb = embed(arch, "auto", BUNDLED[arch][0 if size == "native" else 1])
+    emb = embed(arch, "imagenet", BUNDLED[arch][0 if size == "native" else 1])
     assert emb.shape == (3, 1280) and np.isfinite(emb).all()
     assert max(cosines(emb)) < 0.5, cosines(emb)
 
 
 def test_random_embeddings_are_not(arch):  # the contrast that makes the test above informative
-    emb = embed(f"{arch}_random", "auto", 128)
+    emb = embed(f"{arch}_random", "imagenet", 128)
     assert min(cosines(emb)) > 0.9, cosines(emb)
 
 
@@ -127,7 +126,7 @@ def test_embedding_is_the_classifiers_input(arch, bundled):
 
 
 def test_bf16_embeddings_agree_with_fp32():
-    fp32, bf16 = embed("efficientnet", "auto", 128), embed("efficientnet", "auto", 128, "bf16")
+    fp32, bf16 = embed("efficientnet", "imagenet", 128), embed("efficientnet", "imagenet", 128, "bf16")
     cos = (fp32 * bf16).sum(1) / (np.linalg.norm(fp32, axis=1) * np.linalg.norm(bf16, axis=1))
     assert cos.min() >= 0.98, cos
 
@@ -154,10 +153,9 @@ def test_wrong_state_dict_does_not_fit(arch, tmp_path):
             build_embedder(arch, w, 64, seed=0)
 
 
-def test_without_the_package_auto_falls_back_and_imagenet_says_what_to_install(arch, monkeypatch):
+def test_without_the_package_imagenet_is_an_error_that_says_what_to_install(arch, monkeypatch):
+    """A missing wheel for the headline is an error, never random weights."""
     bundled = spec(arch).bundled
     monkeypatch.setitem(sys.modules, bundled.module, None)  # import fails
-    with pytest.raises(WeightsError, match=bundled.package):
+    with pytest.raises(WeightsError, match=f"pip install {bundled.package}"):
         resolve_weights(arch, "imagenet")
-    w = resolve_weights(arch, "auto")
-    assert w.used == "random" and "auto fallback" in w.detail and bundled.package in w.detail

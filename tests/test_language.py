@@ -16,7 +16,7 @@ import yaml
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import instructions_summary
 from dmlram.features import text
-from dmlram.sources.scene import instruction_vocabulary
+from dmlram.sources.tasks import instruction_vocabulary
 
 from conftest import tiny_params
 

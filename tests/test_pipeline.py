@@ -46,7 +46,7 @@ def bridge_params() -> dict:
     p = tiny_params()
     p["datasets"] = ["bridge_debug"]
     p["image"].update({"compare": ["efficientnet", "efficientnet_random"], "backbone": "efficientnet",
-                       "weights": "auto", "input_size": {"efficientnet": 64}})
+                       "weights": "imagenet", "input_size": {"efficientnet": 64}})
     # the strategies the sim project does not already cover on real data: the control and language
     p["fusion"]["compare"] = ["late", "stack_state", "late_language"]
     p["data"]["bridge_debug"] = {"source": "rlds", "path": str(BRIDGE_SLICE), "layout": "bridge_dataset",

@@ -183,3 +183,25 @@ def test_the_detectable_difference_shrinks_with_more_test_episodes():
         return paired(*scored, draws, 0.95)["detectable_80"]
 
     assert 0 < detectable(80) < 0.7 * detectable(20)
+
+
+def test_knn_breaks_exact_ties_by_train_row_on_any_thread_count():
+    """Every episode starts from the same state window: many train rows tie exactly. The
+    neighbours (and so k chosen on val, and the predictions) must not depend on the threads."""
+    from threadpoolctl import threadpool_limits
+
+    from dmlram.evaluation.report import knn_predict
+
+    rng = np.random.default_rng(0)
+    x_train = np.repeat(rng.normal(size=(4, 3)), 31, axis=0)  # 4 distinct rows, 31 copies of each
+    y_train = rng.normal(size=(len(x_train), 2))
+    x = x_train[::31] + 1e-9
+    runs = []
+    for threads in (1, 2):
+        with threadpool_limits(threads):
+            runs.append(knn_predict(x_train, y_train, x, [1, 2, 10]))
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)
+    # ties go to the earliest train rows: the k first copies of each query's own row
+    for k, pred in zip([1, 2, 10], runs[0]):
+        np.testing.assert_array_equal(pred, np.stack([y_train[31 * i:31 * i + k].mean(0) for i in range(4)]))

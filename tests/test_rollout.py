@@ -18,8 +18,9 @@ def sim_cfg(scene, episodes, **kw):
 
 @pytest.mark.parametrize("scene", ["kuka", "bridge"])
 def test_scripted_policy_through_the_closed_loop_reproduces_fetch(scene):
-    from dmlram.sources.scene import Scene, episode_rng
+    from dmlram.sources.scene import Scene
     from dmlram.sources.sim import iter_sim_episodes
+    from dmlram.sources.tasks import episode_rng
 
     cfg = sim_cfg(scene, 5)
     recorded = list(iter_sim_episodes(cfg))
@@ -40,7 +41,8 @@ def test_scripted_policy_through_the_closed_loop_reproduces_fetch(scene):
 
 
 def test_a_callback_policy_drives_the_scene_and_is_deterministic():
-    from dmlram.sources.scene import Scene, episode_rng
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import episode_rng
 
     world = Scene("bridge", 32, 10, 0.1)
     seen = []

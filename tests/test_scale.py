@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -84,7 +85,7 @@ def test_a_killed_fetch_resumes_and_skips_the_finished_parts(tmp_path):
     assert finished and not (raw / "meta.json").exists(), "the kill came after the fetch had finished"
     rerun = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
-    assert f"{len(finished)} already written, {5 - len(finished)} to fetch" in rerun.stderr
+    assert f"{len(finished)} kept from an interrupted run, {5 - len(finished)} to fetch" in rerun.stderr
     assert {n: (raw / n).stat().st_mtime_ns for n in finished} == finished  # skipped, not rewritten
     assert not [p for p in raw.iterdir() if ".tmp-" in p.name]  # the killed tasks' temporaries are gone
     source = open_source("tiny", sim_cfg(40))
@@ -267,3 +268,56 @@ def test_a_cluster_that_refuses_the_token_is_one_line(ray_head, tmp_path):
     last = run.stderr.strip().splitlines()[-1]
     assert last.startswith("error: could not connect to the Ray cluster at RAY_ADDRESS=" + ray_head.address), last
     assert not (tmp_path / "data" / "raw" / "tiny").exists()
+
+
+SLOW_STAGE = """stages:
+  slow:
+    cmd: python -c "import time, pathlib; pathlib.Path('started').touch(); time.sleep(120)"
+    outs:
+      - never.txt
+"""
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_a_signal_to_the_wrapper_reaches_dvc_and_stops_the_whole_head(tmp_path, signame):
+    """`python -m dmlram.core.cluster dvc repro`, signalled while the stage runs: the signal goes
+    to dvc and its stage, the wrapper waits for them, then the private head goes with every
+    process and its temp dir."""
+    import glob
+
+    import psutil
+
+    home = tmp_path / "home"
+    home.mkdir()
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    env = fresh_env(home, DVC_NO_ANALYTICS="1", PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+    subprocess.run("git init -q && dvc init -q", shell=True, cwd=repo, env=env, check=True)
+    (repo / "dvc.yaml").write_text(SLOW_STAGE)
+    heads_before = set(glob.glob("/tmp/ray-dmlram-*"))
+    wrapper = subprocess.Popen([sys.executable, "-m", "dmlram.core.cluster", "dvc", "repro"], cwd=repo, env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while not (repo / "started").exists() and time.time() < deadline and wrapper.poll() is None:
+        time.sleep(0.1)
+    assert (repo / "started").exists(), wrapper.stderr.read()[-2000:] if wrapper.poll() is not None else "stage never started"
+    heads = set(glob.glob("/tmp/ray-dmlram-*")) - heads_before
+    assert len(heads) == 1
+    head_dir = heads.pop()
+    family = psutil.Process(wrapper.pid).children(recursive=True)
+    assert any("dvc" in " ".join(p.cmdline()) for p in family)
+    wrapper.send_signal(getattr(signal, signame))
+    code = wrapper.wait(timeout=120)
+    assert code != 0
+    alive = []
+    for p in family:
+        with contextlib.suppress(psutil.Error):
+            if p.status() != psutil.STATUS_ZOMBIE:
+                alive.append(" ".join(p.cmdline())[:80])
+    assert alive == []  # dvc and the stage went with the wrapper
+    named = []
+    for p in psutil.process_iter(["cmdline", "status"]):
+        with contextlib.suppress(psutil.Error):
+            if p.info["status"] != psutil.STATUS_ZOMBIE and any(head_dir in c for c in p.info["cmdline"] or ()):
+                named.append(p.pid)
+    assert named == [] and not os.path.exists(head_dir)  # no process of the head, no temp dir

@@ -98,7 +98,7 @@ def test_the_panda_is_drawn_with_its_collision_meshes_and_a_wrong_copy_is_rewrit
     a file at its path that is not exactly that (half-written, planted, older) is replaced."""
     import tempfile
 
-    from dmlram.sources.scene import panda_urdf
+    from dmlram.sources.robots import panda_urdf
 
     monkeypatch.setattr(tempfile, "gettempdir", lambda: str(tmp_path))  # not the other tests' copy
     path = panda_urdf()
@@ -112,7 +112,8 @@ def test_the_panda_is_drawn_with_its_collision_meshes_and_a_wrong_copy_is_rewrit
 def test_the_bridge_scene_names_one_of_two_objects_and_the_script_takes_that_one():
     """Two objects of other colours and shapes; the instruction names the one the scripted
     policy lifts (the other stays on the table); the kuka scene has one instruction."""
-    from dmlram.sources.scene import COLOURS, SHAPES, Scene, episode_rng, instruction_vocabulary
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import COLOURS, SHAPES, episode_rng, instruction_vocabulary
 
     scene = Scene("bridge", 32, 45, 0.1)
     try:

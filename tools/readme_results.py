@@ -61,7 +61,8 @@ def table(root: Path = ROOT) -> str:
         for name in m["baseline"]:
             add(f"baseline: {name.replace('_', ' ')}", interval(m["baseline"][name]))
         image = best(m["image"])
-        add("best image model", f"{image} ({weights(m, image)}): {interval(m['image'][image])}")
+        add("image model of lowest test MSE (picked on test, so optimistic)",
+            f"{image} ({weights(m, image)}): {interval(m['image'][image])}")
         add(f"state: {regressor}", interval(m["state"][regressor]))
         add(f"**headline {summary['headline']}** ({backbone}: {weights(m, backbone)})", f"**{interval(m['fusion'][summary['headline']])}**")
         add("headline: test MSE's standard deviation over the seeds", f"{s['headline']['mse_seed_sd']:.3f}")
@@ -83,7 +84,8 @@ def table(root: Path = ROOT) -> str:
         if "vs_end_to_end" in head:
             add("headline minus the end-to-end baseline (paired)", paired(head["vs_end_to_end"]))
         pair = best(m["fusion"])
-        add("best pair", f"{pair} ({weights(m, pair.split('+')[0])}): {interval(m['fusion'][pair])}")
+        add("pair of lowest test MSE (picked on test, so optimistic)",
+            f"{pair} ({weights(m, pair.split('+')[0])}): {interval(m['fusion'][pair])}")
         ablation = m.get("pretraining", {}).get(backbone, {}).get("image")
         if ablation:
             lo, hi = ablation["ci95"]

@@ -17,9 +17,11 @@ DEBUG_ENV = "DMLRAM_DEBUG"
 
 
 def stage_main(fn):
-    """Run a stage entry point: user errors become one line and exit 2, bugs exit 1.
+    """Run a stage entry point: user errors become one line and exit 2, bugs exit 1 with their
+    traceback kept in a file (TRACEBACK_DIR) whose path the line gives, so a long run that hit a
+    bug need not be repeated to report it.
 
-    Set DMLRAM_DEBUG=1 to see the full traceback of either.
+    Set DMLRAM_DEBUG=1 to see the full traceback of either on the terminal.
     """
 
     @functools.wraps(fn)
@@ -44,14 +46,30 @@ def stage_main(fn):
         except Exception as exc:  # a bug, not bad input: still one line unless debugging
             if debug:
                 raise
-            print(
-                f"internal error: {type(exc).__name__}: {exc} "
-                f"(set {DEBUG_ENV}=1 for the traceback and report it)",
-                file=sys.stderr,
-            )
+            kept = keep_traceback(exc)
+            print(f"internal error: {type(exc).__name__}: {exc} (traceback in {kept}; please report it with that file)",
+                  file=sys.stderr)
             sys.exit(1)
 
     return wrapper
+
+
+TRACEBACK_DIR = "logs"  # beside params.yaml; git ignores it
+
+
+def keep_traceback(exc: BaseException) -> str:
+    """Write exc's traceback to logs/<stage>-<UTC time>.txt; returns its path (or, where that
+    folder cannot be written, says so)."""
+    import time
+    from pathlib import Path
+
+    path = Path(TRACEBACK_DIR) / f"{timing.stage_name()}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{os.getpid()}.txt"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(traceback.format_exception(exc)))
+    except OSError as err:
+        return f"nowhere: {path} could not be written ({err}); set {DEBUG_ENV}=1 to print it"
+    return str(path.resolve())
 
 
 def stage_setup(doc: str, *names: str) -> tuple[argparse.Namespace, Params]:

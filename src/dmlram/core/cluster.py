@@ -228,11 +228,13 @@ def private_head(cpus: int | None = None) -> Iterator[Head]:
     with open(log_path, "w") as log:
         proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True,
                                 env=env, start_new_session=True)
-    address = proc.stdout.readline().strip()
-    head = Head(address, token_path, proc.pid)
-    try:
+    head = Head("", token_path, proc.pid)
+    try:  # from here on, whatever happens (a head that hangs, Ctrl-C while it starts), the cleanup runs
+        address = _read_line(proc, HEAD_START_TIMEOUT_S)
         if proc.poll() is not None or not address:
-            raise RuntimeError(f"the private Ray head did not start:\n{log_path.read_text()[-2000:]}")
+            raise RuntimeError(f"the private Ray head did not start within {HEAD_START_TIMEOUT_S:.0f} s:\n"
+                               f"{log_path.read_text()[-2000:]}")
+        head = Head(address, token_path, proc.pid)
         yield head
     finally:
         with contextlib.suppress(OSError):
@@ -247,6 +249,20 @@ def private_head(cpus: int | None = None) -> Iterator[Head]:
             _stop(left)
         proc.wait()
         shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+HEAD_START_TIMEOUT_S = 120.0  # Ray's start on a loaded 2-core machine: ~8 s; a head silent for this long is stuck
+
+
+def _read_line(proc: subprocess.Popen, timeout: float) -> str:
+    """The head's first line of output (its address), or "" if it gives none within `timeout`."""
+    import selectors
+
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        if not sel.select(timeout):
+            return ""
+    return proc.stdout.readline().strip()
 
 
 def _stop(procs: list) -> None:
@@ -279,17 +295,63 @@ def head_processes(head: Head) -> list:
     return found
 
 
+def _interrupt(_signum, _frame):
+    raise KeyboardInterrupt
+
+
+CHILD_GRACE_S = 60.0  # after a forwarded signal, how long CMD (dvc and its stage) may take to clean up
+
+
+def run_forwarding_signals(argv: list[str], env: Mapping[str, str] | None = None) -> int:
+    """Run CMD in a process group of its own and wait for it; a SIGINT or SIGTERM this process
+    gets goes to that whole group (dvc and the stage it runs, as Ctrl-C in a terminal reaches
+    them), once, and CMD is given CHILD_GRACE_S to clean up before SIGKILL. Returns CMD's exit
+    status (128 + the signal's number if a signal ended it, as a shell says)."""
+    import signal
+
+    child = subprocess.Popen(argv, env=None if env is None else dict(env), process_group=0)
+    got: list[int] = []
+
+    def forward(signum, _frame):
+        if not got:
+            got.append(signum)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.pid, signum)
+
+    previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while True:
+            try:
+                code = child.wait(timeout=CHILD_GRACE_S if got else None)
+                break
+            except subprocess.TimeoutExpired:  # signalled, and still not done: no more grace
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(child.pid, signal.SIGKILL)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 128 - code if code < 0 else code
+
+
 def main(argv: list[str] | None = None) -> int:
     """`python -m dmlram.core.cluster CMD...`: run CMD with RAY_ADDRESS set to a private head, or to
-    the cluster already named by RAY_ADDRESS."""
+    the cluster already named by RAY_ADDRESS. SIGINT/SIGTERM reach CMD, the wrapper waits for it,
+    then stops the head (run_forwarding_signals, private_head)."""
     argv = sys.argv[1:] if argv is None else argv
     if not argv:
         print("usage: python -m dmlram.core.cluster CMD [ARGS...]  (e.g. dvc repro)", file=sys.stderr)
         return 2
     if os.environ.get("RAY_ADDRESS"):
-        return subprocess.call(argv)
-    with private_head() as head:
-        return subprocess.call(argv, env=head.environ())
+        return run_forwarding_signals(argv)
+    import signal
+
+    signal.signal(signal.SIGTERM, _interrupt)  # while the head starts, SIGTERM too unwinds through its cleanup
+    try:
+        with private_head() as head:
+            return run_forwarding_signals(argv, head.environ())
+    except KeyboardInterrupt:  # Ctrl-C while the head was starting: it is stopped, CMD never ran
+        print("interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

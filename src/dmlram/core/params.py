@@ -43,7 +43,7 @@ def replicate_seed(seed: int, replicate: int) -> int:
     return seed + replicate * REPLICATE_SEED_STRIDE
 
 
-WEIGHT_KEYWORDS = ("auto", "imagenet", "random")
+WEIGHT_KEYWORDS = ("imagenet", "random")  # or a state-dict file; never guessed from what a machine has
 PosInt = Annotated[int, Field(gt=0)]
 # Below this a frame carries too little for a pre-trained backbone to mean anything.
 MIN_IMAGE_PX = 32
@@ -136,7 +136,8 @@ class HeadParams(_Strict):
 class ImageParams(_Strict):
     compare: Annotated[list[Backbone], Field(min_length=1)]
     backbone: Backbone
-    weights: str
+    # one for every backbone, or per architecture (a `<arch>_random` ablation is random whatever it says)
+    weights: Union[str, dict[Architecture, str]]
     precision: Literal["auto", "fp32", "bf16"]
     device: Literal["auto", "cpu", "cuda"]
     compile: Literal["auto", "always", "never"]  # torch.compile (dmlram.features.inference.should_compile)
@@ -153,6 +154,12 @@ class ImageParams(_Strict):
             return self.input_size
         return self.input_size[backbone_architecture(backbone)[0]]
 
+    def weights_for(self, backbone: str) -> str:
+        """The weights backbone B is stated to use: imagenet, random or a state-dict path."""
+        if not isinstance(self.weights, dict):
+            return self.weights
+        return self.weights[backbone_architecture(backbone)[0]]
+
     @model_validator(mode="after")
     def _check(self):
         _unique("image.compare", self.compare)
@@ -163,11 +170,19 @@ class ImageParams(_Strict):
                     raise ValueError(f"image.input_size: has no entry for {arch} (used by image.compare's {b}); "
                                      f"add `{arch}: <pixels>` or give one size for all")
         _member("image.backbone", self.backbone, self.compare, "image.compare")
-        if self.weights not in WEIGHT_KEYWORDS and not Path(self.weights).is_file():
-            raise ValueError(
-                f"image.weights: expected one of {', '.join(WEIGHT_KEYWORDS)} or the path of a "
-                f"state-dict file, got {self.weights!r} (no such file)"
-            )
+        stated = self.weights if isinstance(self.weights, dict) else {"(every backbone)": self.weights}
+        for b in self.compare:
+            arch = backbone_architecture(b)[0]
+            if isinstance(self.weights, dict) and arch not in self.weights:
+                raise ValueError(f"image.weights: has no entry for {arch} (used by image.compare's {b}); "
+                                 f"add `{arch}: imagenet` or `{arch}: random`")
+        for arch, w in stated.items():
+            if w == "auto":
+                raise ValueError(f"image.weights: {arch}: `auto` is gone (it gave ImageNet weights online and random "
+                                 "ones offline under the same params); state imagenet or random")
+            if w not in WEIGHT_KEYWORDS and not Path(w).is_file():
+                raise ValueError(f"image.weights: {arch}: expected one of {', '.join(WEIGHT_KEYWORDS)} or the path of "
+                                 f"a state-dict file, got {w!r} (no such file)")
         return self
 
 

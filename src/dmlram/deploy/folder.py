@@ -4,8 +4,10 @@ torch nor the models."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
+from importlib import metadata
 from pathlib import Path
 
 from dmlram.core import layout
@@ -19,15 +21,66 @@ FILES = layout.POLICY_FILES
 MODEL_KEYS = ("image_head", "state_model", "fusion")
 
 
+VERSIONED = ("torch", "safetensors", "scikit-learn", "skops")  # the libraries the folder's files need
+
+
+def sha256(path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
 def write_folder(folder, write_model, norm: dict, manifest: dict) -> dict:
-    """The folder, atomically: write_model(key, path) for each model, then norm and manifest."""
-    manifest = {**manifest, "format_version": FORMAT_VERSION, "files": FILES}
+    """The folder, atomically: write_model(key, path) for each model, each checked to open, then
+    norm and the manifest, which records every file's sha256 (from_pretrained checks them) and
+    the versions of the libraries that read them."""
+    manifest = {**manifest, "format_version": FORMAT_VERSION, "files": FILES,
+                "versions": {lib: metadata.version(lib) for lib in VERSIONED}}
     with atomic_path(folder, is_dir=True) as tmp:
         for key in MODEL_KEYS:
             write_model(key, tmp / FILES[key])
+            check_model_file(key, tmp / FILES[key])
         (tmp / FILES["norm"]).write_text(json.dumps(norm, indent=2) + "\n")
+        manifest["sha256"] = {FILES[k]: sha256(tmp / FILES[k]) for k in (*MODEL_KEYS, "norm")}
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def check_model_file(key: str, path: Path) -> None:
+    """Open a model file as what it claims to be, without torch or scikit-learn: a safetensors
+    header whose tensors fill the file exactly, or a skops zip whose every entry's CRC holds.
+    A damaged file stops the export here instead of travelling in the folder."""
+    import zipfile
+
+    problem = None
+    try:
+        if path.suffix == ".safetensors":
+            with open(path, "rb") as f:
+                size = int.from_bytes(f.read(8), "little")
+                if not 0 < size <= path.stat().st_size - 8:  # garbage can claim a header of any size
+                    raise ValueError(f"a header of {size} bytes in a file of {path.stat().st_size}")
+                header = json.loads(f.read(size))
+            end = max((t["data_offsets"][1] for k, t in header.items() if k != "__metadata__"), default=0)
+            if path.stat().st_size != 8 + size + end:
+                problem = f"{path.stat().st_size} bytes where its header says {8 + size + end}"
+        else:
+            with zipfile.ZipFile(path) as z:
+                bad = z.testzip()
+            problem = f"entry {bad} is damaged" if bad else None
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as exc:
+        problem = f"{type(exc).__name__}: {exc}"
+    if problem:
+        raise ContractError(f"{path}: the {key} file cannot be read ({problem}); re-run the stage that "
+                            f"wrote it: `dvc repro --force` of its train stage (dvc.yaml)")
+
+
+def check_hashes(folder, manifest: dict, keys) -> None:
+    """Each of `keys`' files has the sha256 the manifest recorded (a folder of before the hashes: nothing to check)."""
+    recorded = manifest.get("sha256", {})
+    for key in keys:
+        name = FILES[key]
+        if name in recorded and sha256(Path(folder) / name) != recorded[name]:
+            raise ContractError(f"{Path(folder) / name}: its sha256 is not the one {MANIFEST} recorded (the file "
+                                "was changed or damaged after export); re-export: `dvc repro --force export`")
 
 
 def export_files(folder, *, model_files: dict, norm: dict, manifest: dict) -> dict:
@@ -45,7 +98,10 @@ def read_manifest(folder) -> dict:
     path = Path(folder) / MANIFEST
     if not path.is_file():
         raise ContractError(f"{folder}: no {MANIFEST}; run `dvc repro` (the export stage writes it)")
-    manifest = json.loads(path.read_text())
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ContractError(f"{path}: cannot be read ({type(exc).__name__}); re-export: `dvc repro --force export`") from None
     version = manifest.get("format_version", 1)
     if version != FORMAT_VERSION:
         raise ContractError(f"{folder}: a policy folder of format {version}, this version reads {FORMAT_VERSION}; "

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from dmlram.data.windows import push_history
-from dmlram.deploy.folder import FILES, read_manifest, write_folder
+from dmlram.deploy.folder import FILES, check_hashes, read_manifest, write_folder
 
 KINDS = ("headline", "image_only", "state_only")
 # what each kind runs (from_pretrained loads only that: the state model alone needs no backbone)
@@ -71,8 +71,9 @@ class HeadlinePolicy:
             raise ValueError(f"kind={kind!r}: expected one of {', '.join(KINDS)}")
         folder = Path(folder)
         manifest = read_manifest(folder)
-        models = {"manifest": manifest, "norm": json.loads((folder / FILES["norm"]).read_text()), "infos": {}}
         needs = NEEDS[kind]
+        check_hashes(folder, manifest, [k for k in ("image_head", "state_model", "fusion") if k in needs] + ["norm"])
+        models = {"manifest": manifest, "norm": json.loads((folder / FILES["norm"]).read_text()), "infos": {}}
         if "state_model" in needs:
             from dmlram.models.state import load_estimator
 

@@ -49,17 +49,30 @@ def per_step_mean(train, windows) -> np.ndarray:
 
 def knn_state(train, val, windows) -> np.ndarray:
     """k-nearest-neighbour regression on the state model's features (the standardised state window
-    and its differences), k the one of KNN_CHOICES with the lowest validation MSE."""
-    from sklearn.neighbors import KNeighborsRegressor
-
+    and its differences), k the one of KNN_CHOICES with the lowest validation MSE (the smaller k
+    on a tie)."""
     from dmlram.data.windows import state_features
 
     history = windows.norm["state_history"]
-    x_train, x_val = state_features(train.state, history), state_features(val.state, history)
-    fitted = {k: KNeighborsRegressor(n_neighbors=k).fit(x_train, train.target) for k in KNN_CHOICES if k <= len(x_train)}
-    val_mse = {k: float(((model.predict(x_val) - val.target) ** 2).mean()) for k, model in fitted.items()}
-    best = min(val_mse, key=val_mse.get)
-    return fitted[best].predict(state_features(windows.state, history)).astype(np.float32)
+    x_train = state_features(train.state, history)
+    choices = [k for k in KNN_CHOICES if k <= len(x_train)]
+    val_mse = {k: float(((pred - val.target) ** 2).mean())
+               for k, pred in zip(choices, knn_predict(x_train, train.target, state_features(val.state, history), choices))}
+    best = min(choices, key=lambda k: (val_mse[k], k))
+    return knn_predict(x_train, train.target, state_features(windows.state, history), [best])[0].astype(np.float32)
+
+
+def knn_predict(x_train: np.ndarray, y_train: np.ndarray, x: np.ndarray, ks: list[int]) -> list[np.ndarray]:
+    """The mean target of each row's k nearest train rows, for each k of `ks`. Exact ties are
+    common (every episode starts from the same state window), so neighbours are ranked by
+    distance, then by train row: scipy's cdist (no BLAS, the same sums on any thread count) and a
+    stable sort, where a tree or BLAS search picks among tied rows by the thread count."""
+    from scipy.spatial.distance import cdist
+
+    block = 2048  # rows of x at a time: a block's distances to every train row stay small
+    order = np.concatenate([np.argsort(cdist(x[s:s + block], x_train), axis=1, kind="stable")[:, :max(ks)]
+                            for s in range(0, len(x), block)]) if len(x) else np.zeros((0, max(ks)), np.int64)
+    return [y_train[order[:, :k]].mean(1) for k in ks]
 
 
 def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline: tuple[str, str],
@@ -203,6 +216,8 @@ def pretraining_ablation(scored: dict[str, dict[str, Scored]], draws, ci, *, reg
 
 
 def _best(models: dict, prefix: str = "") -> dict:
+    """The model of lowest test MSE: a pick on the rows that score it, so its number is optimistic
+    (README and the tables say "picked on test"); the headline is fixed in params beforehand."""
     name = min(models, key=lambda m: models[m]["mse"])
     return {"name": f"{prefix}{name}", "mse": models[name]["mse"]}
 

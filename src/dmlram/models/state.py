@@ -126,6 +126,8 @@ def canonical_skops(data: bytes) -> bytes:
 def load_estimator(path):
     """The estimator `save_estimator` wrote; a file that needs a type outside TRUSTED_TYPES (and
     skops' defaults) gets a one-line error instead of being loaded."""
+    import zipfile
+
     import skops.io as sio
 
     from dmlram.core.errors import ContractError
@@ -133,7 +135,7 @@ def load_estimator(path):
     try:
         data = Path(path).read_bytes()
         untrusted = sio.get_untrusted_types(data=data)
-    except (OSError, ValueError, KeyError) as exc:  # a missing, truncated or foreign file
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:  # a missing, truncated or foreign file
         raise ContractError(f"{path}: not a state-model file this project wrote ({exc}); run `dvc repro`") from exc
     unexpected = sorted(set(untrusted) - set(TRUSTED_TYPES))
     if unexpected:

@@ -43,136 +43,38 @@ the same `apply_action` and the same success rule (`LIFT_SUCCESS_M`) as the scri
 `policy=None` plays the scene's own scripted policy (`ScriptedPolicy`), which reproduces the
 recorded episode's success. `run_lockstep` steps several such episodes (one Scene each) together,
 so that a policy can act on all of them in one batch.
+
+The scene is split by job: the robots (`dmlram.sources.robots`), the world here (build, step,
+render, observe, outcome), the scripted expert (`dmlram.sources.expert`), the closed loop
+(`dmlram.sources.lockstep`) and the tasks and instructions, without pybullet
+(`dmlram.sources.tasks`).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as pb
 import pybullet_data
-from pybullet_utils.bullet_client import BulletClient
 
-from dmlram.data.contract import Episode, decode_image, encode_image
-
-CONTROL_HZ = 10
-PHYSICS_HZ = 240
-SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
-MAX_STEP_YAW = 0.15  # rad per control step
-MAX_STEP_TILT = 0.06  # rad per control step, for each of roll and pitch
-TILT_MAX = 0.25  # rad: the typical most the wrist leans from top-down while moving (14 degrees)
-ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
-LIFT_SUCCESS_M = 0.05  # an episode succeeds when the held object rose more than this above its start
-GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, 0.0
-
-
-@dataclass(frozen=True)
-class Robot:
-    """How one arm is loaded and driven."""
-
-    name: str
-    arm_joints: tuple[int, ...]
-    ee_link: int  # link whose pose IK controls and the state reports
-    finger_joints: tuple[int, ...]
-    finger_open: tuple[float, ...]
-    finger_closed: tuple[float, ...]
-    finger_force: float
-    arm_force: float
-    home_joints: tuple[float, ...]
-    tcp_drop: float  # ee link height above the fingertips' centre, pointing down
-    grasp_yaw: float  # gripper yaw, relative to the object's, that closes across its y axis
-    max_step_xyz: float  # m per control step the policy may command (the iiwa grasp fails faster)
-
-
-KUKA = Robot(
-    name="kuka_iiwa",
-    arm_joints=tuple(range(7)),
-    ee_link=6,
-    finger_joints=(8, 11, 10, 13),
-    finger_open=(-0.3, 0.3, 0.0, 0.0),
-    finger_closed=(0.0, 0.0, 0.0, 0.0),
-    finger_force=12.0,
-    arm_force=200.0,
-    home_joints=(0.006418, 0.413184, -0.011401, -1.589317, 0.005379, 1.137684, -0.006539),
-    tcp_drop=0.255,
-    grasp_yaw=math.pi / 2,
-    max_step_xyz=0.03,
+from dmlram.data.contract import Episode, encode_image
+from dmlram.sources.expert import ScriptedPolicy
+from dmlram.sources.lockstep import Rollout, run_lockstep
+from dmlram.sources.robots import (
+    ACTION_NAMES,
+    GRIPPER_CLOSED,
+    KUKA,
+    LIFT_SUCCESS_M,
+    MAX_STEP_TILT,
+    PANDA,
+    PHYSICS_HZ,
+    SUBSTEPS,
+    _connect_quietly,
+    panda_urdf,
 )
-PANDA = Robot(
-    name="franka_panda",
-    arm_joints=tuple(range(7)),
-    ee_link=11,
-    finger_joints=(9, 10),
-    finger_open=(0.04, 0.04),
-    finger_closed=(0.0, 0.0),
-    finger_force=40.0,
-    arm_force=240.0,
-    home_joints=(0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785),
-    tcp_drop=0.0,
-    grasp_yaw=0.0,
-    max_step_xyz=0.04,
-)
-
-
-def panda_urdf() -> str:
-    """pybullet_data's panda.urdf drawn with its collision meshes (see the module docstring), in a
-    folder of this user's under the temp dir, named by its content; a file there that does not
-    hold exactly that content (another version, a half-written or planted file) is rewritten."""
-    import hashlib
-    import os
-    import tempfile
-
-    from dmlram.core.userdir import user_folder
-
-    folder = os.path.join(pybullet_data.getDataPath(), "franka_panda")
-    with open(os.path.join(folder, "panda.urdf")) as f:
-        text = f.read()
-    text = (text.replace("package://meshes/visual/", "package://meshes/collision/")
-            .replace("package://meshes/", folder + "/meshes/"))
-    mine = user_folder()
-    path = os.path.join(mine, f"panda-{hashlib.sha256(text.encode()).hexdigest()[:12]}.urdf")
-    try:
-        with open(path) as f:
-            if f.read() == text:
-                return path
-    except OSError:
-        pass
-    fd, tmp = tempfile.mkstemp(dir=mine, suffix=".urdf")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)  # atomic: processes building worlds at once each see a whole file
-    return path
-
-
-def _connect_quietly() -> BulletClient:
-    """A DIRECT (headless) PyBullet connection. pybullet's C library prints `argv[0]=` to the
-    process's standard output on every connection (a rollout makes hundreds): its file descriptor
-    points at /dev/null while it connects."""
-    import os
-    import sys
-
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
-        return BulletClient(connection_mode=pb.DIRECT)
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
-def state_names(robot: Robot) -> list[str]:
-    joints = [f"j{i}" for i in range(len(robot.arm_joints))]
-    return (
-        [f"{j}_pos" for j in joints]
-        + [f"{j}_vel" for j in joints]
-        + [f"{j}_effort" for j in joints]
-        + ["ee_x", "ee_y", "ee_z", "ee_roll", "ee_pitch", "ee_yaw", "gripper_opening"]
-    )
+from dmlram.sources.tasks import COLOURS, KUKA_INSTRUCTION, _apart, _two_objects, instruction_text
 
 
 class Scene:
@@ -458,211 +360,6 @@ class Scene:
         return run_lockstep([self], [rng], batch, images=images, keep_frames=[keep_frames])[0]
 
 
-def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: Callable | None = None, *,
-                 images: bool | list[bool] = True, keep_frames: list[bool] | None = None) -> list[Rollout]:
-    """`Scene.run_policy` for several episodes at once, one scene (PyBullet world) each, stepped
-    together so that a policy can act on all of them in one batch: `policy(which, rgbs, states)`
-    gets the indices (into `scenes`) of the episodes still running and their observations, and
-    returns one action (or None: that episode stops) for each. Each episode's outcome is what
-    `run_policy` on its own gives with the same actions. `policy=None`: each scene's scripted
-    policy. `images` (one for all, or one per scene): whether that episode's frames are rendered
-    for the policy (its rgb is None otherwise). A policy with an `instruct(instructions)` method
-    is given each episode's instruction (one per scene) before the first step."""
-    if len(scenes) != len(rngs) or len({id(s) for s in scenes}) != len(scenes):
-        raise ValueError("one distinct scene per episode")
-    keep = list(keep_frames) if keep_frames is not None else [False] * len(scenes)
-    render = list(images) if isinstance(images, (list, tuple)) else [bool(images)] * len(scenes)
-    if len(keep) != len(scenes) or len(render) != len(scenes):
-        raise ValueError("images and keep_frames need one entry per scene")
-    loops = [_ClosedLoop(scene, rng, k) for scene, rng, k in zip(scenes, rngs, keep)]
-    if policy is not None and hasattr(policy, "instruct"):  # a policy that reads the instruction gets each episode's
-        policy.instruct([loop.instruction for loop in loops])
-    active = list(range(len(loops)))
-    while active:
-        observed = [loops[i].observe(render[i]) for i in active]
-        rgbs, states = [o[0] for o in observed], [o[1] for o in observed]
-        if policy is None:
-            actions = [loops[i].script(rgb, state) for i, rgb, state in zip(active, rgbs, states)]
-        else:
-            actions = list(policy(list(active), rgbs, states))
-            if len(actions) != len(active):
-                raise ValueError(f"the policy gave {len(actions)} actions for {len(active)} episodes")
-        for i, action in zip(active, actions):
-            loops[i].act(action)
-        active = [i for i in active if not loops[i].finished]
-    return [loop.result(scripted=policy is None) for loop in loops]
-
-
-class _ClosedLoop:
-    """One closed-loop episode on its scene: observations, actions through `apply_action`, and
-    the scene's success rule, with a step's lift counting while the gripper command is closed."""
-
-    def __init__(self, scene: Scene, rng: np.random.Generator, keep_frames: bool):
-        self.scene, self.keep_frames = scene, keep_frames
-        self.script = scene.start_episode(rng)
-        self.instruction = scene.instruction
-        self.frames, self.actions = [], []
-        self.lifted_max, self.lift_step = 0.0, None
-        self.finished = scene.max_steps <= 0
-        self._rgb = None
-
-    def observe(self, images: bool) -> tuple[np.ndarray | None, np.ndarray]:
-        s = self.scene
-        self._rgb = decode_image(s._image()) if images or self.keep_frames else None
-        return (self._rgb if images else None), s._state()
-
-    def act(self, action) -> None:
-        if action is None:
-            self.finished = True
-            return
-        if self.keep_frames:
-            self.frames.append(self._rgb)
-        action = np.asarray(action, dtype=np.float64)
-        self.actions.append(action.astype(np.float32))
-        lift = self.scene.apply_action(action)
-        if self.scene.gripper_cmd < 0.5:
-            self.lifted_max = max(self.lifted_max, lift)
-            if self.lift_step is None and lift > LIFT_SUCCESS_M:
-                self.lift_step = len(self.actions)
-        self.finished = len(self.actions) >= self.scene.max_steps
-
-    def result(self, scripted: bool) -> Rollout:
-        s = self.scene
-        if self.keep_frames:
-            self.frames.append(decode_image(s._image()))
-        info = s.outcome(self.lifted_max)
-        return Rollout(success=info["success"], lift_m=info["lift_m"], place_error_m=info["place_error_m"],
-                       steps=len(self.actions), steps_to_lift=self.lift_step,
-                       action=np.stack(self.actions) if self.actions else np.zeros((0, len(ACTION_NAMES)), np.float32),
-                       frames=self.frames, completed_plan=self.script.done if scripted else None,
-                       instruction=self.instruction)
-
-
-@dataclass
-class Rollout:
-    """One closed-loop episode's outcome (`Scene.run_policy`)."""
-
-    success: bool  # the scene's rule: the held object rose more than LIFT_SUCCESS_M
-    lift_m: float  # the most it rose while the gripper was closed
-    place_error_m: float  # final horizontal distance from the object to the place target
-    steps: int  # actions played
-    steps_to_lift: int | None  # actions played when it first rose more than LIFT_SUCCESS_M
-    action: np.ndarray  # (steps, 7) float32, as played
-    frames: list = field(default_factory=list)  # with keep_frames: observed frames and the last
-    completed_plan: bool | None = None  # the scripted policy only
-    instruction: str = ""  # the episode's instruction (the bridge scene names the object to take)
-
-
-class ScriptedPolicy:
-    """The scene's scripted noisy pick-and-place for one episode (made by `Scene.start_episode`):
-    waypoints through `Scene._plan`, a per-episode lean, xyz noise from the episode's stream
-    and wrist noise from its child stream. `next_action()` gives the next raw action (float64)
-    or None when the plan is done; call it once per step, before `apply_action`."""
-
-    def __init__(self, scene: Scene, rng: np.random.Generator, tilt_rng: np.random.Generator):
-        self.scene, self.rng, self.tilt_rng = scene, rng, tilt_rng
-        self.plan = scene._plan(rng)
-        self.most_lean = TILT_MAX * float(tilt_rng.uniform(0.8, 1.2))  # this operator's habit
-        self.phase, self.held = 0, 0
-        self._acted = False
-
-    @property
-    def done(self) -> bool:
-        return self.phase >= len(self.plan)
-
-    def _advance(self) -> None:
-        """After a step: hold at the waypoint reached, or move on to the next."""
-        s = self.scene
-        goal, yaw, _, hold = self.plan[self.phase]
-        reached = (np.linalg.norm(goal - s._tip_offset() - s.ee_target) < 0.01
-                   and abs(yaw - s.yaw_target) < 0.02
-                   and np.abs(s._lean(goal, self.phase, self.most_lean) - s.tilt_target).max() < MAX_STEP_TILT)
-        self.held = self.held + 1 if reached else 0
-        if reached and self.held > hold:
-            self.phase, self.held = self.phase + 1, 0
-
-    def next_action(self) -> np.ndarray | None:
-        if self._acted:
-            self._advance()
-        if self.done:
-            return None
-        s = self.scene
-        goal, yaw, grip, _ = self.plan[self.phase]
-        step = s.robot.max_step_xyz
-        # the wrist's noise stops within 1 cm of a waypoint, so the fingers close and open level
-        moving = bool(np.linalg.norm(goal - s.ee_target - s._tip_offset()) > 0.01)
-        dyaw = float(np.clip(yaw - s.yaw_target, -MAX_STEP_YAW, MAX_STEP_YAW))
-        lean = s._lean(goal, self.phase, self.most_lean)
-        dtilt = np.clip(lean - s.tilt_target, -MAX_STEP_TILT, MAX_STEP_TILT)
-        dtilt = dtilt + self.tilt_rng.normal(0, s.noise * MAX_STEP_TILT, 2) * moving
-        # xyz chases the fingertips' goal at the new orientation, so leaning the wrist
-        # does not swing the fingertips off their path
-        yaw_next, tilt_next = s.yaw_target + dyaw, s.tilt_target + dtilt
-        delta = np.clip(goal - s._tip_offset(yaw_next, tilt_next) - s.ee_target, -step, step)
-        delta = delta + self.rng.normal(0, s.noise * step, 3) * (np.abs(delta) > 1e-3).any()
-        self._acted = True
-        return np.array([*delta, *dtilt, dyaw, grip], dtype=np.float64)
-
-    def __call__(self, rgb, state) -> np.ndarray | None:
-        return self.next_action()
-
-# The bridge scene's language: two objects per episode, of two different colours and shapes, and
-# an instruction naming the one to take, from paraphrase templates, so that neither the frames
-# nor the state tell which (the scripted policy takes the named one; success is it lifted).
-# The kuka scene has one block and one instruction.
-KUKA_INSTRUCTION = "pick up the block and drop it in the tray"
-COLOURS = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.7, 0.15), "blue": (0.12, 0.25, 0.9), "yellow": (0.9, 0.82, 0.1)}
-SHAPES = {"cube": ("cube", "block"), "cylinder": ("cylinder", "can")}  # each shape's words
-TEMPLATES = ("pick up the {colour} {shape}", "grab the {colour} {shape}", "lift the {colour} {shape}",
-             "put the {colour} {shape} on the disc", "move the {colour} {shape} onto the disc",
-             "take the {colour} {shape} to the disc")
-MIN_APART_M = 0.11  # centre to centre: the open gripper over one does not touch the other
-
-
-def _two_objects(rng: np.random.Generator) -> tuple[tuple[str, str], tuple[str, str]]:
-    """(shape, colour) of the named object and of the other one: different shapes and colours."""
-    shapes, colours = list(SHAPES), list(COLOURS)
-    first, second = rng.permutation(len(shapes))[:2], rng.permutation(len(colours))[:2]
-    return (shapes[first[0]], colours[second[0]]), (shapes[first[1]], colours[second[1]])
-
-
-def _apart(xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A spot for the other object on the same half of the table, MIN_APART_M or more from `xy`."""
-    for _ in range(100):
-        other = np.array([0.5, 0.0]) + rng.uniform([-0.1, -0.2], [0.1, 0.2])
-        if np.linalg.norm(other - xy) >= MIN_APART_M and np.sign(other[1]) == np.sign(xy[1]):
-            return other
-    raise RuntimeError("no spot for the second object")  # does not happen: the half-table is 0.2 x 0.2 m
-
-
-def instruction_vocabulary(scene: str) -> list[str]:
-    """Every instruction the scene can give (embed_language embeds them all, so that a closed loop
-    from fresh conditions looks its instructions up instead of loading the text encoder)."""
-    if scene == "kuka":
-        return [KUKA_INSTRUCTION]
-    return sorted({t.format(colour=c, shape=w) for t in TEMPLATES for c in COLOURS for words in SHAPES.values() for w in words})
-
-
-def instruction_text(shape: str, colour: str, rng: np.random.Generator) -> str:
-    words = SHAPES[shape]
-    return TEMPLATES[rng.integers(len(TEMPLATES))].format(colour=colour, shape=words[rng.integers(len(words))])
-
-
 def _wrap(angle: float, period: float) -> float:
     """The equivalent turn of smallest size, for an object symmetric under `period`."""
     return (angle + period / 2) % period - period / 2
-
-
-def episode_rng(seed: int, index: int) -> np.random.Generator:
-    """The stream that seeds episode `index` of a sim dataset with `seed`."""
-    return np.random.default_rng([seed, index])
-
-
-def source_id(scene: str, seed: int, index: int) -> str:
-    return f"{scene}-{seed}-{index}"
-
-
-def parse_source_id(sid: str) -> tuple[str, int, int]:
-    """(scene, seed, index) of a sim episode's `source_id`."""
-    scene, seed, index = sid.rsplit("-", 2)
-    return scene, int(seed), int(index)

@@ -7,7 +7,9 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from dmlram.data.contract import Episode
-from dmlram.sources.scene import ACTION_NAMES, CONTROL_HZ, KUKA, PANDA, Scene, episode_rng, source_id, state_names
+from dmlram.sources.robots import ACTION_NAMES, CONTROL_HZ, KUKA, PANDA, state_names
+from dmlram.sources.scene import Scene
+from dmlram.sources.tasks import episode_rng, source_id
 
 
 def sim_meta(name: str, cfg) -> dict:

@@ -13,6 +13,7 @@ import hashlib
 import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 from dmlram.data.contract import Episode
 
@@ -50,16 +51,27 @@ def open_source(name: str, cfg) -> Source:
     return open_rlds(name, cfg)
 
 
-# The parts' format: bump it when what a part holds, or how a source makes its episodes, changes
-# in a way that the params do not show (a new column, another rendering). The code itself is not
-# hashed: DVC re-runs fetch when it changes (the code is the stage's deps), and a re-run whose
-# parts come out the same bytes stops there.
-PARTS_FORMAT = 3  # 3: each step's instruction, each episode's in its part summary, the two-object bridge scene
+# What a resumed fetch must also agree with: the code that makes and writes parts. It is not in
+# the parts (their bytes stay those of the episodes, so a comment-only edit re-makes them
+# byte-identical and DVC stops there); it lives in the run marker of an interrupted fetch
+# (dmlram.sources.fetch), so a resume after a code change re-makes every part.
+PART_CODE = ("sources", "data")  # the packages of src/dmlram whose code decides what a part holds
 
 
 def fingerprint(cfg, on_bad: str) -> str:
-    """What a resumed fetch must agree with to keep a finished part: the dataset's params, what
-    fetch does with bad episodes, and the parts' format. A part written under another fingerprint
-    is re-made, so a resumed fetch never mixes parts of other params or another format."""
-    payload = {"cfg": cfg.model_dump(mode="json"), "on_bad": on_bad, "format": PARTS_FORMAT}
+    """What a resumed fetch must agree with to keep a finished part: the dataset's params and
+    what fetch does with bad episodes (stored in each part). A part written under another
+    fingerprint is re-made, so a resumed fetch never mixes parts of other params."""
+    payload = {"cfg": cfg.model_dump(mode="json"), "on_bad": on_bad}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def code_hash() -> str:
+    """sha256 of every module of PART_CODE, by relative path and bytes (comments included: a
+    resume is rare, and re-making its parts costs only time)."""
+    root = Path(__file__).resolve().parents[1]
+    digest = hashlib.sha256()
+    for package in PART_CODE:
+        for module in sorted((root / package).rglob("*.py")):
+            digest.update(str(module.relative_to(root)).encode() + b"\0" + module.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]

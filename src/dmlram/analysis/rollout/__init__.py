@@ -21,7 +21,7 @@ frame as fetch records it (JPEG at quality 95, decoded), like their training dat
 models and episode seeds are deterministic, so the same params give the same file.
 
 Cost: every (policy, episode) has its own PyBullet world and all learned policies' episodes are
-stepped together (`dmlram.sources.scene.run_lockstep`, `Together`), so that each control step
+stepped together (`dmlram.sources.lockstep.run_lockstep`, `Together`), so that each control step
 makes one backbone call for every new frame; only the image policies' worlds render. On a
 2-core CPU a call's fixed cost dominates (a batch of 14 VGG16 frames costs less than 7 one at a
 time). The default (20 test episodes and 30 fresh conditions per scene, 40 steps, 128 px) takes

@@ -54,7 +54,9 @@ def run_rollouts(cfg, episodes: list[InitialCondition], policies: dict, *, film_
 def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_policy: str):
     """`episodes` in one PyBullet world per (policy, episode): the scripted episodes together,
     then every other policy's together (`Together`, one backbone call per step)."""
-    from dmlram.sources.scene import Scene, episode_rng, run_lockstep
+    from dmlram.sources.lockstep import run_lockstep
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import episode_rng
 
     n = len(episodes)
     learned = [name for name, policy in policies.items() if policy is not None]

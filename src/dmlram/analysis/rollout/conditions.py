@@ -28,7 +28,7 @@ class InitialCondition:
 
 def fresh_conditions(cfg, n: int) -> list[InitialCondition]:
     """`n` initial conditions of `cfg`'s scene and seed that no fetched episode used."""
-    from dmlram.sources.scene import source_id
+    from dmlram.sources.tasks import source_id
 
     if cfg.episodes > FRESH_OFFSET:
         raise ContractError(f"{cfg.episodes} episodes reach the fresh rollout conditions' indices ({FRESH_OFFSET}...); "
@@ -42,7 +42,7 @@ def held_out_episodes(raw_dir, windows_dir, cfg) -> list[InitialCondition]:
     meta.json `source_id` to the sim episode index that seeded them; checks that the data were
     fetched with `cfg`'s scene and seed."""
     from dmlram.data.windows import read_window_columns
-    from dmlram.sources.scene import parse_source_id
+    from dmlram.sources.tasks import parse_source_id
 
     meta_path = Path(raw_dir) / layout.INDEX_FILE
     if not meta_path.is_file():

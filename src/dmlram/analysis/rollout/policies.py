@@ -48,7 +48,7 @@ class ModelPolicy:
     """The headline, or its image head or state regressor alone (a `dmlram.deploy.policy.HeadlinePolicy`
     of that kind), or the end-to-end baseline (`dmlram.models.end_to_end.EndToEndPolicy`: images,
     no embedder), as a rollout policy over several episodes stepped together
-    (`dmlram.sources.scene.run_lockstep`): its raw actions played as the scene's commands. Each
+    (`dmlram.sources.lockstep.run_lockstep`): its raw actions played as the scene's commands. Each
     step embeds all episodes' new frames in one backbone call (on a CPU a batch of a few frames
     costs about what one does); the kinds share one loaded set of models."""
 

@@ -1,0 +1,111 @@
+"""The closed loop: episodes on their scenes stepped in lockstep, so that a policy acts on all of
+them in one batch, and each episode's rollout record."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from dmlram.data.contract import decode_image
+from dmlram.sources.robots import ACTION_NAMES, LIFT_SUCCESS_M
+
+if TYPE_CHECKING:
+    from dmlram.sources.scene import Scene
+
+
+def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: Callable | None = None, *,
+                 images: bool | list[bool] = True, keep_frames: list[bool] | None = None) -> list[Rollout]:
+    """`Scene.run_policy` for several episodes at once, one scene (PyBullet world) each, stepped
+    together so that a policy can act on all of them in one batch: `policy(which, rgbs, states)`
+    gets the indices (into `scenes`) of the episodes still running and their observations, and
+    returns one action (or None: that episode stops) for each. Each episode's outcome is what
+    `run_policy` on its own gives with the same actions. `policy=None`: each scene's scripted
+    policy. `images` (one for all, or one per scene): whether that episode's frames are rendered
+    for the policy (its rgb is None otherwise). A policy with an `instruct(instructions)` method
+    is given each episode's instruction (one per scene) before the first step."""
+    if len(scenes) != len(rngs) or len({id(s) for s in scenes}) != len(scenes):
+        raise ValueError("one distinct scene per episode")
+    keep = list(keep_frames) if keep_frames is not None else [False] * len(scenes)
+    render = list(images) if isinstance(images, (list, tuple)) else [bool(images)] * len(scenes)
+    if len(keep) != len(scenes) or len(render) != len(scenes):
+        raise ValueError("images and keep_frames need one entry per scene")
+    loops = [_ClosedLoop(scene, rng, k) for scene, rng, k in zip(scenes, rngs, keep)]
+    if policy is not None and hasattr(policy, "instruct"):  # a policy that reads the instruction gets each episode's
+        policy.instruct([loop.instruction for loop in loops])
+    active = list(range(len(loops)))
+    while active:
+        observed = [loops[i].observe(render[i]) for i in active]
+        rgbs, states = [o[0] for o in observed], [o[1] for o in observed]
+        if policy is None:
+            actions = [loops[i].script(rgb, state) for i, rgb, state in zip(active, rgbs, states)]
+        else:
+            actions = list(policy(list(active), rgbs, states))
+            if len(actions) != len(active):
+                raise ValueError(f"the policy gave {len(actions)} actions for {len(active)} episodes")
+        for i, action in zip(active, actions):
+            loops[i].act(action)
+        active = [i for i in active if not loops[i].finished]
+    return [loop.result(scripted=policy is None) for loop in loops]
+
+
+class _ClosedLoop:
+    """One closed-loop episode on its scene: observations, actions through `apply_action`, and
+    the scene's success rule, with a step's lift counting while the gripper command is closed."""
+
+    def __init__(self, scene: Scene, rng: np.random.Generator, keep_frames: bool):
+        self.scene, self.keep_frames = scene, keep_frames
+        self.script = scene.start_episode(rng)
+        self.instruction = scene.instruction
+        self.frames, self.actions = [], []
+        self.lifted_max, self.lift_step = 0.0, None
+        self.finished = scene.max_steps <= 0
+        self._rgb = None
+
+    def observe(self, images: bool) -> tuple[np.ndarray | None, np.ndarray]:
+        s = self.scene
+        self._rgb = decode_image(s._image()) if images or self.keep_frames else None
+        return (self._rgb if images else None), s._state()
+
+    def act(self, action) -> None:
+        if action is None:
+            self.finished = True
+            return
+        if self.keep_frames:
+            self.frames.append(self._rgb)
+        action = np.asarray(action, dtype=np.float64)
+        self.actions.append(action.astype(np.float32))
+        lift = self.scene.apply_action(action)
+        if self.scene.gripper_cmd < 0.5:
+            self.lifted_max = max(self.lifted_max, lift)
+            if self.lift_step is None and lift > LIFT_SUCCESS_M:
+                self.lift_step = len(self.actions)
+        self.finished = len(self.actions) >= self.scene.max_steps
+
+    def result(self, scripted: bool) -> Rollout:
+        s = self.scene
+        if self.keep_frames:
+            self.frames.append(decode_image(s._image()))
+        info = s.outcome(self.lifted_max)
+        return Rollout(success=info["success"], lift_m=info["lift_m"], place_error_m=info["place_error_m"],
+                       steps=len(self.actions), steps_to_lift=self.lift_step,
+                       action=np.stack(self.actions) if self.actions else np.zeros((0, len(ACTION_NAMES)), np.float32),
+                       frames=self.frames, completed_plan=self.script.done if scripted else None,
+                       instruction=self.instruction)
+
+
+@dataclass
+class Rollout:
+    """One closed-loop episode's outcome (`Scene.run_policy`)."""
+
+    success: bool  # the scene's rule: the held object rose more than LIFT_SUCCESS_M
+    lift_m: float  # the most it rose while the gripper was closed
+    place_error_m: float  # final horizontal distance from the object to the place target
+    steps: int  # actions played
+    steps_to_lift: int | None  # actions played when it first rose more than LIFT_SUCCESS_M
+    action: np.ndarray  # (steps, 7) float32, as played
+    frames: list = field(default_factory=list)  # with keep_frames: observed frames and the last
+    completed_plan: bool | None = None  # the scripted policy only
+    instruction: str = ""  # the episode's instruction (the bridge scene names the object to take)
