@@ -153,7 +153,6 @@ end_to_end:                     # the end-to-end baseline: a CNN over the 3 fram
 
 evaluate:
   bootstrap: 1000               # two-level resamples (test episodes, then seeds) for the 95% intervals
-  ci: 0.95
 
 rollout:                        # closed-loop rollouts of sim datasets (the rollout stage)
   fresh_conditions: 30          # besides the test episodes' own: initial conditions no episode used, the same for every policy

@@ -11,6 +11,7 @@ from dmlram.data.features import embedded_with
 from dmlram.data.language import not_run_reason
 from dmlram.data.preds import read_preds, read_preds_info
 from dmlram.data.windows import read_windows
+from dmlram.evaluation.metrics import CI_LEVEL
 from dmlram.evaluation.report import compact_summary, evaluate_dataset, load_paper_tables, paper_counterpart, tables_markdown
 
 
@@ -59,7 +60,7 @@ def main() -> None:
             e2e = [layout.END_TO_END] + ([layout.END_TO_END_LANGUAGE] if language_skipped is None else [])
             preds[layout.END_TO_END] = {n: preds_on_test(layout.preds_path(d, n), windows, seeds)[0] for n in e2e}
         metrics[d] = evaluate_dataset(windows, preds, weights=weights, embedded_with=precision, headline=headline,
-                                      n_boot=params.evaluate.bootstrap, ci=params.evaluate.ci, seed=params.seed,
+                                      n_boot=params.evaluate.bootstrap, ci=CI_LEVEL, seed=params.seed,
                                       replicates=seeds, train=train, val=val, language_skipped=language_skipped)
         if not params.end_to_end.enabled:
             metrics[d]["end_to_end_not_run"] = ("Not run: end_to_end.enabled is false (it costs more than the rest of a model "

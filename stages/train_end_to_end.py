@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from dmlram.core import layout, timing
-from dmlram.core.atomic import atomic_path, write_json
+from dmlram.core.atomic import atomic_path, write_json, write_text
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.core.parallel import available_cpus, parallel_map
 from dmlram.core.params import replicate_seed
@@ -31,7 +31,9 @@ def main() -> None:
         with atomic_path(out_dir, is_dir=True) as out:
             write_json(out / layout.NOT_RUN_FILE, {"reason": "end_to_end.enabled is false",
                                                    "enable": "dvc exp run -S end_to_end.enabled=true"})
-        layout.kind_curves_dir(d, layout.END_TO_END).mkdir(parents=True, exist_ok=True)  # DVC expects the output either way
+        # DVC expects the curves folder either way, and git stores no empty folder (a fresh clone's
+        # `dvc status` would call it deleted): an empty curve, which `dvc plots show` draws as no epochs
+        write_text(layout.curves_dir(d, layout.END_TO_END) / "plots" / "custom" / "loss.json", "[]\n")
         return
     torch.set_num_threads(1)  # one fit per core (parallel_map), each bitwise reproducible
     # in memory, as the pixels are (the sims: a few MB): an epoch visits the train rows in any order

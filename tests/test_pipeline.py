@@ -270,8 +270,25 @@ def test_exported_headline_predicts_what_the_pipeline_predicted(project):
         start = int(np.flatnonzero((windows.split == "test") & (windows.step == 0))[0])
         images, states = steps["image"].to_pylist(), steps["state"].to_pylist()
         for row in range(start, start + 4):
-            action = policy.step(decode_image(images[row]), np.array(states[row]))
+            observation = {"image": decode_image(images[row]), "state": np.array(states[row])}
+            action = policy.step(observation) if row % 2 else policy.step(observation["image"], observation["state"])
             assert np.allclose(action, windows.to_raw(preds[row]), rtol=1e-3, atol=1e-4), row
+        from dmlram.core.errors import ContractError
+
+        frame = decode_image(images[start])
+        with pytest.raises(ContractError, match="want uint8 0-255"):  # a float frame in [0, 1], never cast to black
+            policy.step(frame.astype(np.float32) / 255, np.array(states[start]))
+        with pytest.raises(ContractError, match="channels first"):
+            policy.step(frame.transpose(2, 0, 1).copy(), np.array(states[start]))
+        with pytest.raises(ContractError, match=r"state 0: got shape \(3,\)"):
+            policy.step(frame, np.zeros(3))
+        # a file changed after export is refused by its hash, before any model is built
+        copy = Path(repo) / "models/tiny/headline-copy"
+        shutil.copytree("models/tiny/headline", copy)
+        (copy / "norm.json").write_text((copy / "norm.json").read_text().replace("\n", " \n", 1))
+        with pytest.raises(ContractError, match="sha256 is not the one"):
+            HeadlinePredictor.load(copy)
+        shutil.rmtree(copy)
     finally:
         os.chdir(cwd)
 

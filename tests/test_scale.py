@@ -283,8 +283,6 @@ def test_a_signal_to_the_wrapper_reaches_dvc_and_stops_the_whole_head(tmp_path, 
     """`python -m dmlram.core.cluster dvc repro`, signalled while the stage runs: the signal goes
     to dvc and its stage, the wrapper waits for them, then the private head goes with every
     process and its temp dir."""
-    import glob
-
     import psutil
 
     home = tmp_path / "home"
@@ -294,17 +292,17 @@ def test_a_signal_to_the_wrapper_reaches_dvc_and_stops_the_whole_head(tmp_path, 
     env = fresh_env(home, DVC_NO_ANALYTICS="1", PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
     subprocess.run("git init -q && dvc init -q", shell=True, cwd=repo, env=env, check=True)
     (repo / "dvc.yaml").write_text(SLOW_STAGE)
-    heads_before = set(glob.glob("/tmp/ray-dmlram-*"))
     wrapper = subprocess.Popen([sys.executable, "-m", "dmlram.core.cluster", "dvc", "repro"], cwd=repo, env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
     while not (repo / "started").exists() and time.time() < deadline and wrapper.poll() is None:
         time.sleep(0.1)
     assert (repo / "started").exists(), wrapper.stderr.read()[-2000:] if wrapper.poll() is not None else "stage never started"
-    heads = set(glob.glob("/tmp/ray-dmlram-*")) - heads_before
-    assert len(heads) == 1
-    head_dir = heads.pop()
     family = psutil.Process(wrapper.pid).children(recursive=True)
+    holder = [p for p in family if "hold_head" in " ".join(p.cmdline())]
+    assert len(holder) == 1
+    head_dir = holder[0].cmdline()[-2]  # hold_head's arguments: its temp dir, its CPUs
+    assert head_dir.startswith("/tmp/ray-dmlram-") and os.path.isdir(head_dir)
     assert any("dvc" in " ".join(p.cmdline()) for p in family)
     wrapper.send_signal(getattr(signal, signame))
     code = wrapper.wait(timeout=120)

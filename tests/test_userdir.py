@@ -7,7 +7,7 @@ import tempfile
 import pytest
 
 from dmlram.core.errors import DmlramError
-from dmlram.core.userdir import user_folder
+from dmlram.core.userdir import cache_folder, user_folder
 
 
 @pytest.fixture
@@ -45,3 +45,15 @@ def test_the_runtime_folder_is_used_where_set(tmp_path, monkeypatch):
     runtime.mkdir(mode=0o700)
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(runtime))
     assert user_folder() == str(runtime / "dmlram")
+
+
+def test_the_cache_folder_is_the_users_cache_and_checked_alike(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    folder = cache_folder()
+    assert folder == str(tmp_path / "cache" / "dmlram") and stat.S_IMODE(os.lstat(folder).st_mode) == 0o700
+    os.chmod(folder, 0o755)
+    with pytest.raises(DmlramError, match=r"open to other users \(mode 0755\)"):
+        cache_folder()
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_folder().startswith(str(tmp_path / "home"))  # the platform's user cache, under HOME

@@ -123,14 +123,20 @@ class WindowParams(_Strict):
         return self
 
 
-class HeadParams(_Strict):
-    hidden: PosInt
+class TrainingParams(_Strict):
+    """What every network trained with dmlram.models.training.fit reads: AdamW, mini-batches,
+    early stopping on the val episodes, and its dropout."""
+
     dropout: Annotated[float, Field(ge=0, lt=1)]
     lr: Annotated[float, Field(gt=0)]
     weight_decay: Annotated[float, Field(ge=0)]
     epochs: PosInt
     patience: PosInt
     batch_size: PosInt
+
+
+class HeadParams(TrainingParams):
+    hidden: PosInt
 
 
 class ImageParams(_Strict):
@@ -204,12 +210,13 @@ class SgdParams(_Strict):
 
 class StateParams(_Strict):
     compare: Annotated[list[Regressor], Field(min_length=1)]
-    regressor: Regressor
+    regressor: Regressor  # the headline pair's (must be in compare)
     rf: RfParams
     sgd: SgdParams
 
     @model_validator(mode="after")
     def _check(self):
+        """The headline's regressor is one of those compared, each compared once."""
         _unique("state.compare", self.compare)
         _member("state.regressor", self.regressor, self.compare, "state.compare")
         return self
@@ -221,18 +228,12 @@ TEXT_ENCODERS = ("minilm",)  # dmlram.features.text.TEXT_ENCODERS holds each one
 TEXT_RANDOM_SUFFIX = "_random"  # a text encoder's random-weight twin, and a language strategy fitted on its embeddings
 
 
-class FusionParams(_Strict):
+class FusionParams(TrainingParams):
     compare: Annotated[list[Literal[FUSION_STRATEGIES]], Field(min_length=1)]
     hidden: PosInt  # early fusion's layer width
-    dropout: Annotated[float, Field(ge=0, lt=1)]
     projection: PosInt  # hybrid: width of the embedding and state projections
     channels: PosInt
     kernel_size: PosInt
-    lr: Annotated[float, Field(gt=0)]
-    weight_decay: Annotated[float, Field(ge=0)]
-    epochs: PosInt
-    patience: PosInt
-    batch_size: PosInt
 
     @model_validator(mode="after")
     def _check(self):
@@ -249,25 +250,20 @@ class LanguageParams(_Strict):
     encoder: Literal[TEXT_ENCODERS]
 
 
-class EndToEndParams(_Strict):
+class EndToEndParams(TrainingParams):
     # the end-to-end baseline (dmlram.models.end_to_end): off by default, it costs more than the
     # rest of a model row (tables and README say what, and how to turn it on)
     enabled: bool
     image_size: Annotated[int, Field(ge=16, le=256)]
     channels: Annotated[list[PosInt], Field(min_length=1)]
     hidden: PosInt
-    dropout: Annotated[float, Field(ge=0, lt=1)]
     shift: Annotated[int, Field(ge=0)]  # random-shift augmentation, pixels
-    lr: Annotated[float, Field(gt=0)]
-    weight_decay: Annotated[float, Field(ge=0)]
-    epochs: PosInt
-    patience: PosInt
-    batch_size: PosInt
 
 
 class EvaluateParams(_Strict):
     bootstrap: PosInt
-    ci: Fraction
+    # no `ci`: every interval is 95% (the metric keys say ci95, and each test is at the 5% level
+    # to match; dmlram.evaluation.metrics.CI_LEVEL)
 
 
 class RolloutParams(_Strict):

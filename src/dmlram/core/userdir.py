@@ -1,5 +1,10 @@
-"""A folder of this user's, for files other users must not plant or read (the Panda's URDF).
+"""Folders of this user's, for files other users must not plant or read: `user_folder` for
+small files made on the fly (the Panda's URDF), `cache_folder` for what is worth keeping across
+logins (the text encoder, extracted from its wheel).
 
+`cache_folder`: `$XDG_CACHE_HOME/dmlram`, else the platform's user cache (platformdirs:
+~/.cache/dmlram on Linux, ~/Library/Caches/dmlram on macOS), never a RAM disk that logout empties.
+`user_folder`:
 `$XDG_RUNTIME_DIR/dmlram` where that is set (a per-user folder the OS made, mode 0700), else
 `<temp dir>/dmlram-<uid>`. Either is checked with lstat, never followed: it must be a real
 folder (not a symlink), owned by this user, with no access for group or others. Anything else
@@ -22,6 +27,19 @@ def user_folder() -> str:
         folder = os.path.join(runtime, "dmlram")
     else:
         folder = os.path.join(tempfile.gettempdir(), f"dmlram-{os.getuid()}")
+    return _checked(folder)
+
+
+def cache_folder() -> str:
+    from platformdirs import user_cache_dir
+
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    parent = xdg if xdg and os.path.isabs(xdg) else user_cache_dir()
+    os.makedirs(parent, exist_ok=True)
+    return _checked(os.path.join(parent, "dmlram"))
+
+
+def _checked(folder: str) -> str:
     try:
         os.mkdir(folder, mode=0o700)
     except FileExistsError:

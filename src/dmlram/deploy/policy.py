@@ -6,7 +6,13 @@ and the explain stage (its parts).
 
     policy = HeadlinePolicy.from_pretrained("models/sim_kuka/headline")
     policy.reset(episodes=4)
-    actions = policy.select_action(rgbs, states)        # (4, A) raw action units, float32
+    actions = policy.select_action({"image": rgbs, "state": states})   # (4, A) raw action units, float32
+
+An observation is a named dict, as LeRobot's policies take one: "image", N HxWx3 uint8 frames
+(RGB, as the cameras recorded them); "state", N raw state vectors; "instruction", N texts
+(optional: the headline reads no language, a language policy does). Frames of another dtype,
+shape or channel order are refused with a line naming what came and what is wanted
+(`check_frames`), never cast: a float frame in [0, 1] cast to uint8 is black.
 
 `from_pretrained` / `save_pretrained` are the paired I/O of the folder (`models/<D>/headline/`):
 the three fitted models (the networks in safetensors, the state model in skops: opening a folder
@@ -39,12 +45,54 @@ NEEDS = {"headline": ("embedder", "image_head", "state_model", "fusion"), "image
          "state_only": ("state_model",)}
 
 
+OBSERVATION_KEYS = ("image", "state", "instruction")
+
+
+def check_frames(rgbs) -> np.ndarray:
+    """N frames as one (N, H, W, 3) uint8 array, or a ContractError saying what came and what is wanted."""
+    from dmlram.core.errors import ContractError
+
+    frames = [np.asarray(r) for r in rgbs]
+    if not frames:
+        raise ContractError("image: no frame given; want N HxWx3 uint8 RGB frames")
+    for i, f in enumerate(frames):
+        got = f"frame {i}: got {f.dtype} of shape {tuple(f.shape)}"
+        if f.ndim == 3 and f.shape[0] in (1, 3, 4) and f.shape[2] not in (3,):
+            raise ContractError(f"{got}, channels first; want HxWx3 uint8 RGB (channels last: frame.transpose(1, 2, 0))")
+        if f.ndim != 3 or f.shape[2] != 3:
+            raise ContractError(f"{got}; want HxWx3 uint8 RGB" + (" (drop the alpha channel: frame[..., :3])"
+                                                                  if f.ndim == 3 and f.shape[2] == 4 else ""))
+        if f.dtype != np.uint8:
+            hint = (" (values in [0, 1]: (frame * 255).round().astype(np.uint8))" if f.dtype.kind == "f" and f.size
+                    and float(np.nanmax(f)) <= 1.0 else " (frame.astype(np.uint8) if its values are 0-255)")
+            raise ContractError(f"{got}; want uint8 0-255{hint}")
+        if f.shape != frames[0].shape:
+            raise ContractError(f"{got}, frame 0 is {tuple(frames[0].shape)}; want N frames of one size")
+    return np.stack(frames)
+
+
 def embed_frames(embedder, rgbs):
-    """(N, dim) torch embeddings of N HxWx3 uint8 frames, in one backbone call."""
+    """(N, dim) torch embeddings of N HxWx3 uint8 frames (check_frames), in one backbone call."""
     import torch
 
-    frames = torch.from_numpy(np.stack([np.asarray(r, np.uint8) for r in rgbs])).permute(0, 3, 1, 2)
+    frames = torch.from_numpy(check_frames(rgbs)).permute(0, 3, 1, 2)
     return torch.from_numpy(embedder.embed(frames))
+
+
+def unpack_observation(observation: dict) -> tuple[list, list, list | None]:
+    """(images, states, instructions or None) of an observation dict (OBSERVATION_KEYS)."""
+    from dmlram.core.errors import ContractError
+
+    if not isinstance(observation, dict):
+        raise ContractError(f"observation: got a {type(observation).__name__}; want a dict with keys "
+                            f"{', '.join(OBSERVATION_KEYS)} (instruction optional)")
+    unknown = sorted(set(observation) - set(OBSERVATION_KEYS))
+    missing = [k for k in ("image", "state") if k not in observation]
+    if unknown or missing:
+        raise ContractError("observation: " + "; ".join(
+            ([f"unknown key(s) {unknown}"] if unknown else []) + ([f"no {missing}"] if missing else []))
+            + f"; want keys {', '.join(OBSERVATION_KEYS)} (instruction optional)")
+    return list(observation["image"]), list(observation["state"]), observation.get("instruction")
 
 
 class HeadlinePolicy:
@@ -122,15 +170,18 @@ class HeadlinePolicy:
         self.embeddings = [deque(maxlen=self.manifest["frames"]) for _ in range(episodes)]
         self.states = [deque(maxlen=self.manifest["state_history"]) for _ in range(episodes)]
 
-    def select_action(self, images, states, episodes: list[int] | None = None, embedded=None) -> np.ndarray:
-        """(N, A) raw actions (float32) for the new observations of N episodes: `images` N HxWx3
-        uint8 frames (ignored by state_only), `states` N raw state vectors, `episodes` which
-        episode (0..reset's count - 1) each belongs to (default 0..N-1). `embedded`: the frames'
-        (N, dim) embeddings when the caller has computed them (several policies sharing one
-        backbone call)."""
+    def select_action(self, images, states=None, episodes: list[int] | None = None, embedded=None) -> np.ndarray:
+        """(N, A) raw actions (float32) for the new observations of N episodes: an observation
+        dict (`unpack_observation`), or `images` N HxWx3 uint8 frames (ignored by state_only) and
+        `states` N raw state vectors; `episodes` which episode (0..reset's count - 1) each
+        belongs to (default 0..N-1). `embedded`: the frames' (N, dim) embeddings when the caller
+        has computed them (several policies sharing one backbone call)."""
         import torch
 
         from dmlram.models.fusion import stack_inputs
+
+        if isinstance(images, dict):
+            images, states, _ = unpack_observation(images)  # the headline reads no instruction
 
         image_pred, state_pred = self.input_predictions(images, states, episodes, embedded)
         if self.kind == "headline":
@@ -159,11 +210,21 @@ class HeadlinePolicy:
                     push_history(self.embeddings[i], embedded[row])
                 image_pred = self.head(torch.stack([torch.stack(list(self.embeddings[i])) for i in which])).numpy()
             if self.kind != "image_only":
+                self._check_states(states)
                 for state, i in zip(states, which):
                     push_history(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
                 window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
                 state_pred = predict_few(self.state_model, state_features(window, self.manifest["state_history"]))
         return image_pred, state_pred
+
+    def _check_states(self, states) -> None:
+        from dmlram.core.errors import ContractError
+
+        for i, state in enumerate(states):
+            shape = np.shape(state)
+            if shape != self.s_mean.shape:
+                raise ContractError(f"state {i}: got shape {shape}; want ({len(self.s_mean)},), the raw state "
+                                    f"vector of {', '.join(self.norm.get('state_names', [])[:3]) or 'the dataset'}, ...")
 
     def to_raw(self, standardised) -> np.ndarray:
         """Actions in raw units (float32) from the models' standardised scale."""

@@ -3,7 +3,7 @@
     from dmlram.deploy.predictor import HeadlinePredictor
     policy = HeadlinePredictor.load("models/sim_kuka/headline")
     policy.reset()
-    action = policy.step(rgb_uint8_hxwx3, raw_state_vector)   # raw action units
+    action = policy.step({"image": rgb_uint8_hxwx3, "state": raw_state_vector})   # raw action units
 
 A `dmlram.deploy.policy.HeadlinePolicy` of one episode: `step` embeds only the new frame, the two
 earlier frames' embeddings and the recent states are kept, and the first observation of an
@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dmlram.core.errors import ContractError
-from dmlram.deploy.policy import HeadlinePolicy
+from dmlram.deploy.policy import HeadlinePolicy, unpack_observation
 
 
 class HeadlinePredictor(HeadlinePolicy):
@@ -24,9 +23,10 @@ class HeadlinePredictor(HeadlinePolicy):
     def load(cls, folder) -> HeadlinePredictor:
         return cls.from_pretrained(folder)
 
-    def step(self, image: np.ndarray, state: np.ndarray) -> np.ndarray:
-        """The raw action (float32) for one new observation of the current episode."""
-        image = np.asarray(image)
-        if image.ndim != 3 or image.shape[2] != 3:
-            raise ContractError(f"image must be HxWx3 uint8, got shape {image.shape}")
+    def step(self, image, state: np.ndarray | None = None) -> np.ndarray:
+        """The raw action (float32) for one new observation of the current episode: a dict with
+        one "image" (HxWx3 uint8) and one "state" (and optionally "instruction"), or the two."""
+        if isinstance(image, dict):
+            unpack_observation({k: [v] for k, v in image.items()})  # its keys, checked
+            image, state = image["image"], image["state"]
         return self.select_action([image], [state])[0]

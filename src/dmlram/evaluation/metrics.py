@@ -13,6 +13,8 @@ import numpy as np
 
 from dmlram.data.contract import GRIPPER, GRIPPER_THRESHOLD
 
+CI_LEVEL = 0.95  # every interval's level: the keys say ci95, and the tests beside them are at 1 - CI_LEVEL
+
 
 def _per_episode(err: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sums of squared and absolute errors (over rows and dims) and row counts, per episode."""
@@ -175,7 +177,7 @@ def score_errors(pred: np.ndarray, target: np.ndarray, episodes: np.ndarray, act
 
 # z(0.975) + z(0.80): a true difference this many standard errors from 0 is detected (two-sided,
 # 5% level) with 80% probability
-DETECTABLE_Z = 1.959964 + 0.841621
+DETECTABLE_Z = 1.959964 + 0.841621  # two-sided 5% test (CI_LEVEL's), 80% power
 
 
 def paired(a: Scored, b: Scored, draws: Draws, ci: float) -> dict:

@@ -37,7 +37,7 @@ from dmlram.core import layout
 from dmlram.core.params import FUSION_STRATEGIES, LANGUAGE_STRATEGIES
 from dmlram.data.parts import buffered_order
 from dmlram.data.windows import FRAMES, last_frames, state_features
-from dmlram.models.training import Fitted, SavedModule, fit, predict, project_windows, robust_standardiser
+from dmlram.models.training import Fitted, SavedModule, fit, fit_on_frames, predict, project_windows, robust_standardiser
 
 
 class FusionCNN(SavedModule):
@@ -191,15 +191,13 @@ class EarlyFusionModel(FusionStrategy):
         return model.from_projections(z, torch.from_numpy(state_features(batch["state"], self.history)))
 
     def fit(self, train_rows, val_rows, seed) -> Fitted:
-        torch.manual_seed(seed)
-        model = EarlyFusionNet(dim=self.frames.dim, state_dim=state_dim(self.windows),
-                               action_dim=len(self.windows.norm["action_mean"]), hidden=self.hp.hidden,
-                               dropout=self.hp.dropout)
-        mean, std = robust_standardiser(self.frames, self.windows, train_rows)
-        model.mean.copy_(mean)
-        model.std.copy_(std)
-        return fit(model, self._forward, self.windows.take, train_rows, val_rows, hp=self.hp, seed=seed,
-                   order=self.order)
+        def build():
+            return EarlyFusionNet(dim=self.frames.dim, state_dim=state_dim(self.windows),
+                                  action_dim=len(self.windows.norm["action_mean"]), hidden=self.hp.hidden,
+                                  dropout=self.hp.dropout)
+
+        return fit_on_frames(build, self.frames, self.windows, self._forward, train_rows, val_rows, hp=self.hp, seed=seed,
+                             order=self.order)
 
     def predict(self, fitted: Fitted, rows):
         return predict(fitted.model, self._forward, self.windows.take, rows)

@@ -13,7 +13,7 @@ from torch import nn
 
 from dmlram.data.parts import buffered_order
 from dmlram.data.windows import FRAMES, last_frames
-from dmlram.models.training import Fitted, SavedModule, fit, predict, project_windows, robust_standardiser
+from dmlram.models.training import Fitted, SavedModule, fit_on_frames, predict, project_windows
 
 
 class ImageHead(SavedModule):
@@ -57,14 +57,11 @@ class ImageModel:
         return model.from_projections(project_windows(model, self.frames, batch["frame_rows"]))
 
     def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
-        torch.manual_seed(seed)
-        model = ImageHead(dim=self.frames.dim, action_dim=self.action_dim, hidden=self.hp.hidden,
-                          dropout=self.hp.dropout)
-        mean, std = robust_standardiser(self.frames, self.windows, train_rows)
-        model.mean.copy_(mean)
-        model.std.copy_(std)
-        return fit(model, self._forward, self.windows.take, train_rows, val_rows, hp=self.hp, seed=seed,
-                   order=self.order)
+        def build():
+            return ImageHead(dim=self.frames.dim, action_dim=self.action_dim, hidden=self.hp.hidden, dropout=self.hp.dropout)
+
+        return fit_on_frames(build, self.frames, self.windows, self._forward, train_rows, val_rows, hp=self.hp, seed=seed,
+                             order=self.order)
 
     def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:
         return predict(fitted.model, self._forward, self.windows.take, rows)

@@ -187,6 +187,19 @@ def fit(
     return Fitted(model, best_epoch, best, history)
 
 
+def fit_on_frames(build: Callable[[], nn.Module], frames, windows, forward: Forward, train_rows: np.ndarray,
+                  val_rows: np.ndarray, *, hp, seed: int, order=None) -> Fitted:
+    """`fit` a network over frame embeddings (the image head, early fusion): built under `seed`
+    (its initial weights), its `mean`/`std` buffers set from the frames of the rows it is fitted
+    on (robust_standardiser), the rows read through `windows.take`."""
+    torch.manual_seed(seed)
+    model = build()
+    mean, std = robust_standardiser(frames, windows, train_rows)
+    model.mean.copy_(mean)
+    model.std.copy_(std)
+    return fit(model, forward, windows.take, train_rows, val_rows, hp=hp, seed=seed, order=order)
+
+
 PREDICT_ROWS = 4096  # rows per prediction batch: what evaluation holds of the data at a time
 
 

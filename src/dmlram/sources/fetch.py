@@ -36,6 +36,10 @@ def fetch_dataset(name: str, cfg, out_dir: str | Path, on_bad: str, engine: str 
     """Fetch dataset `name` into out_dir on `engine` (local or ray); returns its meta (see dmlram.data.contract)."""
     out_dir = Path(out_dir).resolve()
     source = open_source(name, cfg)  # checks paths, layout, camera before any work
+    if engine == "ray":  # an unreachable cluster is one line before anything is written
+        from dmlram.core.cluster import connect
+
+        connect()
     stamp = fingerprint(cfg, on_bad)
     run_marker = {"fingerprint": stamp, "code": code_hash()}
     resuming = _read_marker(out_dir) == run_marker
