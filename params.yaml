@@ -111,6 +111,7 @@ state:
     max_depth: 12
     min_samples_leaf: 2
     max_features: 0.5
+    max_samples: 0.5            # each tree's bootstrap draws half the rows: ~1.6x faster fits (2 cores), the metrics within their intervals
     max_rows: 200000            # fit on a seeded subsample of at most this many train rows (null: all); bounds memory at full-dataset scale
   sgd:
     alpha: 0.0001

@@ -143,7 +143,8 @@ def main() -> None:
                         help="then, with the results committed, time this command (repeatable), e.g. "
                              "'dvc exp run -S image.backbone=vit'")
     args = parser.parse_args()
-    result = {"cpu": cpu_name(), "rev": args.rev}
+    commit = subprocess.run(["git", "rev-parse", args.rev], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    result = {"cpu": cpu_name(), "rev": args.rev, "commit": commit or None}  # the commit, not a name that moves
     print(f"CPU: {result['cpu']}")
     if args.startup_only:
         result["startup_s"] = startup(args.project)

@@ -59,6 +59,7 @@ def make_project(repo: Path, params: dict):
     for name in ("stages", "src", "reference"):
         shutil.copytree(ROOT / name, repo / name, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
     shutil.copy(ROOT / "dvc.yaml", repo)
+    shutil.copy(ROOT / "Makefile", repo)  # `make clean`, as README's way back to main after an experiment
     shutil.copy(ROOT / ".gitignore", repo)
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     run("git init -q && git config user.email t@t && git config user.name t", repo)
@@ -181,7 +182,7 @@ def test_repro_writes_every_output(project):
                                                            "mse_sd": 0.0}
     summary = json.loads((repo / "metrics/summary.json").read_text())
     assert summary["headline"] == "resnet+rf" and summary["tiny"]["headline"]["mse"] == metrics["tiny"]["fusion"]["resnet+rf"]["mse"]
-    assert summary["tiny"]["best_pair"]["name"] in ("resnet+rf", "vit+rf")
+    assert summary["tiny"]["headline_vs_stack_state"]["mse_diff"] == metrics["tiny"]["headline"]["vs_stacker"]["mse_difference"]
     # hardware is an input: the summary, the tables and the figures' data name what embedded the frames
     assert summary["tiny"]["headline"]["embedded_with"] == metrics["tiny"]["precision"]["resnet"]
     assert summary["tiny"]["headline"]["embedded_with"].startswith(f"fp32 on {cpu_model()}")
@@ -472,8 +473,13 @@ def test_killed_mid_write_then_resumed_gives_identical_metrics(project):
     redone = stages_run(resumed.stdout) | {line.split("'")[1] for line in resumed.stdout.splitlines()
                                            if "is cached - skipping run" in line}  # DVC's run-cache
     assert "featurize@tiny-vit" in redone
-    assert not list(folder.glob("vit.tmp-*"))  # swept by the next stage that ran
     assert (repo / "metrics/metrics.json").read_text() == before
+    # DVC's run-cache may restore the stage without running it, and nothing after it re-runs: the
+    # killed run's temporary is then still there, ignored by DVC (.dvcignore), until the next
+    # stage that runs sweeps it (what every stage does first)
+    assert json.loads(run(["dvc", "status", "--json"], repo).stdout or "{}") == {}
+    run([sys.executable, "-c", "from dmlram.core.atomic import sweep_stale; sweep_stale()"], repo)
+    assert not list(folder.glob("vit.tmp-*"))
 
 
 def test_forced_refeaturize_with_identical_numbers_keeps_every_hash(project):
@@ -487,11 +493,12 @@ def test_forced_refeaturize_with_identical_numbers_keeps_every_hash(project):
     def features_md5(stages):
         return next(o["md5"] for o in stages["featurize@tiny-resnet"]["outs"] if o["path"] == "data/features/tiny/resnet")
 
-    before = lock()
+    before, lock_text = lock(), (repo / "dvc.lock").read_text()
     ran = stages_run(run(["dvc", "repro", "--force", "--single-item", "featurize@tiny-resnet"], repo).stdout)
     assert ran == {"featurize@tiny-resnet"}
     after = lock()
     assert features_md5(after) == features_md5(before)
+    assert (repo / "dvc.lock").read_text() == lock_text  # no timing file in it: a byte-identical re-run changes nothing
     assert json.loads(run(["dvc", "status", "--json"], repo).stdout) == {}
     assert stages_run(run(["dvc", "repro"], repo).stdout) == set()
 
@@ -581,6 +588,16 @@ def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(headline_
     assert len(diff.strip().splitlines()) <= 40, diff
 
 
+def test_going_back_to_main_after_an_experiment_as_readme_says_leaves_nothing_to_rerun(shared, headline_vit):
+    """The experiment wrote curves of other models (dvclive folders main does not have); README's
+    way back (`git checkout -- . && make clean && dvc checkout`) leaves main's workspace as
+    committed: git and DVC both clean, so the next experiment re-runs only what it changes."""
+    repo, _, _ = shared
+    run("git checkout -q -- . && make clean && dvc checkout -q", repo)
+    assert run("git status --porcelain", repo).stdout.strip() == ""
+    assert json.loads(run(["dvc", "status", "--json"], repo).stdout or "{}") == {}
+
+
 @pytest.mark.parametrize("setting, listed", [
     ("image.backbone=vgg16", "image.compare"),  # a backbone this project knows, not compared here
     ("image.backbone=alexnet", "image.compare"),  # one it does not know
@@ -628,14 +645,35 @@ def test_a_queued_sweep_runs_every_experiment(shared):
 
 
 def test_a_comment_edited_in_the_episode_source_reruns_fetch_and_nothing_after_it(own_project):
-    """No hash of the code in the data: DVC re-runs fetch (its code is a dep), the parts come out
-    byte-identical, and DVC stops there."""
+    """No hash of the code in the data: DVC re-runs fetch (its code is a dep), fetch re-makes
+    every part (a finished run is never resumed), they come out byte-identical, and DVC stops there."""
     repo, _ = own_project
     source = repo / "src/dmlram/sources/sim.py"
     source.write_text(source.read_text() + "# a comment: no episode changes\n")
-    raw_before = {p.name: p.read_bytes() for p in (repo / "data/raw/tiny").glob("part-*.parquet")}
-    assert stages_run(run(["dvc", "repro"], repo).stdout) == {"fetch@tiny"}
-    assert {p.name: p.read_bytes() for p in (repo / "data/raw/tiny").glob("part-*.parquet")} == raw_before
+    raw = repo / "data/raw/tiny"
+    raw_before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in raw.glob("part-*.parquet")}
+    # PYTHONPATH=src: the stages import this copy's code (the edited one), not the installed project's
+    assert stages_run(run("PYTHONPATH=src dvc repro", repo).stdout) == {"fetch@tiny"}
+    raw_after = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in raw.glob("part-*.parquet")}
+    assert raw_after.keys() == raw_before.keys()
+    assert all(raw_after[n][0] != raw_before[n][0] for n in raw_before)  # re-made, not kept
+    assert all(raw_after[n][1] == raw_before[n][1] for n in raw_before)
+
+
+def test_a_scene_change_that_changes_the_frames_remakes_every_part(own_project):
+    """The stale-data trap: an edit to the scene re-runs fetch, and fetch must not keep the parts
+    the old code wrote (they carry the same params' fingerprint)."""
+    repo, _ = own_project
+    scene = repo / "src/dmlram/sources/scene.py"
+    text = scene.read_text()
+    assert "rng.uniform(-0.08, 0.08, 3)" in text  # each object's colour jitter
+    scene.write_text(text.replace("rng.uniform(-0.08, 0.08, 3)", "rng.uniform(-0.08, 0.08, 3) * 0.5"))
+    raw = repo / "data/raw/tiny"
+    before = {p.name: p.read_bytes() for p in raw.glob("part-*.parquet")}
+    run("PYTHONPATH=src dvc repro --single-item fetch@tiny", repo)  # this copy's (edited) code
+    after = {p.name: p.read_bytes() for p in raw.glob("part-*.parquet")}
+    assert after.keys() == before.keys() and all(after[n] != before[n] for n in before)
+    assert not (raw / ".fetch-run.json").exists()
 
 
 def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(own_project):

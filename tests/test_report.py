@@ -58,13 +58,29 @@ def test_compact_summary_names_best_models_and_stays_small():
     result = evaluate_dataset(w, preds, weights={"vgg16": "random", "vit": "random"}, headline=("vgg16", "rf"),
                               n_boot=200, ci=0.95, seed=0)
     summary = compact_summary(result)
-    assert summary["headline"]["pair"] == "vgg16+rf" and summary["best_pair"]["name"] == "vit+rf"
-    assert summary["best_single"]["name"] == "image-vit" and summary["best_baseline"]["name"] == "mean"
+    assert summary["headline"]["pair"] == "vgg16+rf" and summary["best_baseline"]["name"] == "mean"
+    assert "best_pair" not in summary and "best_single" not in summary  # picked on test: metrics.json has every model
     assert summary["headline_vs_input"]["vs"] == "state-rf"  # the better of the headline's own two inputs
     assert summary["headline"]["weights"] == "random"  # what `dvc metrics show` prints beside the headline
     assert summary["headline"]["seeds"] == 1 and summary["headline"]["mse_seed_sd"] == 0.0  # one replicate each here
     leaves = [v for group in summary.values() for k, v in group.items() if k != "seeds"]
     assert len(leaves) <= 25 and all(isinstance(v, (str, float)) for v in leaves)
+
+
+def count_leaves(tree) -> int:
+    return sum(count_leaves(v) for v in tree.values()) if isinstance(tree, dict) else 1
+
+
+def test_the_committed_summary_keeps_dvc_exp_show_within_60_metric_columns():
+    """The default's `dvc exp show`: the headline's and the controls' numbers, the rest in metrics.json."""
+    import json
+
+    from conftest import ROOT
+
+    summary = json.loads((ROOT / "metrics" / "summary.json").read_text())
+    assert count_leaves(summary) <= 60
+    for d in (k for k in summary if k != "headline"):
+        assert {"headline", "best_baseline", "headline_vs_input", "headline_vs_stack_state"} <= set(summary[d])
 
 
 def test_every_table_row_of_a_random_weight_model_says_so():

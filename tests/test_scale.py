@@ -3,6 +3,7 @@ through Ray Data, the private Ray head, and the faults a long run meets (a kille
 killed actor, a corrupt shard, an unreachable cluster)."""
 
 import contextlib
+import json
 import os
 import re
 import signal
@@ -91,6 +92,49 @@ def test_a_killed_fetch_resumes_and_skips_the_finished_parts(tmp_path):
     source = open_source("tiny", sim_cfg(40))
     write_episodes(tmp_path / "ref", source.meta, source.episodes())
     assert all_columns(raw).equals(all_columns(tmp_path / "ref"))
+
+
+def test_a_finished_fetch_run_again_remakes_every_part_byte_identical(tmp_path):
+    """Only an interrupted run resumes: once meta.json is written, the next run (DVC re-runs fetch
+    when its code changes) re-makes every part; the same code gives the same bytes."""
+    fetch_dataset("tiny", sim_cfg(10), tmp_path, "drop")
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in tmp_path.glob("part-*.parquet")}
+    assert len(before) == 2 and not (tmp_path / ".fetch-run.json").exists()
+    time.sleep(0.01)
+    fetch_dataset("tiny", sim_cfg(10), tmp_path, "drop")
+    after = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in tmp_path.glob("part-*.parquet")}
+    assert after.keys() == before.keys()
+    assert all(after[n][0] != before[n][0] for n in before)  # rewritten...
+    assert all(after[n][1] == before[n][1] for n in before)  # ...to the same bytes
+
+
+def test_an_interrupted_run_is_not_resumed_under_other_code(tmp_path, monkeypatch):
+    """The run marker of a killed fetch holds the hash of the code that writes parts: after an
+    edit to that code, its finished parts are re-made, not kept."""
+    import dmlram.sources.fetch as fetch
+
+    fetch_dataset("tiny", sim_cfg(10), tmp_path, "drop")
+    kept = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("part-*.parquet")}
+    (tmp_path / "meta.json").unlink()  # as a run killed before its end leaves it
+    marker = {"fingerprint": fetch.fingerprint(sim_cfg(10), "drop"), "code": fetch.code_hash()}
+    (tmp_path / fetch.RUN_MARKER).write_text(json.dumps(marker))
+    monkeypatch.setattr(fetch, "code_hash", lambda: "edited-code")
+    fetch_dataset("tiny", sim_cfg(10), tmp_path, "drop")
+    assert all((tmp_path / n).stat().st_mtime_ns != t for n, t in kept.items())
+    # the same marker under the same code resumes: nothing re-made
+    kept = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("part-*.parquet")}
+    (tmp_path / "meta.json").unlink()
+    (tmp_path / fetch.RUN_MARKER).write_text(json.dumps({**marker, "code": "edited-code"}))
+    fetch_dataset("tiny", sim_cfg(10), tmp_path, "drop")
+    assert {n: (tmp_path / n).stat().st_mtime_ns for n in kept} == kept
+
+
+def test_the_part_code_hash_covers_the_scene_and_the_contract():
+    from dmlram.sources.source import PART_CODE
+
+    root = ROOT / "src" / "dmlram"
+    covered = {m for package in PART_CODE for m in (root / package).rglob("*.py")}
+    assert root / "sources" / "scene.py" in covered and root / "data" / "contract.py" in covered
 
 
 def test_parts_of_other_params_are_refetched(tmp_path):

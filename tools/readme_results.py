@@ -1,11 +1,12 @@
-"""README's results table, made from the committed outputs (metrics/*.json), so that a number in
-README is always what `dvc repro` wrote.
+"""The results tables of README (a compact one, COMPACT_ROWS) and docs/results.md (every row),
+made from the committed outputs (metrics/*.json), so that a number on either page is always
+what `dvc repro` wrote.
 
-    python tools/readme_results.py            # rewrite the tables in README.md
-    python tools/readme_results.py --check    # exit 1 if README's tables differ (tests run this)
+    python tools/readme_results.py            # rewrite the tables
+    python tools/readme_results.py --check    # exit 1 if a table differs (tests run this)
 
-The second table is the real Bridge slice's, from the committed outputs of its experiment
-(`bench/results/real-bridge_debug/metrics/`, copied from the run README's command makes).
+docs/results.md's second table is the real Bridge slice's, from the committed outputs of its
+experiment (`bench/results/real-bridge_debug/metrics/`, copied from the run its command makes).
 """
 
 import json
@@ -16,6 +17,19 @@ import generated_block
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+RESULTS = ROOT / "docs" / "results.md"
+# README's rows (<= 15): the baselines to beat, the headline and its inputs, the controls that say
+# whether the fusion is multimodal and pre-training helps, language, and the closed loop
+COMPACT_ROWS = (
+    "test episodes (windows)", "baseline: mean", "baseline: knn state", "image model: {backbone}", "state: {regressor}",
+    "**headline {headline}** ({backbone}: {weights})",
+    "headline minus its better input model (paired; smallest difference detectable at 80% power)",
+    "headline minus stack_state, the late CNN without the image input (is the gain multimodal?)",
+    "{backbone} image model, ImageNet minus random weights (paired)",
+    "late_language minus late, i.e. with minus without the instruction (paired)",
+    "closed loop, fresh conditions: successes of scripted / headline / image only / state only / mean action",
+    "closed loop, fresh conditions: headline vs state only, McNemar exact p",
+)
 START, END = "<!-- results: tools/readme_results.py -->", "<!-- /results -->"
 REAL = ROOT / "bench" / "results" / "real-bridge_debug"  # its metrics/ folder, as the experiment wrote it
 REAL_START, REAL_END = "<!-- real results: tools/readme_results.py -->", "<!-- /real results -->"
@@ -44,7 +58,7 @@ def best(models: dict) -> str:
     return min(models, key=lambda name: models[name]["mse"])
 
 
-def table(root: Path = ROOT) -> str:
+def table(root: Path = ROOT, compact: bool = False) -> str:
     metrics = json.loads((root / "metrics/metrics.json").read_text())
     summary = json.loads((root / "metrics/summary.json").read_text())
     datasets = [d for d in summary if d != "headline"]
@@ -60,6 +74,7 @@ def table(root: Path = ROOT) -> str:
         add("test episodes (windows)", f"{m['test']['episodes']} ({m['test']['rows']})")
         for name in m["baseline"]:
             add(f"baseline: {name.replace('_', ' ')}", interval(m["baseline"][name]))
+        add(f"image model: {backbone}", f"{backbone} ({weights(m, backbone)}): {interval(m['image'][backbone])}")
         image = best(m["image"])
         add("image model of lowest test MSE (picked on test, so optimistic)",
             f"{image} ({weights(m, image)}): {interval(m['image'][image])}")
@@ -119,6 +134,11 @@ def table(root: Path = ROOT) -> str:
                          f"{mc['conditions_for_80pct_power'] or '> 2000'} conditions" if "power_at_observed" in mc else "")
                 add(f"closed loop, {label}: headline vs state only, McNemar exact p", f"{mc['mcnemar_exact_p']:.2f}{power}")
     seeds = m["fusion"][summary["headline"]]["seeds"]["replicates"]
+    if compact:
+        names = {"backbone": backbone, "regressor": regressor, "headline": summary["headline"],
+                 "weights": weights(metrics[datasets[0]], backbone)}
+        wanted = [label.format(**names) for label in COMPACT_ROWS]
+        rows = {label: rows[label] for label in wanted if label in rows}
     lines = [f"| test MSE (standardised actions), mean over {seeds} training seeds, 95% interval over test episodes "
              f"and seeds | {' | '.join(datasets)} |",
              "|---|" + "---|" * len(datasets)]
@@ -128,5 +148,6 @@ def table(root: Path = ROOT) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(generated_block.main(__doc__, README, START, END, table, "tools/readme_results.py",
-                                  more=[(REAL_START, REAL_END, lambda: table(REAL))]))
+    tool = "tools/readme_results.py"
+    sys.exit(generated_block.main(__doc__, README, START, END, lambda: table(compact=True), tool)
+             or generated_block.main(__doc__, RESULTS, START, END, table, tool, more=[(REAL_START, REAL_END, lambda: table(REAL))]))

@@ -198,6 +198,7 @@ class RfParams(_Strict):
     min_samples_leaf: PosInt
     max_features: Annotated[float, Field(gt=0, le=1)]
     max_rows: Optional[PosInt]  # fit on a seeded subsample of at most this many train rows (null: all)
+    max_samples: Optional[Annotated[float, Field(gt=0, le=1)]]  # each tree's bootstrap draws this share of the rows (null: all)
 
 
 class SgdParams(_Strict):

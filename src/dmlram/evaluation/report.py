@@ -223,20 +223,21 @@ def _best(models: dict, prefix: str = "") -> dict:
 
 
 def compact_summary(result: dict) -> dict:
-    """The handful of numbers per dataset that `dvc metrics diff` / `dvc exp show` compare:
-    the headline pair's scores, the best baseline, single model and pair, and the headline's
-    paired differences (negative = the headline is better) with their intervals."""
+    """The numbers per dataset that `dvc metrics diff` / `dvc exp show` compare (<= 31 columns a
+    dataset, so that the default's `dvc exp show` stays within 60 metric columns): the headline
+    pair's scores, the best baseline, and the headline's paired differences against that
+    baseline, its better input and the controls (stack_state, the end-to-end baseline), and what
+    the instruction buys (negative = the headline, or the language model, is better), each with
+    its interval. Every other model is in metrics.json."""
     h = result["headline"]
     fused = result["fusion"][h["pair"]]
-    singles = ({layout.image_model(m): v for m, v in result["image"].items()}
-               | {layout.state_model(m): v for m, v in result["state"].items()})
 
-    def diff(d: dict, label: str) -> dict:
-        return {"vs": d[label], "mse_diff": d["mse_difference"], "lo": d["ci95"][0], "hi": d["ci95"][1]}
+    def diff(d: dict, label: str | None = None) -> dict:
+        return {**({"vs": d[label]} if label else {}), "mse_diff": d["mse_difference"], "lo": d["ci95"][0], "hi": d["ci95"][1]}
 
-    decision = {"motion_mse": fused["motion"]["mse"], "gripper_accuracy": fused["gripper"]["accuracy"],
+    decision = {"motion_mse": fused["motion"]["mse"],
                 "gripper_balanced_accuracy": fused["gripper"]["balanced_accuracy"]} if "gripper" in fused else {}
-
+    language = result.get("language")
     return {
         "headline": {"pair": h["pair"], "mse": fused["mse"], "mse_lo": fused["ci95"]["mse"][0],
                      "mse_hi": fused["ci95"]["mse"][1], "mae": fused["mae"], "rmse": fused["rmse"],
@@ -244,15 +245,12 @@ def compact_summary(result: dict) -> dict:
                      "weights": h["weights"], **decision,
                      **({"embedded_with": h["embedded_with"]} if "embedded_with" in h else {})},
         "best_baseline": _best(result["baseline"]),
-        "best_single": _best(singles),
-        "best_pair": _best(result["fusion"]),
         "headline_vs_baseline": diff(h["vs_best_baseline"], "baseline"),
         "headline_vs_input": diff(h["vs_best_input"], "model"),
-        **({"headline_vs_end_to_end": diff(h["vs_end_to_end"], "model")} if "vs_end_to_end" in h else {}),
-        **({"language_minus_without": {name: {"vs": r["without"], "mse_diff": r["minus_without"]["mse_difference"],
-                                              "lo": r["minus_without"]["ci95"][0], "hi": r["minus_without"]["ci95"][1]}
-                                       for name, r in language.items() if r.get("minus_without")}}
-           if (language := result.get("language")) and "skipped" not in language else {}),
+        **({"headline_vs_stack_state": diff(h["vs_stacker"])} if "vs_stacker" in h else {}),
+        **({"headline_vs_end_to_end": diff(h["vs_end_to_end"])} if "vs_end_to_end" in h else {}),
+        **({"language_minus_without": {name: diff(r["minus_without"]) for name, r in language.items() if r.get("minus_without")}}
+           if language and "skipped" not in language else {}),
     }
 
 

@@ -38,7 +38,7 @@ def make_regressor(name: str, state_params, seed: int):
         p = state_params.rf
         return RandomForestRegressor(n_estimators=p.n_estimators, max_depth=p.max_depth,
                                      min_samples_leaf=p.min_samples_leaf, max_features=p.max_features,
-                                     n_jobs=-1, random_state=seed)
+                                     max_samples=p.max_samples, n_jobs=-1, random_state=seed)
     p = state_params.sgd
     return SGDRegressor(alpha=p.alpha, max_iter=p.max_iter, tol=p.tol, eta0=p.eta0, random_state=seed)
 
