@@ -81,16 +81,17 @@ class BatchedMLP(torch.nn.Module):
         return x * keep / (1 - self.dropout)
 
     def forward(self, x: torch.Tensor, generators: list[torch.Generator] | None = None,
-                lengths: list[int] | None = None) -> torch.Tensor:
-        """x: (M, B, FRAMES, dim) raw embeddings; with `generators` (training) dropout acts on
-        the first `lengths[m]` rows of member m."""
+                lengths: list[int] | None = None, which: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (M', B, FRAMES, dim) raw embeddings of members `which` (default all); with
+        `generators` (training, one per row of x) dropout acts on the first `lengths[m]` rows."""
         m, b, frames, dim = x.shape
+        pick = (lambda t: t) if which is None else (lambda t: t[which])  # noqa: E731
         lengths = [b] * m if lengths is None else lengths
-        z = (x - self.mean[:, None, None]) / self.std[:, None, None]
-        h = torch.relu(torch.baddbmm(self.b1[:, None], z.reshape(m, b * frames, dim), self.w1))
+        z = (x - pick(self.mean)[:, None, None]) / pick(self.std)[:, None, None]
+        h = torch.relu(torch.baddbmm(pick(self.b1)[:, None], z.reshape(m, b * frames, dim), pick(self.w1)))
         h = self._drop(h.reshape(m, b, frames, -1), generators, lengths).reshape(m, b, -1)
-        h = self._drop(torch.relu(torch.baddbmm(self.b2[:, None], h, self.w2)), generators, lengths)
-        return torch.baddbmm(self.b3[:, None], h, self.w3)
+        h = self._drop(torch.relu(torch.baddbmm(pick(self.b2)[:, None], h, pick(self.w2))), generators, lengths)
+        return torch.baddbmm(pick(self.b3)[:, None], h, pick(self.w3))
 
     def unstack(self, heads: list[torch.nn.Module]) -> list[torch.nn.Module]:
         """Copy member m's weights into heads[m] (ImageHeads of the same config); returns them, in eval mode."""
@@ -109,28 +110,37 @@ class BatchedMLP(torch.nn.Module):
 
 class BatchedFusionCNN(torch.nn.Module):
     """M late-fusion CNNs (dmlram.models.fusion.FusionCNN) side by side: x (M, B, 2, A) -> (M, B, A),
-    the convolutions grouped by member, the output layer a batched product; no dropout."""
+    every layer a batched product over the member dimension; no dropout."""
 
     def __init__(self, nets: list[torch.nn.Module]):
         super().__init__()
         stack = lambda get: torch.nn.Parameter(torch.stack([get(n).detach().clone() for n in nets]))  # noqa: E731
         first, second = nets[0].conv[0], nets[0].conv[2]
-        self.members, self.channels, self.padding = len(nets), first.out_channels, first.padding
+        self.members, self.channels, self.padding = len(nets), first.out_channels, first.padding[0]
         # (M, C, in, k): the member dimension leads, as MaskedAdamW masks it; grouped at forward
         self.c1w, self.c1b = stack(lambda n: n.conv[0].weight), stack(lambda n: n.conv[0].bias)
         self.c2w, self.c2b = stack(lambda n: n.conv[2].weight), stack(lambda n: n.conv[2].bias)
         self.ow, self.ob = stack(lambda n: n.out.weight.T), stack(lambda n: n.out.bias)
         self.action_dim = self.ob.shape[-1]
-        assert second.padding == self.padding
+        assert second.padding[0] == self.padding
 
-    def forward(self, x: torch.Tensor, generators=None, lengths=None) -> torch.Tensor:
-        m, b, inputs, a = x.shape
-        h = x.permute(1, 0, 2, 3).reshape(b, m * inputs, a)
-        conv = torch.nn.functional.conv1d
-        h = torch.relu(conv(h, self.c1w.flatten(0, 1), self.c1b.flatten(), padding=self.padding, groups=m))
-        h = torch.relu(conv(h, self.c2w.flatten(0, 1), self.c2b.flatten(), padding=self.padding, groups=m))
-        h = h.reshape(b, m, self.channels * a).permute(1, 0, 2)
-        return torch.baddbmm(self.ob[:, None], h, self.ow)
+    def forward(self, x: torch.Tensor, generators=None, lengths=None, which: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (M', B, 2, A) of members `which` (default all)."""
+        m, b, _, a = x.shape
+        pick = (lambda t: t) if which is None else (lambda t: t[which])  # noqa: E731
+        h = torch.relu(self._conv(x, pick(self.c1w), pick(self.c1b)))
+        h = torch.relu(self._conv(h, pick(self.c2w), pick(self.c2b)))
+        return torch.baddbmm(pick(self.ob)[:, None], h.reshape(m, b, self.channels * a), pick(self.ow))
+
+    def _conv(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        """Each member's Conv1d (x (M, B, C_in, A), weight (M, C_out, C_in, k)) as one batched
+        product over its unfolded windows: grouped convolutions are ~10x slower on CPU."""
+        m, b, c_in, a = x.shape
+        k = weight.shape[-1]
+        windows = torch.nn.functional.pad(x, (self.padding, self.padding)).unfold(-1, k, 1)  # (M, B, C_in, A, k)
+        windows = windows.permute(0, 1, 3, 2, 4).reshape(m, b * a, c_in * k)
+        y = torch.baddbmm(bias[:, None], windows, weight.reshape(m, -1, c_in * k).transpose(1, 2))  # (M, B*A, C_out)
+        return y.reshape(m, b, a, -1).transpose(2, 3)  # (M, B, C_out, A), as Conv1d lays it out
 
     def unstack(self, nets: list[torch.nn.Module]) -> list[torch.nn.Module]:
         with torch.no_grad():
@@ -202,9 +212,9 @@ def _masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) ->
 
 @torch.no_grad()
 def predict_members(model: torch.nn.Module, members: list[Member], rows: list[np.ndarray],
-                    with_targets: bool = False) -> list[np.ndarray] | tuple[list[np.ndarray], list[np.ndarray]]:
+                    with_targets: bool = False, which: torch.Tensor | None = None):
     """Each member's (len(rows[m]), A) predictions of its rows, PREDICT_ROWS at a time (and its
-    targets of them, `with_targets`)."""
+    targets of them, `with_targets`); `which`: the model's members that `members` are (default all)."""
     model.eval()
     out, targets = [[] for _ in members], [[] for _ in members]
     for start in range(0, max((len(r) for r in rows), default=0), PREDICT_ROWS):
@@ -212,7 +222,7 @@ def predict_members(model: torch.nn.Module, members: list[Member], rows: list[np
         if not any(len(c) for c in chunk):
             continue
         x, y, _ = _stacked(members, chunk)
-        pred = model(x).numpy()
+        pred = model(x, which=which).numpy()
         for i, c in enumerate(chunk):
             out[i].append(pred[i, :len(c)])
             targets[i].append(y[i, :len(c)].numpy())
@@ -241,30 +251,34 @@ def fit_members(model: torch.nn.Module, members: list[Member], hp) -> list[Membe
         if not running.any():
             break
         model.train()
-        orders = [(m.order(rng, m.train_rows) if m.order else rng.permutation(m.train_rows)) if running[i] else m.train_rows[:0]
-                  for i, (m, rng) in enumerate(zip(members, rngs))]
+        live = np.flatnonzero(running)  # a stopped member is no longer computed at all
+        orders = {i: members[i].order(rngs[i], members[i].train_rows) if members[i].order
+                  else rngs[i].permutation(members[i].train_rows) for i in live}
         totals = np.zeros(n)
-        for start in range(0, max(len(o) for o in orders), hp.batch_size):
-            rows = [o[start:start + hp.batch_size] for o in orders]
-            active = torch.tensor([len(r) > 0 for r in rows])
-            x, y, mask = _stacked(members, rows)
-            loss = _masked_mse(model(x, generators, [len(r) for r in rows]), y, mask)
+        for start in range(0, max(len(o) for o in orders.values()), hp.batch_size):
+            step = [i for i in live if len(orders[i]) > start]  # members whose epoch still has a batch
+            rows = [orders[i][start:start + hp.batch_size] for i in step]
+            x, y, mask = _stacked([members[i] for i in step], rows)
+            which = torch.as_tensor(step)
+            loss = _masked_mse(model(x, [generators[i] for i in step], [len(r) for r in rows], which=which), y, mask)
             loss.sum().backward()  # members do not share a weight: each gets its own gradient
+            active = torch.zeros(n, dtype=torch.bool)
+            active[which] = True
             opt.step(active)
-            totals += loss.detach().double().numpy() * np.array([len(r) for r in rows])
-        val = [float(v) for v in _val_losses(model, members)]
+            totals[step] += loss.detach().double().numpy() * np.array([len(r) for r in rows])
+        val = dict(zip(live, _val_losses(model, [members[i] for i in live], torch.as_tensor(live))))
         params = list(model.parameters())
-        for i in np.flatnonzero(running):
-            fits[i].history.append({"epoch": epoch, "train_loss": totals[i] / len(orders[i]), "val_loss": val[i]})
+        for i in live:
+            fits[i].history.append({"epoch": epoch, "train_loss": totals[i] / len(orders[i]), "val_loss": float(val[i])})
             if val[i] < fits[i].best_val - 1e-6:
-                fits[i].best_val, fits[i].best_epoch, waited[i] = val[i], epoch, 0
+                fits[i].best_val, fits[i].best_epoch, waited[i] = float(val[i]), epoch, 0
                 with torch.no_grad():
                     for b, p in zip(best, params):
                         b[i] = p[i]
             else:
                 waited[i] += 1
                 if waited[i] >= hp.patience:
-                    running[i] = False  # frozen: masked out of every later update, its best weights kept
+                    running[i] = False  # frozen: never computed again, its best weights kept
     with torch.no_grad():
         for b, p in zip(best, model.parameters()):
             p.copy_(b)
@@ -272,8 +286,8 @@ def fit_members(model: torch.nn.Module, members: list[Member], hp) -> list[Membe
     return fits
 
 
-def _val_losses(model: torch.nn.Module, members: list[Member]) -> np.ndarray:
-    preds, targets = predict_members(model, members, [m.val_rows for m in members], with_targets=True)
+def _val_losses(model: torch.nn.Module, members: list[Member], which: torch.Tensor) -> np.ndarray:
+    preds, targets = predict_members(model, members, [m.val_rows for m in members], with_targets=True, which=which)
     return np.array([float(np.mean((p.astype(np.float64) - t) ** 2)) if len(t) else 0.0
                      for p, t in zip(preds, targets)])
 
