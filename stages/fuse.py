@@ -1,11 +1,10 @@
 """fuse@D: the late-fusion CNN over image-B and state-R predictions, for every compared pair (B, R),
 `seeds` times: replicate r is fitted on replicate r of both models' predictions.
 
-Batched: every (pair, fold or refit) of a replicate is a member of one batched model
-(`dmlram.models.fusion.fit_fusions_batched`, `dmlram.models.ensemble`), each with its own seed,
-rows, epoch order and early stopping, so a member is what it would be alone; the replicates run
-in forked workers, one per core, on one thread each (a fixed grouping: the files do not depend
-on the number of cores).
+One process fits every pair: each fit takes about a second and a half here, less than a process
+importing torch (one fuse stage per pair spent ~5 s of its ~6 s before its first epoch); the
+(pair, replicate) fits run in forked workers, one per core (`fit_replicates`). A fit is trained
+exactly as alone (same seed, one thread), so its files do not depend on the others.
 """
 
 import torch
@@ -14,12 +13,11 @@ from dmlram.core import layout, timing
 from dmlram.core.arrow import from_fixed_list
 from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
-from dmlram.core.parallel import available_cpus, parallel_map
-from dmlram.core.params import replicate_seed
+from dmlram.core.parallel import available_cpus
 from dmlram.data.preds import read_preds, write_preds
 from dmlram.data.windows import read_window_columns, read_window_index
-from dmlram.models.crossfit import assemble, crossfit_plan, lean
-from dmlram.models.fusion import FusionModel, fit_fusions_batched
+from dmlram.models.crossfit import crossfit_replicate, fit_replicates
+from dmlram.models.fusion import FusionModel
 from dmlram.models.training import log_curves
 
 
@@ -43,35 +41,26 @@ def main() -> None:
                 "trained_on": "out-of-fold predictions of the train episodes", "features": image[b][1]["features"],
                 "fusion": params.fusion.model_dump(), "refit": refit}
 
-    pairs = [(b, r) for b in image for r in state]
+    def fit_pair(pair: tuple[str, str], replicate: int):
+        b, r = pair
+        name = layout.fusion_model(b, r)
 
-    def fit_replicate(replicate: int):
-        """Every pair's cross-fit for one replicate, as one batched fit: {pair: result}, seconds."""
-        import time
-
-        start = time.perf_counter()
-        plan = crossfit_plan(index, replicate_seed(params.seed, replicate))
-        models = {(b, r): FusionModel(image[b][0][replicate], state[r][replicate], target, params.fusion) for b, r in pairs}
-        done = fit_fusions_batched([(models[pair], f) for pair in pairs for f in plan], params.fusion)
-        results = {pair: assemble(index, plan, [p for _, p in done[i * len(plan):(i + 1) * len(plan)]],
-                                  [f for f, _ in done[i * len(plan):(i + 1) * len(plan)]],
-                                  label=f"{d}/{layout.fusion_model(*pair)} replicate {replicate}")
-                   for i, pair in enumerate(pairs)}
-        return results, round(time.perf_counter() - start, 3)
-
-    with atomic_path(layout.fusion_dir(d), is_dir=True) as out:  # all pairs appear together or not at all
-        replicates = parallel_map(fit_replicate, list(range(params.seeds)))
-        for b, r in pairs:
-            name = layout.fusion_model(b, r)
-            final = replicates[0][0][(b, r)].final
+        def keep(final) -> None:
             final.model.save(out / layout.model_path(d, name).name, info(b, r, final.summary()))
             log_curves(layout.curves_dir(d, name), final, f"{d}/{name}")
-            mine = [lean(results[(b, r)]) for results, _ in replicates]
-            pair_info = {**info(b, r, mine[0].final), "refit_replicates": [x.final for x in mine]}
-            write_preds(out / layout.preds_path(d, name).name, index, mine, pair_info)
-    timing.record(pairs=len(pairs), replicates=params.seeds, replicate_s=[s for _, s in replicates],
-                  members_per_replicate=len(pairs) * len(crossfit_plan(index, params.seed)),
-                  workers=min(params.seeds, available_cpus()))
+
+        model = FusionModel(image[b][0][replicate], state[r][replicate], target, params.fusion)
+        return crossfit_replicate(index, model, seed=params.seed, replicate=replicate, label=f"{d}/{name}", keep=keep)
+
+    pairs = [(b, r) for b in image for r in state]
+    with atomic_path(layout.fusion_dir(d), is_dir=True) as out:  # all pairs appear together or not at all
+        results, seconds = fit_replicates(pairs, params.seeds, fit_pair)
+        for (b, r), replicates in results.items():
+            pair_info = {**info(b, r, replicates[0].final), "refit_replicates": [x.final for x in replicates]}
+            write_preds(out / layout.preds_path(d, layout.fusion_model(b, r)).name, index, replicates, pair_info)
+    timing.record(pairs=len(pairs), replicates=params.seeds, pair_s={layout.pair(*p): s for p, s in seconds.items()},
+                  workers=min(len(pairs) * params.seeds, available_cpus()))
+
 
 
 if __name__ == "__main__":

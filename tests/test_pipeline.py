@@ -153,7 +153,7 @@ def test_repro_writes_every_output(project):
         assert "headline minus end_to_end" in tables and "| end to end: end_to_end |" in tables
         # the closed loop in tables.md too, each comparison with its power
         closed = tables.split("### The closed loop", 1)[1].split("###", 1)[0]
-        assert "| fresh conditions | headline |" in closed and "power at the effect" in closed
+        assert "| fresh conditions | headline |" in closed and "power for the design effect" in closed
         assert m["strategy_comparison"]["late"]["vs_late"]["mse_difference"] == 0
         assert (repo / "plots" / d / "fig5_fusion_strategies.png").stat().st_size > 1000
     import pyarrow.parquet as pq

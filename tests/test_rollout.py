@@ -260,3 +260,17 @@ def test_mcnemar_power_is_what_simulated_runs_of_the_test_reject():
     assert abs(mcnemar_power(p_first, p_second, n) - rejected) < 0.03
     needed = conditions_for_power(p_first, p_second)
     assert mcnemar_power(p_first, p_second, needed) >= 0.8 > mcnemar_power(p_first, p_second, needed // 2)
+
+
+def test_the_closed_loop_reports_power_for_the_stated_design_not_the_observed_effect():
+    """Post-hoc power says nothing the p-value does not: each comparison carries the power of the
+    design stated before the run (+0.30, the other alone 5%) at its number of conditions."""
+    from dmlram.analysis.rollout.stats import DESIGN_AGAINST, DESIGN_EFFECT, conditions_for_power, mcnemar, mcnemar_power
+
+    a = [{"source_id": str(i), "success": i < 12} for i in range(30)]
+    b = [{"source_id": str(i), "success": i < 4} for i in range(30)]
+    out = mcnemar(a, b)
+    assert "power_at_observed" not in out
+    assert out["design"]["power"] == round(mcnemar_power(DESIGN_EFFECT + DESIGN_AGAINST, DESIGN_AGAINST, 30), 3)
+    assert out["design"]["conditions_for_80pct_power"] == conditions_for_power(DESIGN_EFFECT + DESIGN_AGAINST, DESIGN_AGAINST)
+    assert mcnemar(b, a)["design"] == out["design"]  # the design does not depend on what the run saw

@@ -130,8 +130,9 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
                     f"{block[name]['successes']} of {block[name]['episodes']} (p {mc['mcnemar_exact_p']:.2f})" if mc else "-")
             mc = block["headline"].get("paired", {}).get("vs_state_only")
             if mc:
-                power = (f"; power at this effect {mc['power_at_observed']:.2f}, 80% needs "
-                         f"{mc['conditions_for_80pct_power'] or '> 2000'} conditions" if "power_at_observed" in mc else "")
+                d = mc.get("design")
+                power = (f"; power {d['power']:.2f} for a +0.30 difference (designed), 80% needs "
+                         f"{d['conditions_for_80pct_power'] or '> 2000'} conditions" if d else "")
                 add(f"closed loop, {label}: headline vs state only, McNemar exact p", f"{mc['mcnemar_exact_p']:.2f}{power}")
     seeds = m["fusion"][summary["headline"]]["seeds"]["replicates"]
     if compact:

@@ -372,13 +372,14 @@ def end_to_end_markdown(result: dict) -> list[str]:
 
 def closed_loop_markdown(rollouts: dict | None) -> list[str]:
     """Success per policy and set of initial conditions, and the headline's McNemar comparisons
-    with their power at the effect observed and the conditions 80% power would need."""
+    with their power for the effect stated before the run and the conditions 80% power needs."""
     lines = ["### The closed loop", ""]
     if not rollouts or not rollouts.get("sets"):
         return lines + [(rollouts or {}).get("reason", "No closed-loop rollouts for this dataset."), ""]
     lines += ["Successes (95% Wilson interval) from the same initial conditions for every policy; the headline",
-              "paired with each single model by McNemar's exact test, with its power at the effect observed",
-              "(the chance this many conditions show an effect that large) and the conditions 80% power needs",
+              "paired with each single model by McNemar's exact test. The comparisons were designed before the run:",
+              "to detect the headline succeeding in 30 points more conditions, where the other alone succeeds in 5%,",
+              "at the 5% level; the table gives this run's power for that effect and the conditions 80% needs",
               "(`rollout.fresh_conditions` raises the fresh ones).", "",
               "| conditions | policy | successes | 95% CI |", "|---|---|---|---|"]
     for key in rollouts["sets"]:
@@ -386,14 +387,14 @@ def closed_loop_markdown(rollouts: dict | None) -> list[str]:
             lo, hi = block["success_ci95"]
             lines.append(f"| {key.replace('_', ' ')} | {name} | {block['successes']} of {block['episodes']} | "
                          f"[{lo:.2f}, {hi:.2f}] |")
-    lines += ["", "| conditions | comparison | only headline / only other | McNemar p | power at the effect | "
+    lines += ["", "| conditions | comparison | only headline / only other | McNemar p | power for the design effect (+0.30) | "
                   "conditions for 80% |", "|---|---|---|---|---|---|"]
     for key in rollouts["sets"]:
         for other, c in rollouts[key].get("headline", {}).get("paired", {}).items():
-            power = f"{c['power_at_observed']:.2f}" if "power_at_observed" in c else "- (no difference)"
-            needed = c.get("conditions_for_80pct_power") or ("> 2000" if "power_at_observed" in c else "-")
+            d = c.get("design", {})
             lines.append(f"| {key.replace('_', ' ')} | headline {other.replace('_', ' ')} | {c['only_first']} / "
-                         f"{c['only_second']} | {c['mcnemar_exact_p']:.3f} | {power} | {needed} |")
+                         f"{c['only_second']} | {c['mcnemar_exact_p']:.3f} | {d.get('power', float('nan')):.2f} | "
+                         f"{d.get('conditions_for_80pct_power') or '> 2000'} |")
     return lines + [""]
 
 

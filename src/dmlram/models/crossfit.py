@@ -43,54 +43,28 @@ class CrossFitResult(Generic[Fitted]):
     per_fold: dict[int, Fitted]  # what `fit` returned for each fold
 
 
-@dataclass(frozen=True)
-class Fit:
-    """One fit of a cross-fit: fold k (k >= 0, fitted without fold k's train episodes, predicting
-    them) or the refit (k = -1, on all train, predicting every other row)."""
-
-    fold: int
-    fit_rows: np.ndarray
-    val_rows: np.ndarray
-    predict_rows: np.ndarray
-    seed: int
-
-
-def crossfit_plan(windows: Windows | WindowIndex, seed: int) -> list[Fit]:
-    """The folds' fits (seed + 1 + k), then the refit (seed): what `crossfit` runs, in order,
-    and what a batched stage fits as members."""
-    train = windows.mask("train")
-    val_rows = np.flatnonzero(windows.mask("val"))
-    plan = [Fit(k, np.flatnonzero(train & (windows.fold != k)), val_rows, np.flatnonzero(train & (windows.fold == k)),
-                seed + 1 + k) for k in sorted(set(windows.fold[train].tolist()))]
-    return plan + [Fit(-1, np.flatnonzero(train), val_rows, np.flatnonzero(~train), seed)]
-
-
-def assemble(windows: Windows | WindowIndex, plan: list[Fit], preds: list[np.ndarray], fitted: list, *,
-             label: str) -> CrossFitResult:
-    """The cross-fit result of a plan's fits (preds[i]: fit i's predictions of its predict_rows)."""
-    n, dim = len(windows), len(windows.norm["action_mean"])
-    out = np.full((n, dim), np.nan, np.float32)
-    source = np.full(n, -1, np.int32)
-    for f, p in zip(plan, preds):
-        out[f.predict_rows] = p
-        source[f.predict_rows] = f.fold
-    if not np.isfinite(out).all():
-        raise ContractError(f"{label}: a prediction is missing or not finite")
-    return CrossFitResult(out, source, fitted[-1], {f.fold: m for f, m in zip(plan[:-1], fitted[:-1])})
-
-
 def crossfit(windows: Windows | WindowIndex, fit: FitFn[Fitted], predict: PredictFn[Fitted], *, seed: int,
              label: str = "") -> CrossFitResult[Fitted]:
     """Fit once per fold (predicting its held-out train rows) and once on all of train."""
-    plan = crossfit_plan(windows, seed)
-    fitted, preds = [], []
-    for f in plan:
-        fitted.append(fit(f.fit_rows, f.val_rows, f.seed))
-        preds.append(predict(fitted[-1], f.predict_rows))
-        if f.fold >= 0:
-            log.info("%s fold %d: fitted on %d rows, predicted %d held-out rows", label, f.fold, len(f.fit_rows),
-                     len(f.predict_rows))
-    return assemble(windows, plan, preds, fitted, label=label)
+    n, dim = len(windows), len(windows.norm["action_mean"])
+    preds = np.full((n, dim), np.nan, np.float32)
+    source = np.full(n, -1, np.int32)
+    train = windows.mask("train")
+    val_rows = np.flatnonzero(windows.mask("val"))
+    per_fold = {}
+    for k in sorted(set(windows.fold[train].tolist())):
+        fit_rows = np.flatnonzero(train & (windows.fold != k))
+        held = np.flatnonzero(train & (windows.fold == k))
+        per_fold[k] = fit(fit_rows, val_rows, seed + 1 + k)
+        preds[held] = predict(per_fold[k], held)
+        source[held] = k
+        log.info("%s fold %d: fitted on %d rows, predicted %d held-out rows", label, k, len(fit_rows), len(held))
+    final = fit(np.flatnonzero(train), val_rows, seed)
+    rest = np.flatnonzero(~train)
+    preds[rest] = predict(final, rest)
+    if not np.isfinite(preds).all():
+        raise ContractError(f"{label}: a prediction is missing or not finite")
+    return CrossFitResult(preds, source, final, per_fold)
 
 
 def lean(result: CrossFitResult) -> CrossFitResult:

@@ -113,25 +113,6 @@ class FusionModel(FusionStrategy):
     def predict(self, fitted: Fitted, rows):
         return predict(fitted.model, self._forward, self._take, rows)
 
-    def net_for(self, seed: int) -> FusionCNN:
-        """The CNN `fit` starts from, initialised under `seed`."""
-        torch.manual_seed(seed)
-        return FusionCNN(action_dim=self.target.shape[1], channels=self.hp.channels, kernel_size=self.hp.kernel_size)
-
-
-def fit_fusions_batched(jobs: list, hp) -> list[tuple[Fitted, np.ndarray]]:
-    """Fit every (FusionModel, crossfit.Fit) of `jobs` as members of one batched model
-    (dmlram.models.ensemble), each member its own seed, rows, epoch order and early stopping.
-    Returns each job's (Fitted with its FusionCNN, its predictions of the fit's predict_rows)."""
-    from dmlram.models.ensemble import BatchedFusionCNN, Member, as_fitted, fit_members, predict_members
-
-    nets = [model.net_for(f.seed) for model, f in jobs]
-    members = [Member(f.fit_rows, f.val_rows, f.seed, model._take) for model, f in jobs]
-    batched = BatchedFusionCNN(nets)
-    fits = fit_members(batched, members, hp)
-    preds = predict_members(batched, members, [f.predict_rows for _, f in jobs])
-    return [(as_fitted(n, fit), p) for n, fit, p in zip(batched.unstack(nets), fits, preds)]
-
 
 class EarlyFusionNet(SavedModule):
     def __init__(self, *, dim: int, state_dim: int, action_dim: int, hidden: int, dropout: float):

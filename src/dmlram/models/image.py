@@ -13,7 +13,7 @@ from torch import nn
 
 from dmlram.data.parts import buffered_order
 from dmlram.data.windows import FRAMES, last_frames
-from dmlram.models.training import Fitted, SavedModule, fit_on_frames, predict, project_windows, robust_standardiser
+from dmlram.models.training import Fitted, SavedModule, fit_on_frames, predict, project_windows
 
 
 class ImageHead(SavedModule):
@@ -65,35 +65,3 @@ class ImageModel:
 
     def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:
         return predict(fitted.model, self._forward, self.windows.take, rows)
-
-    def take_frames(self, rows: np.ndarray) -> dict:
-        """What a batched member reads of window rows: each window's frames' raw embeddings
-        (len(rows), FRAMES, dim) float32, and its targets."""
-        batch = self.windows.take(rows)
-        frame_rows = batch["frame_rows"]
-        x = self.frames.take(frame_rows.reshape(-1)).reshape(*frame_rows.shape, -1).astype(np.float32, copy=False)
-        return {"x": x, "target": batch["target"]}
-
-    def head_for(self, train_rows: np.ndarray, seed: int) -> ImageHead:
-        """The head `fit` starts from: initialised under `seed`, standardised on `train_rows`' frames."""
-        torch.manual_seed(seed)
-        head = ImageHead(dim=self.frames.dim, action_dim=self.action_dim, hidden=self.hp.hidden, dropout=self.hp.dropout)
-        mean, std = robust_standardiser(self.frames, self.windows, train_rows)
-        head.mean.copy_(mean)
-        head.std.copy_(std)
-        return head
-
-
-def fit_heads_batched(jobs: list, hp) -> list[tuple[Fitted, np.ndarray]]:
-    """Fit every (ImageModel, crossfit.Fit) of `jobs` (one embedding width) as members of one
-    batched model (dmlram.models.ensemble): each member its own seed, rows, epoch order, dropout
-    masks and early stopping. Returns each job's (Fitted with its ImageHead, its predictions of
-    the fit's predict_rows)."""
-    from dmlram.models.ensemble import BatchedMLP, Member, as_fitted, fit_members, predict_members
-
-    heads = [model.head_for(f.fit_rows, f.seed) for model, f in jobs]
-    members = [Member(f.fit_rows, f.val_rows, f.seed, model.take_frames, model.order) for model, f in jobs]
-    batched = BatchedMLP(heads, hp.dropout)
-    fits = fit_members(batched, members, hp)
-    preds = predict_members(batched, members, [f.predict_rows for _, f in jobs])
-    return [(as_fitted(h, fit), p) for h, fit, p in zip(batched.unstack(heads), fits, preds)]

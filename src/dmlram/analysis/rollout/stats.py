@@ -76,11 +76,24 @@ def mcnemar(a_rows: list[dict], b_rows: list[dict]) -> dict:
            "only_second": only_b, "neither": sum(not a and not b for a, b in pairs),
            "success_difference": round((only_a - only_b) / len(pairs), 4) if pairs else None,
            "mcnemar_exact_p": round(float(p), 4)}
-    if pairs and only_a != only_b:  # what this many conditions can detect, at the effect observed
-        p_a, p_b = only_a / len(pairs), only_b / len(pairs)
-        out["power_at_observed"] = round(mcnemar_power(p_a, p_b, len(pairs)), 3)
-        out["conditions_for_80pct_power"] = conditions_for_power(p_a, p_b)
+    if pairs:  # what this many conditions can detect, for the effect stated before the run (not the one observed)
+        out["design"] = design(len(pairs))
     return out
+
+
+# The closed loop's comparisons as designed before any run: a difference worth detecting is the
+# first policy succeeding in 30 points more of the conditions, where the other alone succeeds in
+# 5% of them (discordant in the first's favour in 35%, in the other's in 5%), at the 5% level.
+# Power at the effect observed is not reported: post hoc, it says nothing the p-value does not.
+DESIGN_EFFECT, DESIGN_AGAINST = 0.30, 0.05
+
+
+def design(conditions: int) -> dict:
+    """The stated design's power at `conditions` paired conditions, and the conditions 80% needs."""
+    first = DESIGN_EFFECT + DESIGN_AGAINST
+    return {"effect": DESIGN_EFFECT, "other_alone": DESIGN_AGAINST,
+            "power": round(mcnemar_power(first, DESIGN_AGAINST, conditions), 3),
+            "conditions_for_80pct_power": conditions_for_power(first, DESIGN_AGAINST)}
 
 
 def mcnemar_power(p_first: float, p_second: float, n: int, alpha: float = 0.05) -> float:
