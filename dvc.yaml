@@ -4,8 +4,8 @@
 # functions included: tests/test_dvc_deps.py checks that they cover every module, and that each
 # stage's `params:` cover the params its code reads. Editing a module re-runs the stages that use
 # its layer; a stage whose outputs come out unchanged stops the re-run there. Every stage also
-# writes metrics/timing/<stage>.json (wall times, throughput), which is not an output (git ignores
-# it): a re-run whose data come out byte-identical leaves dvc.lock as it was.
+# writes a timing file (wall times, throughput; dmlram.core.timing), which is deliberately no
+# output here (git ignores it): a re-run whose data come out byte-identical leaves dvc.lock as it was.
 # Each command is the stage's script, run as it stands: `python stages/X.py ARGS`.
 stages:
   fetch:
