@@ -164,6 +164,27 @@ stages:
       - data/preds/${item.dataset}/state-${item.regressor}.parquet
       - data/models/${item.dataset}/state-${item.regressor}.skops
 
+  train_privileged:
+    # the privileged control: the headline's regressor given the scene's task features (sim only)
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/train_privileged.py ${item.dataset}
+    deps:
+      - stages/train_privileged.py
+      - src/dmlram/__init__.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/models
+      - data/raw/${item.dataset}
+      - data/windows/${item.dataset}
+    params:
+      - seed
+      - seeds
+      - data.${item.dataset}
+      - state
+    outs:
+      - data/privileged/${item.dataset}
+
   fuse:
     # one process for every pair (B, R) of the dataset (a pair's fit is cheaper than starting a
     # process that imports torch)
@@ -254,6 +275,7 @@ stages:
       - data/strategies
       - data/end_to_end
       - data/language
+      - data/privileged
       # the closed loop's results, for tables.md's closed-loop table (rollout@D writes them)
       - metrics/rollouts
     params:
@@ -365,6 +387,7 @@ stages:
       # the two files of the exported policy folder these policies read
       - models/${item.dataset}/headline/norm.json
       - models/${item.dataset}/headline/state_model.skops
+      - data/privileged/${item.dataset}
     params:
       - data.${item.dataset}
       - rollout

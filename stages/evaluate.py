@@ -56,6 +56,8 @@ def main() -> None:
         fits = layout.strategy_fits(params.fusion.compare, params.language.encoder, language=language_skipped is None)
         preds["strategies"] = {b: {name: preds_on_test(layout.strategies_dir(d, b) / layout.strategy_file(name), windows, seeds)[0]
                                    for name, _, _ in fits}}
+        if not_run_reason(layout.privileged_dir(d)) is None:  # the privileged control: sim datasets only
+            preds[layout.PRIVILEGED] = {layout.PRIVILEGED: preds_on_test(layout.preds_path(d, layout.PRIVILEGED), windows, seeds)[0]}
         if params.end_to_end.enabled:  # and its language-conditioned twin where the instructions vary
             e2e = [layout.END_TO_END] + ([layout.END_TO_END_LANGUAGE] if language_skipped is None else [])
             preds[layout.END_TO_END] = {n: preds_on_test(layout.preds_path(d, n), windows, seeds)[0] for n in e2e}

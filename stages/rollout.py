@@ -1,7 +1,7 @@
 """rollout@D: closed-loop rollouts of the headline and its image model alone (and the end-to-end
 baseline where end_to_end.enabled, and the headline with language where the language models were
-fitted, and the end-to-end baseline with language where both: each episode's instruction given
-before its first step) from the same
+fitted, with its blind control, and the end-to-end baseline with language where both: each
+episode's instruction given before its first step) from the same
 initial conditions as rollout_baselines@D, paired with the baselines' results (McNemar):
 metrics/rollouts/<D>.json and plots/<D>/rollouts.png (for a non-sim dataset both say that
 rollouts are not available)."""
@@ -11,6 +11,7 @@ import json
 import torch
 
 from dmlram.analysis.rollout.closed_loop import (
+    BLIND,
     END_TO_END,
     END_TO_END_LANGUAGE,
     LEARNED,
@@ -51,16 +52,18 @@ def main() -> None:
     # the headline with language where it was fitted (late_language compared, instructions that vary)
     varies = not_run_reason(layout.language_dir(d)) is None  # the instructions tell episodes apart
     e2e = params.end_to_end.enabled
-    names = (LEARNED + ((END_TO_END,) if e2e else ()) + ((WITH_LANGUAGE,) if varies and "late_language" in params.fusion.compare else ())
+    language = varies and "late_language" in params.fusion.compare
+    names = (LEARNED + ((END_TO_END,) if e2e else ()) + ((WITH_LANGUAGE, BLIND) if language else ())
              + ((END_TO_END_LANGUAGE,) if e2e and varies else ()))
     b = params.image.backbone
     policies = load_policies(layout.headline_dir(d), names,
                              {n: layout.model_path(d, n) for n in (END_TO_END, END_TO_END_LANGUAGE)},
                              layout.strategies_dir(d, b) / layout.strategy_file("late_language", layout.NETWORK_SUFFIX),
-                             layout.language_dir(d))  # the instructions' embeddings looked up: no text encoder loaded
+                             layout.language_dir(d), scene=cfg.scene)  # the instructions' embeddings looked up: no text encoder loaded
     rows, film, seconds = run_sets(cfg, conditions, policies)
     same_conditions(baselines, rows)
-    result = summarize_sets(d, cfg, {key: {**baselines[key], **by_policy} for key, by_policy in rows.items()})
+    # every set the baselines ran (the swapped one may hold only theirs), with this stage's policies beside them
+    result = summarize_sets(d, cfg, {key: {**baselines[key], **rows.get(key, {})} for key in conditions if key in baselines})
     write_rollouts(d, result, film, out_json, out_png)
     # rollout_s: per set, seconds summed over its chunks (which ran on up to `cores` workers at once)
     timing.record(episodes={key: len(c) for key, c in conditions.items()}, rollout_s=seconds, cores=available_cpus())

@@ -93,6 +93,19 @@ def rlds(project, **cfg):
     (project / "params.yaml").write_text(yaml.safe_dump(p))
 
 
+def damaged(project, pattern: str, *, featurize: bool = False):
+    """The windows made (and the resnet features, with `featurize`), then the files matching
+    `pattern` overwritten with garbage, as a failing disk or a stray copy would leave them."""
+    windowed(project)
+    if featurize:
+        done = stage(project, "featurize", "tiny", "resnet")
+        assert done.returncode == 0, done.stderr[-2000:]
+    hits = sorted(project.glob(pattern))
+    assert hits, pattern
+    for path in hits:
+        path.write_bytes(b"\xff\xfe not what this project wrote")
+
+
 # (name, how to break the project, stage and args, the message must contain, outputs that must not exist)
 CASES = [
     ("unknown key", lambda p: write_params(p, **{"window.histroy": 2}), ("window", "tiny"), "window.histroy: unknown key", "data/windows/tiny"),
@@ -121,6 +134,14 @@ CASES = [
     ("rlds missing camera", lambda p: rlds(p, camera="wrist"), ("fetch", "real"), "camera=wrist: the dataset has no such camera", "data/raw/real"),
     ("weights of another architecture", wrong_arch, ("featurize", "tiny", "resnet"), "does not fit torchvision's resnet50", "data/features/tiny/resnet"),
     ("missing windows", lambda p: None, ("train_image", "tiny"), "parts.json or norm.json not found", "data/image"),
+    ("damaged windows part", lambda p: damaged(p, "data/windows/tiny/part-*.parquet"), ("train_state", "tiny", "rf"),
+     "damaged, not a readable Parquet file", "data/preds"),
+    ("damaged windows norm.json", lambda p: damaged(p, "data/windows/tiny/norm.json"), ("train_state", "tiny", "rf"),
+     "norm.json: damaged, not valid JSON", "data/preds"),
+    ("damaged features meta.json", lambda p: damaged(p, "data/features/tiny/resnet/meta.json", featurize=True),
+     ("train_image", "tiny"), "meta.json: damaged, not valid JSON", "data/image"),
+    ("damaged features part", lambda p: damaged(p, "data/features/tiny/resnet/part-*.parquet", featurize=True),
+     ("train_image", "tiny"), "damaged, not a readable Parquet file", "data/image"),
     # the windows made, the features not: what train_image reads first beside them is missing
     ("missing features", lambda p: windowed(p), ("train_image", "tiny"), "meta.json: not found; run `dvc repro` (the featurize",
      "data/image"),

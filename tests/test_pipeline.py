@@ -100,6 +100,7 @@ def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
     tables = (repo / "metrics/tables.md").read_text()
     assert "bridge_debug (mirrors the paper's bridge data)" in tables and "| efficientnet | " in tables
     assert "end_to_end" not in m and "Not run: end_to_end.enabled is false" in tables  # off: said, not an error
+    assert "privileged" not in m and json.loads((repo / "data/privileged/bridge_debug/not_run.json").read_text())["reason"]
     assert set(m["language"]) == {"late_language"}  # fitted on the slice's four tasks
     assert m["language"]["late_language"]["minus_without"]["ci95"][0] <= m["language"]["late_language"]["minus_without"]["mse_difference"]
     assert "### Does pre-training help?" in tables
@@ -118,6 +119,9 @@ def test_repro_writes_every_output(project):
         assert fused["ci95"]["mse"][0] <= fused["mse"] <= fused["ci95"]["mse"][1]
         assert len(fused["per_dimension"]) == 7 and "raw" in fused
         assert m["weights"] == {"resnet": "random", "vit": "random"}
+        # the privileged control beside them, with the headline minus it, and said to be privileged
+        assert set(m["privileged"]) == {"privileged"} and m["headline"]["vs_privileged"]["model"] == "privileged"
+        assert "### The privileged control (sim only: not a competitor)" in (repo / "metrics/tables.md").read_text()
         for fig in ("fig2_image_models", "fig3_state_models", "fig4_fusion_models", "headline_pred_vs_actual"):
             assert (repo / "plots" / d / f"{fig}.png").stat().st_size > 1000
         assert (repo / "models" / d / "headline" / "headline.json").is_file()
@@ -327,15 +331,27 @@ def test_a_policy_folder_round_trips_bit_for_bit_and_holds_no_pickle(project, tm
 def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(project):
     repo, _ = project
     result = json.loads((repo / "metrics/rollouts/tiny.json").read_text())["tiny"]
-    assert set(result["sets"]) == {"test_episodes", "fresh_conditions"}
+    # the bridge scene's two objects: the fresh conditions again with the other object named
+    assert set(result["sets"]) == {"test_episodes", "fresh_conditions", "fresh_swapped"}
     out = result["test_episodes"]
     windows = read_window_columns(repo / "data/windows/tiny", ["episode", "split"]).to_pandas()
     test_eps = sorted(windows.loc[windows["split"] == "test", "episode"].unique())
     meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
     recorded = {e["source_id"]: e["success"] for e in meta["episode_info"] if e["episode"] in test_eps}
-    assert set(out) == {"scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end", "headline_language",
-                        "end_to_end_language"}
+    assert set(out) == {"scripted", "scripted_nearer", "privileged", "headline", "image_only", "state_only", "mean_action",
+                        "end_to_end", "headline_language", "headline_language_blind", "end_to_end_language"}
     assert set(out["end_to_end_language"]["paired"]) == {"vs_end_to_end"}  # with minus without language, paired
+    assert set(out["headline_language"]["paired"]) == {"vs_headline_language_blind"}  # and against its blind control
+    assert set(out["privileged"]["paired"]) == {"vs_headline"}
+    # the grounding evaluation: which object each rollout lifted, and how near the fingers came to each
+    for name, block in out.items():
+        assert sum(block["outcomes"].values()) == block["episodes"] and block["outcomes"]["named"] == block["successes"]
+        assert all(len(r["closest_m"]) == 2 and len(r["other_lift_m"]) == 1 for r in block["per_episode"]), name
+    swapped = result["fresh_swapped"]
+    assert set(swapped) == {"scripted", "privileged", "headline_language", "end_to_end_language"}
+    assert all(block["swap"]["conditions"] == len(block["per_episode"]) for block in swapped.values())
+    flipped = {r["source_id"]: r["instruction"] for r in swapped["scripted"]["per_episode"]}
+    assert all(flipped[r["source_id"]] != r["instruction"] for r in result["fresh_conditions"]["scripted"]["per_episode"])
     # each episode's instruction, the one the scene named (and the language policy was given)
     assert all(r["instruction"] for r in out["headline_language"]["per_episode"])
     said = [r["instruction"] for r in out["scripted"]["per_episode"]]
@@ -367,9 +383,10 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     for stage, kinds in (("rollout_baselines@tiny", {"scripted", "learned"}), ("rollout@tiny", {"learned"})):
         timing = json.loads((repo / f"metrics/timing/{stage}.json").read_text())
         assert all(set(seconds) == kinds for seconds in timing["rollout_s"].values()), stage
-        assert timing["episodes"] == {"test_episodes": len(test_eps), "fresh_conditions": n_fresh}, stage
+        assert timing["episodes"] == {"test_episodes": len(test_eps), "fresh_conditions": n_fresh,
+                                      "fresh_swapped": n_fresh}, stage
     baselines = json.loads((repo / "data/rollouts/tiny/baselines.json").read_text())
-    assert set(baselines["test_episodes"]) == {"scripted", "mean_action", "state_only"}
+    assert set(baselines["test_episodes"]) == {"scripted", "scripted_nearer", "mean_action", "state_only", "privileged"}
     assert baselines["test_episodes"]["state_only"] == out["state_only"]["per_episode"]
 
 

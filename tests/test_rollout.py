@@ -274,3 +274,58 @@ def test_the_closed_loop_reports_power_for_the_stated_design_not_the_observed_ef
     assert out["design"]["power"] == round(mcnemar_power(DESIGN_EFFECT + DESIGN_AGAINST, DESIGN_AGAINST, 30), 3)
     assert out["design"]["conditions_for_80pct_power"] == conditions_for_power(DESIGN_EFFECT + DESIGN_AGAINST, DESIGN_AGAINST)
     assert mcnemar(b, a)["design"] == out["design"]  # the design does not depend on what the run saw
+
+
+def _row(sid, outcome, closest=(0.01, 0.2)):
+    return {"source_id": sid, "success": outcome == "named", "outcome": outcome, "closest_m": list(closest),
+            "steps_to_success": 5 if outcome == "named" else None, "final_distance_m": 0.1}
+
+
+def test_the_grounding_summary_counts_which_object_was_lifted_and_the_swap_says_if_it_followed():
+    from dmlram.analysis.rollout.closed_loop import swap_followed
+    from dmlram.analysis.rollout.stats import summarize
+
+    rows = [_row("a", "named"), _row("b", "other", (0.2, 0.01)), _row("c", "nothing", (0.05, 0.07))]
+    s = summarize(rows)
+    assert s["outcomes"] == {"named": 1, "other": 1, "nothing": 1} and s["successes"] == 1
+    assert s["closest_m_median"] == {"named": 0.05, "other": 0.07}
+    # per condition, with each object named: a follower lifts the named one both times; a policy
+    # that always takes the same object lifts the named one once and the other once
+    plain = [_row("a", "named"), _row("b", "named"), _row("c", "nothing"), _row("d", "other")]
+    swapped = [_row("a", "named"), _row("b", "other"), _row("c", "named"), _row("d", "other")]
+    w = swap_followed(plain, swapped)
+    assert (w["conditions"], w["follows_instruction"], w["same_object"], w["neither"]) == (4, 1, 1, 2)
+
+
+def test_the_blind_control_gets_an_instruction_that_does_not_depend_on_its_batch():
+    """The blind instruction is a function of the episode's own: the same whichever episodes are
+    stepped beside it, drawn from the scene's vocabulary, and not always the episode's own."""
+    from dmlram.analysis.rollout.policies import BlindLanguagePolicy
+    from dmlram.sources.tasks import instruction_vocabulary
+
+    said = []
+    encoder = SimpleNamespace(embed=lambda texts: said.append(list(texts)) or np.zeros((len(texts), 2), np.float32))
+    headline = SimpleNamespace(embedder=None)
+    vocabulary = instruction_vocabulary("bridge")
+    blind = BlindLanguagePolicy(headline, SimpleNamespace(eval=lambda: None), encoder, vocabulary)
+    mine = vocabulary[:6]
+    blind.instruct(mine)
+    blind.instruct(mine[2:4])
+    assert said[0][2:4] == said[1] and set(said[0]) <= set(vocabulary)
+    assert sum(a != b for a, b in zip(said[0], mine)) >= 4
+
+
+def test_the_privileged_control_reads_each_rows_task_and_refuses_data_without_it(tmp_path):
+    from dmlram.core.errors import ContractError
+    from dmlram.models.privileged import TASK_NAMES, task_rows
+
+    info = [{"episode": e, "task": [float(e)] * len(TASK_NAMES)} for e in (0, 1)]
+    (tmp_path / "meta.json").write_text(json.dumps({"source": "sim", "episode_info": info, "parts": []}))
+    rows = task_rows(tmp_path, np.array([1, 1, 0]))
+    assert rows.shape == (3, len(TASK_NAMES)) and rows[:, 0].tolist() == [1.0, 1.0, 0.0]
+    (tmp_path / "meta.json").write_text(json.dumps({"source": "sim", "episode_info": [{"episode": 0}], "parts": []}))
+    with pytest.raises(ContractError, match=r"no task features for episodes \[0\]"):
+        task_rows(tmp_path, np.array([0]))
+    (tmp_path / "meta.json").write_text(json.dumps({"source": "rlds", "episode_info": [], "parts": []}))
+    with pytest.raises(ContractError, match="sim only"):
+        task_rows(tmp_path, np.array([0]))

@@ -139,3 +139,85 @@ def test_the_bridge_scene_names_one_of_two_objects_and_the_script_takes_that_one
     kuka = next(iter_sim_episodes(cfg("kuka", 1, max_steps=4)))
     assert [kuka.instruction] == instruction_vocabulary("kuka") == ["pick up the block and drop it in the tray"]
     assert len(instruction_vocabulary("bridge")) == 6 * 4 * 4  # templates x colours x shape words
+
+
+def test_the_named_object_is_drawn_from_the_same_spots_as_the_other():
+    """Both objects' spots come from one distribution and a coin names one: over many layouts the
+    named object is nearer the gripper about half the time (before, the named one's narrower box
+    put it nearer in ~70%), and its spot is no nearer the table's centre."""
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import episode_rng
+
+    scene = Scene("bridge", 32, 5, 0.1)
+    try:
+        nearer, centre = [], []
+        for index in range(60):
+            scene.start_episode(episode_rng(0, index))
+            nearer.append(scene.nearer_object() == scene.obj)
+            named, other = (np.linalg.norm(scene._obj_pos(b)[:2] - [0.5, 0.0]) for b in (scene.obj, scene.distractor))
+            centre.append(named < other)
+    finally:
+        scene.close()
+    assert 0.3 < np.mean(nearer) < 0.7 and 0.3 < np.mean(centre) < 0.7, (np.mean(nearer), np.mean(centre))
+
+
+def test_the_instruction_swap_is_the_same_world_with_the_other_object_named():
+    """swap=True: every body where it was, the instruction naming the other object, and the
+    scripted policy lifting that one; the task features follow the named object."""
+    from dmlram.sources.lockstep import run_lockstep
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import episode_rng
+
+    scenes = [Scene("bridge", 32, 45, 0.1) for _ in range(2)]
+    try:
+        for index in range(3):
+            worlds = []
+            for scene, swap in zip(scenes, (False, True)):
+                scene.start_episode(episode_rng(3, index), swap=swap)
+                worlds.append({b: tuple(np.round(scene._obj_pos(b), 6)) for b in scene.objects})
+            plain, swapped = scenes
+            assert worlds[0] == worlds[1] and plain.obj == swapped.distractor and plain.distractor == swapped.obj
+            assert plain.instruction != swapped.instruction
+            assert np.allclose(swapped.task_features()[:3], plain._obj_pos(plain.distractor))
+            assert np.allclose(plain.task_features()[5:], swapped.task_features()[5:])  # the same place target
+        rollouts = run_lockstep(scenes, [episode_rng(3, 0), episode_rng(3, 0)], None, images=False, swaps=[False, True])
+        assert [r.outcome for r in rollouts] == ["named", "named"]
+        assert all(r.closest_m[0] < 0.02 < r.closest_m[1] for r in rollouts)  # the fingers went to the named one only
+    finally:
+        for scene in scenes:
+            scene.close()
+
+
+def test_the_nearer_object_expert_takes_the_nearer_whatever_is_named():
+    """take="nearer": the scripted policy lifts the object nearer the fingertips; its outcome is
+    "named" exactly where that one is the named one, "other" elsewhere."""
+    from dmlram.sources.lockstep import run_lockstep
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import episode_rng
+
+    scenes = [Scene("bridge", 32, 45, 0.1) for _ in range(4)]
+    try:
+        expected = []
+        for index, scene in enumerate(scenes):
+            scene.start_episode(episode_rng(3, index))
+            expected.append("named" if scene.nearer_object() == scene.obj else "other")
+        rollouts = run_lockstep(scenes, [episode_rng(3, k) for k in range(4)], None, images=False, take="nearer")
+    finally:
+        for scene in scenes:
+            scene.close()
+    assert [r.outcome for r in rollouts] == expected and set(expected) == {"named", "other"}
+
+
+def test_fetch_records_each_episodes_task_features_as_the_closed_loop_sees_them():
+    """meta.json's episode_info `task` is what Scene.task_features gives at the episode's start:
+    the privileged control learns on what it is given in the closed loop."""
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import episode_rng
+
+    ep = next(iter_sim_episodes(cfg("bridge", 1, max_steps=4)))
+    scene = Scene("bridge", 32, 4, 0.1)
+    try:
+        scene.start_episode(episode_rng(3, 0))  # cfg's seed, episode 0
+        assert np.allclose(ep.info["task"], scene.task_features(), atol=1e-6)
+    finally:
+        scene.close()

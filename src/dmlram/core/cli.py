@@ -63,7 +63,10 @@ def keep_traceback(exc: BaseException) -> str:
     import time
     from pathlib import Path
 
-    path = Path(TRACEBACK_DIR) / f"{timing.stage_name()}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{os.getpid()}.txt"
+    import re
+
+    stage = re.sub(r"[^\w@.+-]", "_", timing.stage_name())  # one file name whatever the arguments hold
+    path = Path(TRACEBACK_DIR) / f"{stage}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{os.getpid()}.txt"
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("".join(traceback.format_exception(exc)))

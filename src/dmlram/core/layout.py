@@ -107,10 +107,19 @@ def language_dir(dataset: str) -> Path:
     return DATA / "language" / dataset
 
 
+def privileged_dir(dataset: str) -> Path:
+    """The privileged control of a sim dataset (train_privileged@D; dmlram.models.privileged):
+    PRIVILEGED.parquet (predictions) and PRIVILEGED.skops (replicate 0), or only NOT_RUN_FILE
+    for a recorded dataset, whose scene nobody knows."""
+    return DATA / "privileged" / dataset
+
+
+PRIVILEGED = "privileged"  # the privileged control's model id
+
 NOT_RUN_FILE = "not_run.json"  # what a stage whose model is switched off writes instead (why, and how to turn it on)
 
 # the models whose stage writes all of a dataset's models of that kind into one folder
-_ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir, END_TO_END: end_to_end_dir}
+_ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir, END_TO_END: end_to_end_dir, PRIVILEGED: privileged_dir}
 
 
 def _kind(model: str) -> str:
@@ -125,6 +134,8 @@ def preds_path(dataset: str, model: str) -> Path:
 def model_path(dataset: str, model: str) -> Path:
     """A fitted model: torch modules as .safetensors beside their predictions, scikit-learn
     estimators (the state models, one stage each) as .skops in data/models/D/ (neither is pickle)."""
+    if _kind(model) == PRIVILEGED:  # a state regressor, in its own stage's folder
+        return privileged_dir(dataset) / f"{model}{ESTIMATOR_SUFFIX}"
     if _kind(model) in _ONE_STAGE_PER_KIND:
         return _ONE_STAGE_PER_KIND[_kind(model)](dataset) / f"{model}{NETWORK_SUFFIX}"
     return DATA / "models" / dataset / f"{model}{ESTIMATOR_SUFFIX}"

@@ -29,6 +29,7 @@ from dmlram.core import layout
 from dmlram.core.arrow import from_fixed_list, to_fixed_list
 from dmlram.core.atomic import atomic_path, write_json
 from dmlram.core.errors import ContractError
+from dmlram.core.readers import parquet_file, read_json
 
 META_KEY = b"dmlram.meta"
 COLUMNS = ("episode", "step", "image", "state", "action", "instruction", "source_split")
@@ -236,7 +237,7 @@ def finish_parts(out_dir: str | Path, meta: dict, summaries: list[dict]) -> dict
 
 def file_metadata(path_or_file, key: bytes) -> dict | None:
     """A JSON entry of a Parquet file's key-value metadata (where ParquetWriter puts it)."""
-    pf = path_or_file if isinstance(path_or_file, pq.ParquetFile) else pq.ParquetFile(path_or_file)
+    pf = path_or_file if isinstance(path_or_file, pq.ParquetFile) else parquet_file(path_or_file, "its stage")
     raw = (pf.metadata.metadata or {}).get(key) or (pf.schema_arrow.metadata or {}).get(key)
     return json.loads(raw) if raw is not None else None
 
@@ -253,10 +254,7 @@ def read_index(raw_dir: str | Path) -> dict:
         if (raw_dir / layout.OLD_STEPS_FILE).is_file():
             raise _missing(path, "not found (this is the single-file layout of an older version)")
         raise _missing(path, "not found")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise _missing(path, f"is not valid JSON ({exc})") from None
+    meta = read_json(path, "the fetch stage")
     if "parts" not in meta:
         raise _missing(path, "has no `parts` index (written by an older version)")
     return meta

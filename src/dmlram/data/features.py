@@ -12,7 +12,6 @@ read without torch, so the stages that only read features do not pay for importi
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ import pyarrow.parquet as pq
 from dmlram.core import layout
 from dmlram.core.arrow import from_fixed_list, to_fixed_list
 from dmlram.core.errors import ContractError
+from dmlram.core.readers import read_json, read_table
 from dmlram.data.contract import file_metadata
 from dmlram.data.parts import PartCache
 
@@ -52,7 +52,7 @@ def _read_parts(folder: Path, columns: list[str] | None) -> tuple[dict, list[tup
     meta_path = folder / layout.INDEX_FILE
     if not meta_path.is_file():
         raise _missing(meta_path, "not found")
-    index = json.loads(meta_path.read_text())
+    index = read_json(meta_path, "the featurize stage")
     if not index["parts"]:
         raise _missing(folder, "holds no parts")
     parts = []
@@ -62,7 +62,7 @@ def _read_parts(folder: Path, columns: list[str] | None) -> tuple[dict, list[tup
             raise _missing(path, "not found (listed in meta.json)")
         if file_metadata(path, META_KEY) is None:
             raise _missing(path, "has no featurize metadata")
-        table = pq.read_table(path, columns=columns)
+        table = read_table(path, "the featurize stage", columns=columns)
         if table.num_rows != part["rows"]:
             raise _missing(path, f"holds {table.num_rows} rows but meta.json says {part['rows']}")
         parts.append((path, table))
@@ -100,7 +100,7 @@ class FrameStore:
         field = pq.read_schema(paths[0]).field("embedding").type
         self.dim, self.dtype = field.list_size, np.dtype(field.value_type.to_pandas_dtype())
         self.parts = PartCache([len(k) for k in keys], lambda k: {"embedding": from_fixed_list(
-            pq.read_table(paths[k], columns=["embedding"])["embedding"])}, cache_parts)
+            read_table(paths[k], "the featurize stage", columns=["embedding"])["embedding"])}, cache_parts)
         _check_aligned(folder, np.concatenate(keys), windows)
 
     def __len__(self) -> int:

@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 from dmlram.core import layout
 from dmlram.core.arrow import from_fixed_list, to_fixed_list
 from dmlram.core.errors import ContractError
+from dmlram.core.readers import read_table
 from dmlram.data.contract import file_metadata
 
 META_KEY = b"dmlram.language"
@@ -54,10 +55,10 @@ class Instructions:
         path = folder / encoder_file(encoder)
         if not path.is_file() or not (folder / IDS_FILE).is_file():
             raise ContractError(f"{path}: not found; run `dvc repro` (embed_language writes it)")
-        table = pq.read_table(path)
+        table = read_table(path, "embed_language")
         self.texts = table["instruction"].to_pylist()
         self.embeddings = from_fixed_list(table["embedding"]).astype(np.float32)
-        self.ids = pq.read_table(folder / IDS_FILE)["instruction_id"].to_numpy()
+        self.ids = read_table(folder / IDS_FILE, "embed_language")["instruction_id"].to_numpy()
         self.info = file_metadata(path, META_KEY) or {}
         self.dim = self.embeddings.shape[1]
 

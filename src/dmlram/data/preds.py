@@ -14,6 +14,7 @@ import pyarrow.parquet as pq
 from dmlram.core.arrow import from_fixed_list, to_fixed_list
 from dmlram.core.atomic import atomic_path
 from dmlram.core.errors import ContractError
+from dmlram.core.readers import read_table
 from dmlram.data.contract import file_metadata
 from dmlram.data.windows import WindowIndex, Windows
 
@@ -65,7 +66,7 @@ def read_preds(path, windows: Windows | WindowIndex | None = None, split: str | 
     if replicate is not None and not 0 <= replicate < info["replicates"]:
         raise ContractError(f"{path}: has replicates 0..{info['replicates'] - 1}, not {replicate}")
     filters = ([("split", "==", split)] if split else []) + ([("replicate", "==", replicate)] if replicate is not None else [])
-    table = pq.read_table(path, columns=["pred", "episode"], filters=filters or None)
+    table = read_table(path, "its train stage", columns=["pred", "episode"], filters=filters or None)
     replicates = 1 if replicate is not None else info["replicates"]
     preds = from_fixed_list(table["pred"])
     preds = preds.reshape(replicates, len(preds) // replicates, preds.shape[1])

@@ -29,6 +29,7 @@ from dmlram.core import layout
 from dmlram.core.arrow import from_fixed_list, to_fixed_list
 from dmlram.core.atomic import atomic_path
 from dmlram.core.errors import ContractError
+from dmlram.core.readers import read_json, read_table
 from dmlram.data.contract import part_paths, read_meta, read_part, vectors
 from dmlram.data.parts import PartCache
 
@@ -283,14 +284,14 @@ def read_norm(folder) -> dict:
     path = Path(folder) / layout.NORM_FILE
     if not path.is_file():
         raise ContractError(f"{path}: not found; run `dvc repro` (the window stage writes it)")
-    return json.loads(path.read_text())
+    return read_json(path, "the window stage")
 
 
 def _listed_parts(folder: Path) -> list[dict]:
     listed = folder / PARTS_FILE
     if not listed.is_file() or not (folder / layout.NORM_FILE).is_file():
         raise ContractError(f"{folder}: {PARTS_FILE} or norm.json not found; run `dvc repro` (the window stage writes them)")
-    entries = json.loads(listed.read_text())
+    entries = read_json(listed, "the window stage")
     for entry in entries:
         if not (folder / entry["file"]).is_file():
             raise ContractError(f"{folder / entry['file']}: not found (listed in {PARTS_FILE}); run `dvc repro` "
@@ -300,7 +301,7 @@ def _listed_parts(folder: Path) -> list[dict]:
 
 def _read_window_part(folder: Path, entry: dict, columns: list[str]) -> pa.Table:
     path = folder / entry["file"]
-    table = pq.read_table(path, columns=columns)
+    table = read_table(path, "the window stage", columns=columns)
     if table.num_rows != entry["rows"]:
         raise ContractError(f"{path}: holds {table.num_rows} rows but {PARTS_FILE} says {entry['rows']}; run `dvc repro`")
     return table

@@ -197,7 +197,6 @@ class HeadlinePolicy:
         histories advanced: what the fusion reads (a language fusion too)."""
         import torch
 
-        from dmlram.data.windows import state_features
         from dmlram.models.state import predict_few
 
         which = list(range(len(states))) if episodes is None else list(episodes)
@@ -210,12 +209,19 @@ class HeadlinePolicy:
                     push_history(self.embeddings[i], embedded[row])
                 image_pred = self.head(torch.stack([torch.stack(list(self.embeddings[i])) for i in which])).numpy()
             if self.kind != "image_only":
-                self._check_states(states)
-                for state, i in zip(states, which):
-                    push_history(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
-                window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
-                state_pred = predict_few(self.state_model, state_features(window, self.manifest["state_history"]))
+                state_pred = predict_few(self.state_model, self.state_inputs(states, which))
         return image_pred, state_pred
+
+    def state_inputs(self, states, which: list[int]) -> np.ndarray:
+        """The state model's input rows for new raw states of episodes `which`, their histories
+        advanced (`dmlram.data.windows.state_features` of the standardised window)."""
+        from dmlram.data.windows import state_features
+
+        self._check_states(states)
+        for state, i in zip(states, which):
+            push_history(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
+        window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
+        return state_features(window, self.manifest["state_history"])
 
     def _check_states(self, states) -> None:
         from dmlram.core.errors import ContractError

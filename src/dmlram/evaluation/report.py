@@ -16,7 +16,8 @@ FITTED_BASELINES = ("per_step_mean", "knn_state")  # fitted on the train rows (k
 KNN_CHOICES = (1, 2, 5, 10, 20, 50)
 STACKER = "stack_state"  # the late fusion without its image input (dmlram.models.fusion)
 END_TO_END = layout.END_TO_END  # the end-to-end baseline from pixels (dmlram.models.end_to_end), when it ran
-GROUPS = ("image", "state", "fusion", "baseline", END_TO_END)
+PRIVILEGED = layout.PRIVILEGED  # the privileged control (sim only: dmlram.models.privileged)
+GROUPS = ("image", "state", "fusion", "baseline", END_TO_END, PRIVILEGED)
 
 
 def paper_counterpart(meta: dict) -> str:
@@ -140,6 +141,8 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
         result["language"] = ({"skipped": language_skipped} if language_skipped else
                               language_ablation(scored["strategies"].get(b, {}), scored["fusion"][pair], draws, ci,
                                                 end_to_end=scored.get(END_TO_END, {})))
+    if PRIVILEGED in scored:  # what perception costs: the headline against a head told where the object is
+        result["headline"]["vs_privileged"] = {"model": PRIVILEGED, **paired(head, scored[PRIVILEGED][PRIVILEGED], draws, ci)}
     if END_TO_END in scored:  # does the frozen-feature late fusion beat a policy trained from pixels?
         result["headline"]["vs_end_to_end"] = {"model": END_TO_END, **paired(head, scored[END_TO_END][END_TO_END], draws, ci)}
         if layout.END_TO_END_LANGUAGE in scored[END_TO_END]:
@@ -318,6 +321,7 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict, ro
             lines.append("")
         lines += headline_markdown(result)
         lines += end_to_end_markdown(result)
+        lines += privileged_markdown(result)
         lines += decision_markdown(result)
         if rollouts is not None:
             lines += closed_loop_markdown(rollouts.get(dataset))
@@ -370,31 +374,58 @@ def end_to_end_markdown(result: dict) -> list[str]:
     return lines + [""]
 
 
+def privileged_markdown(result: dict) -> list[str]:
+    """The privileged control's row: a bound, not a competitor."""
+    if PRIVILEGED not in result:
+        return []
+    m, c = result[PRIVILEGED][PRIVILEGED], result["headline"]["vs_privileged"]
+    return ["### The privileged control (sim only: not a competitor)", "",
+            "The headline's state regressor given the true start pose of the named object and the place target,",
+            "which the scene knows and a camera must show (models/privileged.py); no frames, no instruction. It bounds",
+            "what perception and grounding cost this head on these demonstrations. Headline minus it: positive means",
+            "the privileged control is better.", "",
+            "| model | MSE | 95% CI | seed SD | headline minus it | 95% CI |", "|---|---|---|---|---|---|",
+            f"| privileged (PRIVILEGED) | {_fmt(m['mse'])} | {_ci(m['ci95']['mse'])} | {_fmt(m['seeds']['mse_sd'])} | "
+            f"{_fmt(c['mse_difference'])} | {_ci(c['ci95'])} |", ""]
+
+
 def closed_loop_markdown(rollouts: dict | None) -> list[str]:
     """Success per policy and set of initial conditions, and the headline's McNemar comparisons
     with their power for the effect stated before the run and the conditions 80% power needs."""
     lines = ["### The closed loop", ""]
     if not rollouts or not rollouts.get("sets"):
         return lines + [(rollouts or {}).get("reason", "No closed-loop rollouts for this dataset."), ""]
-    lines += ["Successes (95% Wilson interval) from the same initial conditions for every policy; the headline",
-              "paired with each single model by McNemar's exact test. The comparisons were designed before the run:",
-              "to detect the headline succeeding in 30 points more conditions, where the other alone succeeds in 5%,",
-              "at the 5% level; the table gives this run's power for that effect and the conditions 80% needs",
-              "(`rollout.fresh_conditions` raises the fresh ones).", "",
-              "| conditions | policy | successes | 95% CI |", "|---|---|---|---|"]
+    lines += ["Successes (95% Wilson interval) from the same initial conditions for every policy, and which object",
+              "each rollout lifted; the headline paired with each single model, the headline with language with its",
+              "blind control and the privileged control with the headline, by McNemar's exact test. The comparisons",
+              "were designed before the run: to detect a policy succeeding in 30 points more conditions than another",
+              "that succeeds in 5%, at the 5% level; the table gives this run's power for that effect and the",
+              "conditions 80% needs (`rollout.fresh_conditions` raises the fresh ones).", "",
+              "| conditions | policy | successes | 95% CI | lifted: named / other / nothing |", "|---|---|---|---|---|"]
     for key in rollouts["sets"]:
         for name, block in rollouts[key].items():
             lo, hi = block["success_ci95"]
+            o = block.get("outcomes")
+            lifted = f"{o['named']} / {o['other']} / {o['nothing']}" if o else "-"
             lines.append(f"| {key.replace('_', ' ')} | {name} | {block['successes']} of {block['episodes']} | "
-                         f"[{lo:.2f}, {hi:.2f}] |")
-    lines += ["", "| conditions | comparison | only headline / only other | McNemar p | power for the design effect (+0.30) | "
+                         f"[{lo:.2f}, {hi:.2f}] | {lifted} |")
+    lines += ["", "| conditions | comparison | only first / only second | McNemar p | power for the design effect (+0.30) | "
                   "conditions for 80% |", "|---|---|---|---|---|---|"]
     for key in rollouts["sets"]:
-        for other, c in rollouts[key].get("headline", {}).get("paired", {}).items():
-            d = c.get("design", {})
-            lines.append(f"| {key.replace('_', ' ')} | headline {other.replace('_', ' ')} | {c['only_first']} / "
-                         f"{c['only_second']} | {c['mcnemar_exact_p']:.3f} | {d.get('power', float('nan')):.2f} | "
-                         f"{d.get('conditions_for_80pct_power') or '> 2000'} |")
+        for first, block in rollouts[key].items():
+            for other, c in block.get("paired", {}).items():
+                d = c.get("design", {})
+                lines.append(f"| {key.replace('_', ' ')} | {first} {other.replace('_', ' ')} | {c['only_first']} / "
+                             f"{c['only_second']} | {c['mcnemar_exact_p']:.3f} | {d.get('power', float('nan')):.2f} | "
+                             f"{d.get('conditions_for_80pct_power') or '> 2000'} |")
+    swapped = {name: b["swap"] for name, b in rollouts.get("fresh_swapped", {}).items() if "swap" in b}
+    if swapped:
+        lines += ["", "The instruction swap: each fresh condition's world again with the other object named. Per",
+                  "condition, does the lifted object follow the instruction (the named one both times), or is it the",
+                  "same object whichever is named?", "",
+                  "| policy | conditions | follows the instruction | same object | neither |", "|---|---|---|---|---|"]
+        lines += [f"| {name} | {w['conditions']} | {w['follows_instruction']} | {w['same_object']} | {w['neither']} |"
+                  for name, w in swapped.items()]
     return lines + [""]
 
 

@@ -87,6 +87,18 @@ def crossfit_replicate(windows: Windows | WindowIndex, model, *, seed: int, repl
     return lean(result), round(time.perf_counter() - start, 3)
 
 
+def refit_replicate(windows: Windows | WindowIndex, model, *, seed: int, replicate: int, label: str) -> CrossFitResult:
+    """One training replicate fitted on all train episodes only, predicting every row (no fold:
+    for a model nothing stacks on, whose train rows nobody scores): produced_by is -1 everywhere."""
+    rows = np.arange(len(windows))
+    final = model.fit(np.flatnonzero(windows.mask("train")), np.flatnonzero(windows.mask("val")),
+                      replicate_seed(seed, replicate))
+    preds = model.predict(final, rows)
+    if not np.isfinite(preds).all():
+        raise ContractError(f"{label} replicate {replicate}: a prediction is not finite")
+    return CrossFitResult(preds, np.full(len(rows), -1, np.int32), final, {})
+
+
 Key = TypeVar("Key")
 
 

@@ -19,9 +19,9 @@ class ScriptedPolicy:
     and wrist noise from its child stream. `next_action()` gives the next raw action (float64)
     or None when the plan is done; call it once per step, before `apply_action`."""
 
-    def __init__(self, scene: Scene, rng: np.random.Generator, tilt_rng: np.random.Generator):
+    def __init__(self, scene: Scene, rng: np.random.Generator, tilt_rng: np.random.Generator, body: int):
         self.scene, self.rng, self.tilt_rng = scene, rng, tilt_rng
-        self.plan = scene._plan(rng)
+        self.plan = scene._plan(body)  # the pick-and-place of `body` (the named object, in the recorded episodes)
         self.most_lean = TILT_MAX * float(tilt_rng.uniform(0.8, 1.2))  # this operator's habit
         self.phase, self.held = 0, 0
         self._acted = False

@@ -17,7 +17,8 @@ if TYPE_CHECKING:
 
 
 def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: Callable | None = None, *,
-                 images: bool | list[bool] = True, keep_frames: list[bool] | None = None) -> list[Rollout]:
+                 images: bool | list[bool] = True, keep_frames: list[bool] | None = None,
+                 swaps: list[bool] | None = None, take: str = "named") -> list[Rollout]:
     """`Scene.run_policy` for several episodes at once, one scene (PyBullet world) each, stepped
     together so that a policy can act on all of them in one batch: `policy(which, rgbs, states)`
     gets the indices (into `scenes`) of the episodes still running and their observations, and
@@ -25,16 +26,22 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
     `run_policy` on its own gives with the same actions. `policy=None`: each scene's scripted
     policy. `images` (one for all, or one per scene): whether that episode's frames are rendered
     for the policy (its rgb is None otherwise). A policy with an `instruct(instructions)` method
-    is given each episode's instruction (one per scene) before the first step."""
+    is given each episode's instruction (one per scene) before the first step, and one with a
+    `brief(tasks)` method each episode's `Scene.task_features` (the privileged control).
+    `swaps` (one per scene): that episode's world with the other object named (bridge).
+    `take`: the object the scripted policy goes for (`Scene.start_episode`)."""
     if len(scenes) != len(rngs) or len({id(s) for s in scenes}) != len(scenes):
         raise ValueError("one distinct scene per episode")
     keep = list(keep_frames) if keep_frames is not None else [False] * len(scenes)
     render = list(images) if isinstance(images, (list, tuple)) else [bool(images)] * len(scenes)
     if len(keep) != len(scenes) or len(render) != len(scenes):
         raise ValueError("images and keep_frames need one entry per scene")
-    loops = [_ClosedLoop(scene, rng, k) for scene, rng, k in zip(scenes, rngs, keep)]
+    swap = list(swaps) if swaps is not None else [False] * len(scenes)
+    loops = [_ClosedLoop(scene, rng, k, s, take) for scene, rng, k, s in zip(scenes, rngs, keep, swap)]
     if policy is not None and hasattr(policy, "instruct"):  # a policy that reads the instruction gets each episode's
         policy.instruct([loop.instruction for loop in loops])
+    if policy is not None and hasattr(policy, "brief"):  # a privileged one, what the scene knows of the task
+        policy.brief(np.stack([loop.scene.task_features() for loop in loops]))
     active = list(range(len(loops)))
     while active:
         observed = [loops[i].observe(render[i]) for i in active]
@@ -53,14 +60,20 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
 
 class _ClosedLoop:
     """One closed-loop episode on its scene: observations, actions through `apply_action`, and
-    the scene's success rule, with a step's lift counting while the gripper command is closed."""
+    the scene's success rule, with a step's lift counting while the gripper command is closed;
+    and, for the grounding evaluation, every object's most lift and the fingertips' closest
+    approach to it (the named object first)."""
 
-    def __init__(self, scene: Scene, rng: np.random.Generator, keep_frames: bool):
+    def __init__(self, scene: Scene, rng: np.random.Generator, keep_frames: bool, swap: bool = False,
+                 take: str = "named"):
         self.scene, self.keep_frames = scene, keep_frames
-        self.script = scene.start_episode(rng)
+        self.script = scene.start_episode(rng, swap=swap, take=take)
         self.instruction = scene.instruction
         self.frames, self.actions = [], []
         self.lifted_max, self.lift_step = 0.0, None
+        self.bodies = [scene.obj] + [b for b in scene.objects if b != scene.obj]
+        self.lifted = [0.0] * len(self.bodies)
+        self.closest = [self._distance(b) for b in self.bodies]
         self.finished = scene.max_steps <= 0
         self._rgb = None
 
@@ -82,7 +95,12 @@ class _ClosedLoop:
             self.lifted_max = max(self.lifted_max, lift)
             if self.lift_step is None and lift > LIFT_SUCCESS_M:
                 self.lift_step = len(self.actions)
+            self.lifted = [max(m, self.scene.lift(b)) for m, b in zip(self.lifted, self.bodies)]
+        self.closest = [min(m, self._distance(b)) for m, b in zip(self.closest, self.bodies)]
         self.finished = len(self.actions) >= self.scene.max_steps
+
+    def _distance(self, body: int) -> float:
+        return float(np.linalg.norm(self.scene.fingertips() - self.scene._obj_pos(body)))
 
     def result(self, scripted: bool) -> Rollout:
         s = self.scene
@@ -93,7 +111,8 @@ class _ClosedLoop:
                        steps=len(self.actions), steps_to_lift=self.lift_step,
                        action=np.stack(self.actions) if self.actions else np.zeros((0, len(ACTION_NAMES)), np.float32),
                        frames=self.frames, completed_plan=self.script.done if scripted else None,
-                       instruction=self.instruction)
+                       instruction=self.instruction, other_lift_m=[round(m, 4) for m in self.lifted[1:]],
+                       closest_m=[round(m, 4) for m in self.closest])
 
 
 @dataclass
@@ -109,3 +128,13 @@ class Rollout:
     frames: list = field(default_factory=list)  # with keep_frames: observed frames and the last
     completed_plan: bool | None = None  # the scripted policy only
     instruction: str = ""  # the episode's instruction (the bridge scene names the object to take)
+    other_lift_m: list = field(default_factory=list)  # the other objects' most rise while the gripper was closed
+    closest_m: list = field(default_factory=list)  # the fingertips' closest approach to each object, the named one first
+
+    @property
+    def outcome(self) -> str:
+        """Which object was lifted: "named" (success), "other" (another object rose more than
+        LIFT_SUCCESS_M) or "nothing"."""
+        if self.success:
+            return "named"
+        return "other" if any(m > LIFT_SUCCESS_M for m in self.other_lift_m) else "nothing"

@@ -74,7 +74,7 @@ from dmlram.sources.robots import (
     _connect_quietly,
     panda_urdf,
 )
-from dmlram.sources.tasks import COLOURS, KUKA_INSTRUCTION, _apart, _two_objects, instruction_text
+from dmlram.sources.tasks import COLOURS, KUKA_INSTRUCTION, _two_objects, instruction_text, named_first, two_spots
 
 
 class Scene:
@@ -93,7 +93,7 @@ class Scene:
         self.client.disconnect()
 
     # --- world -----------------------------------------------------------------------------
-    def _build(self, rng: np.random.Generator) -> None:
+    def _build(self, rng: np.random.Generator, swap: bool = False) -> None:
         c = self.client
         c.resetSimulation()
         c.setGravity(0, 0, -9.81)
@@ -115,17 +115,23 @@ class Scene:
             target = np.array([0.62, 0.12]) + rng.uniform(-0.04, 0.04, 2)
             self.camera = dict(target=[0.6, 0.05, -0.15], distance=0.95, yaw=90.0, pitch=-55.0)
             self.distractor, self.instruction = None, KUKA_INSTRUCTION
+            self.objects = [self.obj]
         else:
             self.arm = c.loadURDF(panda_urdf(), [0.0, 0.0, self.table_z], useFixedBase=True)
             self.surface_z = self.table_z
             size = float(rng.uniform(0.8, 1.1))
-            xy = np.array([0.5, 0.0]) + rng.uniform([-0.08, -0.15], [0.08, 0.15])
-            # two objects of other colours and shapes; the instruction names the one to take
-            (shape, colour), (other_shape, other_colour) = _two_objects(rng)
-            self.obj = self._object(shape, colour, xy, size, rng)
-            other_xy = _apart(xy, rng)
-            self.distractor = self._object(other_shape, other_colour, other_xy, size, rng)
-            self.instruction = instruction_text(shape, colour, rng)
+            # two objects of other colours and shapes, their spots from one distribution; then a
+            # coin says which the instruction names (`swap`: the other one, in the same world)
+            spots = two_spots(rng)
+            first = named_first(rng)
+            looks = list(_two_objects(rng))  # (shape, colour) of the named object, then of the other
+            looks = looks if first else looks[::-1]  # now in spot order
+            bodies = [self._object(shape, colour, spot, size, rng) for (shape, colour), spot in zip(looks, spots)]
+            named = (0 if first else 1) if not swap else (1 if first else 0)
+            self.obj, self.distractor = bodies[named], bodies[1 - named]
+            self.objects = bodies
+            xy = spots[named]  # both stand on the same half: the place target's side is the same for either
+            self.instruction = instruction_text(*looks[named], rng)
             self.obj_half_height = 0.025 * size
             side = -1.0 if xy[1] > 0 else 1.0  # place on the other side of the table
             target = np.array([0.5, side * 0.18]) + rng.uniform(-0.05, 0.05, 2)
@@ -137,7 +143,7 @@ class Scene:
                 distance=float(rng.uniform(0.9, 1.2)), yaw=float(90 + rng.uniform(-30, 30)),
                 pitch=float(rng.uniform(-60, -35)),
             )
-        for body in (b for b in (self.obj, self.distractor) if b is not None):
+        for body in self.objects:
             for link in (-1, *range(c.getNumJoints(body))):
                 c.changeDynamics(body, link, lateralFriction=1.5, spinningFriction=0.01)
         for j in self.robot.finger_joints:
@@ -247,8 +253,34 @@ class Scene:
         return np.array([s[0] for s in js] + [s[1] for s in js] + [s[3] for s in js]
                         + list(pos) + list(c.getEulerFromQuaternion(orn)) + [opening], dtype=np.float32)
 
-    def _obj_pos(self) -> np.ndarray:
-        return np.array(self.client.getBasePositionAndOrientation(self.obj)[0])
+    def _obj_pos(self, body: int | None = None) -> np.ndarray:
+        return np.array(self.client.getBasePositionAndOrientation(self.obj if body is None else body)[0])
+
+    def fingertips(self) -> np.ndarray:
+        """Where the fingertips' centre is now (world xyz, m): the ee link's measured pose plus the
+        tool offset along its axis."""
+        pos, orn = self.client.getLinkState(self.arm, self.robot.ee_link, computeForwardKinematics=True)[4:6]
+        rot = np.reshape(self.client.getMatrixFromQuaternion(orn), (3, 3))
+        return np.array(pos) + rot[:, 2] * self.robot.tcp_drop
+
+    def task_features(self) -> np.ndarray:
+        """What the scene knows of the task at the episode's start and the camera must show: the
+        named object's position (m) and turn (sin, cos of its yaw over its symmetry period) and the
+        place target (m). The privileged control reads these instead of the frames (sim only)."""
+        c = self.client
+        pos, orn = c.getBasePositionAndOrientation(self.obj)
+        turn = c.getEulerFromQuaternion(orn)[2] * 2 * math.pi / self._symmetry()
+        return np.array([*pos, math.sin(turn), math.cos(turn), *self.target_xy], dtype=np.float32)
+
+    def _symmetry(self) -> float:
+        # the grasp's symmetry: a bar (kuka) under a half turn, a cube (bridge) under a quarter
+        return math.pi if self.scene == "kuka" else math.pi / 2
+
+    def nearer_object(self) -> int:
+        """The object nearer the fingertips now (the body id): what a policy that ignores the
+        instruction would take."""
+        tips = self.fingertips()[:2]
+        return min(self.objects, key=lambda b: float(np.linalg.norm(self._obj_pos(b)[:2] - tips)))
 
     def state(self) -> np.ndarray:
         """The measured robot state (`state_names`), as episodes record it."""
@@ -259,16 +291,19 @@ class Scene:
         return float(np.linalg.norm(self._obj_pos()[:2] - self.target_xy))
 
     # --- acting and scoring: shared by the scripted episodes and closed-loop rollouts -----
-    def start_episode(self, rng: np.random.Generator) -> ScriptedPolicy:
+    def start_episode(self, rng: np.random.Generator, *, swap: bool = False, take: str = "named") -> ScriptedPolicy:
         """Reset the world to the initial conditions of the episode `rng` seeds and return that
         episode's scripted policy (which holds its per-episode lean and its noise streams).
-        Draws exactly what `run_episode` draws before its first step."""
+        Draws exactly what `run_episode` draws before its first step. `swap` (bridge): the same
+        world with the other object named. `take`: the object the scripted policy goes for, the
+        named one or ("nearer") the one nearer the fingertips, whatever the instruction says."""
         # the wrist's noise and per-episode lean come from a child stream (spawning does not
         # advance `rng`), so the scene and the xyz noise do not depend on how the wrist tilts
         tilt_rng = rng.spawn(1)[0]
-        self._build(rng)
-        self._start_z = self._obj_pos()[2]
-        return ScriptedPolicy(self, rng, tilt_rng)
+        self._build(rng, swap)
+        self._start_z = {body: self._obj_pos(body)[2] for body in self.objects}
+        body = {"named": self.obj, "nearer": None}[take]
+        return ScriptedPolicy(self, rng, tilt_rng, self.nearer_object() if body is None else body)
 
     def apply_action(self, action) -> float:
         """Play one control step of a raw action [dx, dy, dz, droll, dpitch, dyaw, gripper]: move
@@ -288,9 +323,11 @@ class Scene:
             self.client.stepSimulation()
         return self.lift()
 
-    def lift(self) -> float:
-        """The object's height above where it rested at the episode's start (m)."""
-        return float(self._obj_pos()[2] - self._start_z)
+    def lift(self, body: int | None = None) -> float:
+        """An object's height above where it rested at the episode's start (m); the named one's
+        by default."""
+        body = self.obj if body is None else body
+        return float(self._obj_pos(body)[2] - self._start_z[body])
 
     def outcome(self, lifted_max: float) -> dict:
         """The scene's success rule: the object held more than `LIFT_SUCCESS_M` above its start
@@ -299,13 +336,11 @@ class Scene:
                 "place_error_m": round(self.place_error(), 4)}
 
     # --- the scripted policy -------------------------------------------------------------
-    def _plan(self, rng: np.random.Generator) -> list[tuple[np.ndarray, float, float, int]]:
-        """Waypoints (tcp xyz, yaw, gripper, min steps to hold) of a pick-and-place."""
-        obj = self._obj_pos()
-        obj_yaw = self.client.getEulerFromQuaternion(self.client.getBasePositionAndOrientation(self.obj)[1])[2]
-        # close the fingers across the object: a bar (kuka) is symmetric under a half turn,
-        # a cube (bridge) under a quarter turn
-        period = math.pi if self.scene == "kuka" else math.pi / 2
+    def _plan(self, body: int) -> list[tuple[np.ndarray, float, float, int]]:
+        """Waypoints (tcp xyz, yaw, gripper, min steps to hold) of a pick-and-place of `body`."""
+        obj = self._obj_pos(body)
+        obj_yaw = self.client.getEulerFromQuaternion(self.client.getBasePositionAndOrientation(body)[1])[2]
+        period = self._symmetry()  # close the fingers across the object
         yaw = self.yaw_target + _wrap(obj_yaw + self.robot.grasp_yaw - self.yaw_target, period)
         grasp_z = obj[2] - 0.3 * self.obj_half_height
         above = 0.12
@@ -324,6 +359,7 @@ class Scene:
     def run_episode(self, rng: np.random.Generator) -> Episode:
         """One scripted episode, recorded: the observation before each action, then the action."""
         script = self.start_episode(rng)
+        task = [round(float(v), 6) for v in self.task_features()]
         images, states, actions = [], [], []
         lifted_max = 0.0
         while len(actions) < self.max_steps:
@@ -342,7 +378,7 @@ class Scene:
             action=np.stack(actions),
             instruction=KUKA_INSTRUCTION if self.scene == "kuka" else self.instruction,
             source_split="train",
-            info={**self.outcome(lifted_max), "completed_plan": script.done},
+            info={**self.outcome(lifted_max), "completed_plan": script.done, "task": task},
         )
 
     def run_policy(self, rng: np.random.Generator, policy: Callable | None = None, *,

@@ -26,13 +26,25 @@ def _two_objects(rng: np.random.Generator) -> tuple[tuple[str, str], tuple[str, 
     return (shapes[first[0]], colours[second[0]]), (shapes[first[1]], colours[second[1]])
 
 
-def _apart(xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A spot for the other object on the same half of the table, MIN_APART_M or more from `xy`."""
+OBJECT_BOX = ((-0.10, -0.20), (0.10, 0.20))  # both objects' spots: the table's centre (0.5, 0) plus this box (m)
+
+
+def two_spots(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Two spots on the same half of the table, MIN_APART_M or more apart, both from one
+    distribution: which object is named is drawn afterwards (`named_first`), so that nothing
+    about where an object stands (nearer the centre, the arm or the camera) tells which is named."""
+    lo, hi = OBJECT_BOX
+    first = np.array([0.5, 0.0]) + rng.uniform(lo, hi)
     for _ in range(100):
-        other = np.array([0.5, 0.0]) + rng.uniform([-0.1, -0.2], [0.1, 0.2])
-        if np.linalg.norm(other - xy) >= MIN_APART_M and np.sign(other[1]) == np.sign(xy[1]):
-            return other
+        other = np.array([0.5, 0.0]) + rng.uniform(lo, hi)
+        if np.linalg.norm(other - first) >= MIN_APART_M and np.sign(other[1]) == np.sign(first[1]):
+            return first, other
     raise RuntimeError("no spot for the second object")  # does not happen: the half-table is 0.2 x 0.2 m
+
+
+def named_first(rng: np.random.Generator) -> bool:
+    """Whether the object on the first spot is the one the instruction names: a fair coin."""
+    return bool(rng.integers(2))
 
 
 def instruction_vocabulary(scene: str) -> list[str]:

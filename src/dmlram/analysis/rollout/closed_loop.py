@@ -7,7 +7,7 @@ import time
 
 from dmlram.analysis.rollout.conditions import FRESH_OFFSET, InitialCondition, fresh_conditions, held_out_episodes
 from dmlram.analysis.rollout.figures import plot_rollouts
-from dmlram.analysis.rollout.policies import POLICIES, Together
+from dmlram.analysis.rollout.policies import POLICIES, SCRIPTED, Together
 from dmlram.analysis.rollout.stats import check_scripted, mcnemar, summarize
 from dmlram.core.atomic import write_json
 from dmlram.core.errors import ContractError
@@ -60,7 +60,7 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
 
     n = len(episodes)
     learned = [name for name, policy in policies.items() if policy is not None]
-    groups = [(["scripted"], None)] if "scripted" in policies else []
+    groups = [([name], None) for name in SCRIPTED if name in policies]
     if learned:
         groups.append((learned, Together([policies[name] for name in learned], n)))
     scenes = [Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise) for _ in range(n * max(1, len(learned)))]
@@ -77,12 +77,15 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
             rollouts = run_lockstep(worlds, [episode_rng(episodes[j % n].seed, episodes[j % n].index)
                                              for j in range(len(worlds))], policy,
                                     images=[policy is not None and policy.policies[j // n].needs_images
-                                            for j in range(len(worlds))], keep_frames=keep)
+                                            for j in range(len(worlds))], keep_frames=keep,
+                                    swaps=[episodes[j % n].swap for j in range(len(worlds))],
+                                    take=SCRIPTED.get(names[0], "named"))
             for k, name in enumerate(names):
                 results[name] = []
                 for ep, r in zip(episodes, rollouts[k * n:(k + 1) * n]):
                     row = {"episode": ep.episode, "source_id": ep.source_id, "instruction": r.instruction, "success": r.success,
-                           "lift_m": r.lift_m, "steps_to_success": r.steps_to_lift if r.success else None,
+                           "outcome": r.outcome, "lift_m": r.lift_m, "other_lift_m": r.other_lift_m,
+                           "closest_m": r.closest_m, "steps_to_success": r.steps_to_lift if r.success else None,
                            "final_distance_m": r.place_error_m, "steps": r.steps}
                     if name == "scripted" and ep.recorded_success is not None:
                         row["recorded_success"] = ep.recorded_success
@@ -92,7 +95,8 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
                     film = {"policy": name, "source_id": row["source_id"], "instruction": r.instruction, "frames": r.frames,
                             "success": r.success, "steps_to_success": row["steps_to_success"],
                             "final_distance_m": r.place_error_m}
-            seconds["scripted" if policy is None else "learned"] = round(time.perf_counter() - start, 2)
+            seconds["scripted" if policy is None else "learned"] = round(
+                seconds.get("scripted" if policy is None else "learned", 0) + time.perf_counter() - start, 2)
             log.info("%s: %s successes of %d in %.1f s", "+".join(names),
                      ", ".join(str(sum(r["success"] for r in results[name])) for name in names), n,
                      time.perf_counter() - start)
@@ -104,6 +108,11 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
 
 NOTES = {
     "scripted": "the scene's own scripted noisy policy (the reference)",
+    "scripted_nearer": ("the scripted policy taking the object nearer the gripper, whatever the instruction says: what a "
+                        "policy that ignores language gets by the layout alone"),
+    "privileged": ("PRIVILEGED control: the headline's state regressor given the true start pose of the named object and "
+                   "the place target (sim only), no frames: what perception and grounding cost"),
+    "headline_language_blind": "the headline with language given another episode's instruction (the blind control)",
     "headline": "HeadlinePolicy: the fused image + state models",
     "image_only": "the headline's image head alone",
     "state_only": "the headline's state regressor alone",
@@ -115,11 +124,17 @@ NOTES = {
 # the McNemar pairs of each set: the headline against every other learned policy, and each
 # language-conditioned policy against itself without language
 PAIRS = {"headline": ("state_only", "image_only", "end_to_end", "headline_language", "end_to_end_language"),
-         "end_to_end_language": ("end_to_end",)}
+         "headline_language": ("headline_language_blind",),
+         "end_to_end_language": ("end_to_end",),
+         "privileged": ("headline",)}
 SETS = {"test_episodes": "the initial conditions of the held-out test episodes (scripted: must reproduce fetch's "
                          "recorded outcome)",
         "fresh_conditions": "initial conditions no episode of any split used (sim episode indices from "
-                            f"{FRESH_OFFSET}), the same for every policy"}
+                            f"{FRESH_OFFSET}), the same for every policy",
+        "fresh_swapped": "the fresh conditions' worlds with the other object named (the instruction swap): the "
+                         "policies that read the instruction or the task"}
+# the policies the instruction swap runs: the ones that can tell which object is named
+SWAP_POLICIES = ("scripted", "privileged", "headline_language", "end_to_end_language")
 
 
 def summarize_set(dataset: str, cfg, results: dict) -> dict:
@@ -130,7 +145,7 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
         out[name] = {"policy": NOTES[name], "max_steps": cfg.max_steps, **summarize(rows)}
         if name == "scripted":
             check_scripted(dataset, out[name])
-        else:
+        elif name not in SCRIPTED:
             out[name]["gripper"] = f"open (1) if predicted >= {GRIPPER_THRESHOLD} else closed (0)"
     for first, others in PAIRS.items():
         if first in results:
@@ -138,7 +153,9 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
     return out
 
 
-BASELINES = ("scripted", "mean_action", "state_only")  # rollout_baselines@D: none reads the image backbone
+BASELINES = ("scripted", "mean_action", "state_only", "privileged")  # rollout_baselines@D: none reads the image backbone
+NEARER = "scripted_nearer"  # rollout_baselines@D too, where the scene has two objects (bridge)
+BLIND = "headline_language_blind"  # rollout@D beside the headline with language
 LEARNED = ("headline", "image_only")  # rollout@D, paired with the baselines' results
 END_TO_END = "end_to_end"  # rollout@D too, where the end-to-end baseline was trained (end_to_end.enabled)
 WITH_LANGUAGE = "headline_language"  # and where the language models were fitted (instructions that vary)
@@ -146,22 +163,44 @@ END_TO_END_LANGUAGE = "end_to_end_language"  # both: the end-to-end baseline con
 
 
 def initial_conditions(cfg, raw_dir, windows_dir, fresh: int) -> dict:
-    """{set: [InitialCondition]}: the test episodes' own starts and `fresh` fresh ones."""
-    return {"test_episodes": held_out_episodes(raw_dir, windows_dir, cfg), "fresh_conditions": fresh_conditions(cfg, fresh)}
+    """{set: [InitialCondition]}: the test episodes' own starts, `fresh` fresh ones and, where
+    the scene has two objects, the same fresh ones with the other object named."""
+    from dataclasses import replace
+
+    out = {"test_episodes": held_out_episodes(raw_dir, windows_dir, cfg), "fresh_conditions": fresh_conditions(cfg, fresh)}
+    if cfg.scene == "bridge":
+        out["fresh_swapped"] = [replace(c, swap=True) for c in out["fresh_conditions"]]
+    return out
 
 
 def run_sets(cfg, conditions: dict, policies: dict) -> tuple[dict, dict | None, dict]:
-    """Every policy of `policies` from every set of initial conditions: ({set: {policy:
-    [per-episode result]}}, film, {set: seconds}). The sets run separately (each in chunks of
-    its own), so the test episodes' results do not depend on how many fresh conditions there are."""
+    """Every policy of `policies` from every set of initial conditions (the swapped set: those of
+    SWAP_POLICIES): ({set: {policy: [per-episode result]}}, film, {set: seconds}). The sets run
+    separately (each in chunks of its own), so the test episodes' results do not depend on how
+    many fresh conditions there are."""
     rows, seconds, film = {}, {}, None
     for key, episodes in conditions.items():
-        if not episodes:
+        mine = {n: p for n, p in policies.items() if key != "fresh_swapped" or n in SWAP_POLICIES}
+        if not episodes or not mine:
             continue
-        rows[key], set_film, seconds[key] = run_rollouts(cfg, episodes, policies,
+        rows[key], set_film, seconds[key] = run_rollouts(cfg, episodes, mine,
                                                          film_policy=FILM_POLICY if key == "test_episodes" else None)
         film = film or set_film
     return rows, film, seconds
+
+
+def swap_followed(unswapped: list[dict], swapped: list[dict]) -> dict:
+    """Per condition, what a policy lifted with each object named: whether the lifted object
+    follows the instruction (the named one both times), stays the same object whichever is
+    named (named once, the other once), or neither."""
+    by_id = {r["source_id"]: r["outcome"] for r in unswapped}
+    pairs = [(by_id[r["source_id"]], r["outcome"]) for r in swapped if r["source_id"] in by_id]
+    follows = sum(a == b == "named" for a, b in pairs)
+    same = sum({a, b} == {"named", "other"} for a, b in pairs)
+    return {"conditions": len(pairs), "follows_instruction": follows, "same_object": same,
+            "neither": len(pairs) - follows - same,
+            "note": ("follows: the named object lifted both times; same_object: the same object lifted whichever was "
+                     "named; neither: anything else (nothing lifted once or twice, or the other object both times)")}
 
 
 def summarize_sets(dataset: str, cfg, rows: dict) -> dict:
@@ -170,6 +209,9 @@ def summarize_sets(dataset: str, cfg, rows: dict) -> dict:
     order = [name for name in POLICIES if any(name in by_policy for by_policy in rows.values())]
     out = {key: summarize_set(dataset, cfg, {name: by_policy[name] for name in order if name in by_policy})
            for key, by_policy in rows.items()}
+    for name, block in out.get("fresh_swapped", {}).items():
+        if name in rows.get("fresh_conditions", {}):
+            block["swap"] = swap_followed(rows["fresh_conditions"][name], rows["fresh_swapped"][name])
     return {dataset: {"sets": {key: SETS[key] for key in out}, **out}}
 
 

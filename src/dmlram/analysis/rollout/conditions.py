@@ -24,6 +24,7 @@ class InitialCondition:
     index: int  # the sim episode index: what seeds its initial conditions (object, target, camera, factors)
     seed: int
     recorded_success: bool | None  # what fetch recorded for a test episode; None: a fresh condition
+    swap: bool = False  # the same world with the other object named (the bridge scene's instruction swap)
 
 
 def fresh_conditions(cfg, n: int) -> list[InitialCondition]:

@@ -12,8 +12,9 @@ from dmlram.core import layout
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import GRIPPER_THRESHOLD
 
-POLICIES = ("scripted", "headline", "image_only", "state_only", "mean_action", "end_to_end", "headline_language",
-            "end_to_end_language")
+POLICIES = ("scripted", "scripted_nearer", "privileged", "headline", "image_only", "state_only", "mean_action",
+            "end_to_end", "headline_language", "headline_language_blind", "end_to_end_language")
+SCRIPTED = {"scripted": "named", "scripted_nearer": "nearer"}  # the scene's own policies, and the object each takes
 
 
 def gripper_command(value: float) -> float:
@@ -42,6 +43,37 @@ class MeanActionPolicy:
 
     def __call__(self, which: list[int], rgbs, states) -> list[np.ndarray]:
         return [self.action.copy() for _ in which]
+
+
+class PrivilegedPolicy:
+    """The privileged control (`dmlram.models.privileged`): its regressor on the state window (the
+    histories of a state_only HeadlinePolicy over the same norm.json) and each episode's task
+    features, which `brief` gives before the first step."""
+
+    needs_images = False
+    embedder = None
+
+    def __init__(self, states, model):
+        self.states, self.model = states, model
+        if hasattr(model, "n_jobs"):
+            model.n_jobs = 1  # one row per step, bitwise alike wherever it runs (HeadlinePolicy.from_pretrained)
+        self.task = None
+
+    def reset(self, episodes: int) -> None:
+        self.states.reset(episodes)
+        self.task = None
+
+    def brief(self, task: np.ndarray) -> None:
+        self.task = np.asarray(task, np.float32)
+
+    def __call__(self, which: list[int], rgbs, states) -> list[np.ndarray]:
+        from dmlram.models.privileged import privileged_inputs
+        from dmlram.models.state import predict_few
+
+        if self.task is None:
+            raise ValueError("the privileged control needs each episode's task features first (brief)")
+        x = privileged_inputs(self.states.state_inputs(states, which), self.task[which])
+        return [to_command(a) for a in self.states.to_raw(predict_few(self.model, x))]
 
 
 class ModelPolicy:
@@ -102,6 +134,12 @@ class Together:
             if hasattr(policy, "instruct"):
                 policy.instruct(instructions[k * self.n:(k + 1) * self.n])
 
+    def brief(self, task: np.ndarray) -> None:
+        """One row of task features per world, to the policies that read them."""
+        for k, policy in enumerate(self.policies):
+            if hasattr(policy, "brief"):
+                policy.brief(task[k * self.n:(k + 1) * self.n])
+
     def __call__(self, which: list[int], rgbs, states) -> list:
         from dmlram.deploy.policy import embed_frames
 
@@ -156,10 +194,27 @@ class LanguageHeadlinePolicy:
         return self.headline.to_raw(z)
 
 
+class BlindLanguagePolicy(LanguageHeadlinePolicy):
+    """The blind control: the headline with language given, instead of its episode's instruction,
+    one drawn from every instruction the scene can give (`vocabulary`), seeded by the episode's
+    own instruction (the same whatever other episodes run beside it): the instructions shuffled
+    across episodes, so that they no longer say which object of the episode's own scene to take."""
+
+    def __init__(self, headline, net, encoder, vocabulary: list[str]):
+        super().__init__(headline, net, encoder)
+        self.vocabulary = list(vocabulary)
+
+    def instruct(self, instructions: list[str]) -> None:
+        import zlib
+
+        super().instruct([self.vocabulary[np.random.default_rng(zlib.crc32(text.encode())).integers(len(self.vocabulary))]
+                          for text in instructions])
+
+
 def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None = None, language_model=None,
-                  language_dir=None) -> dict:
-    """{name: policy} for the learned and baseline policies among `names` (`scripted` is None:
-    the scene's own). A policy has `reset(episodes)`, `needs_images` and
+                  language_dir=None, privileged_model=None, scene: str | None = None) -> dict:
+    """{name: policy} for the learned and baseline policies among `names` (the scripted ones are
+    None: the scene's own, `SCRIPTED`). A policy has `reset(episodes)`, `needs_images` and
     `(which, rgbs, states) -> [raw action]`, the batched form `run_lockstep` calls."""
     unknown = [n for n in names if n not in POLICIES]
     if unknown:
@@ -168,8 +223,16 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
     out: dict = {}
     loaded = None
     for name in names:
-        if name == "scripted":
+        if name in SCRIPTED:
             out[name] = None
+        elif name == "privileged":
+            from dmlram.deploy.policy import HeadlinePolicy
+            from dmlram.models.state import load_estimator
+
+            path = Path(privileged_model) if privileged_model else None
+            if path is None or not path.is_file():
+                raise ContractError(f"{path}: not found; run `dvc repro` (train_privileged writes it)")
+            out[name] = PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(path))
         elif name in ("end_to_end", "end_to_end_language"):
             from dmlram.models.end_to_end import EndToEndPolicy
 
@@ -188,23 +251,32 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
 
             if loaded is None:
                 # one set of models for every learned policy; the state model alone needs no backbone
-                whole = any(n in ("headline", "image_only", "headline_language") for n in names)
+                whole = any(n in ("headline", "image_only", "headline_language", "headline_language_blind") for n in names)
                 loaded = HeadlinePolicy.from_pretrained(folder, "headline" if whole else "state_only")
-            if name == "headline_language":
-                out[name] = ModelPolicy(language_policy(loaded.view("headline"), language_model, language_dir))
+            if name in ("headline_language", "headline_language_blind"):
+                blind = None
+                if name == "headline_language_blind":
+                    from dmlram.sources.tasks import instruction_vocabulary
+
+                    blind = instruction_vocabulary(scene)
+                out[name] = ModelPolicy(language_policy(loaded.view("headline"), language_model, language_dir, blind))
             else:
                 out[name] = ModelPolicy(loaded.view(name))
     return out
 
 
-def language_policy(headline, model_path, language_dir=None) -> LanguageHeadlinePolicy:
+def language_policy(headline, model_path, language_dir=None, blind: list[str] | None = None) -> LanguageHeadlinePolicy:
     """The headline's models with the late-language fusion saved at `model_path` (fuse_strategies'
     replicate 0) and the embeddings of the text encoder its info names (`end_to_end.text_embedder`:
-    embed_language's table in `language_dir`, or the encoder)."""
+    embed_language's table in `language_dir`, or the encoder); with `blind` (the scene's
+    instruction vocabulary), the blind control."""
     from dmlram.models.end_to_end import text_embedder
     from dmlram.models.fusion import LateLanguageNet
 
     if model_path is None or not Path(model_path).is_file():
         raise ContractError(f"{model_path}: not found; run `dvc repro` (fuse_strategies writes it)")
     net, info = LateLanguageNet.load(model_path)
-    return LanguageHeadlinePolicy(headline, net, text_embedder(info["text_encoder"], language_dir))
+    encoder = text_embedder(info["text_encoder"], language_dir)
+    if blind is None:
+        return LanguageHeadlinePolicy(headline, net, encoder)
+    return BlindLanguagePolicy(headline, net, encoder, blind)

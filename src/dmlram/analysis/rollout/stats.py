@@ -28,7 +28,9 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
 
 def summarize(rows: list[dict]) -> dict:
     """Success rate with its 95% Wilson interval, mean steps to success over the successful
-    episodes, and the final object-to-target distance, over per-episode results."""
+    episodes, the final object-to-target distance and, where the rows say, which object each
+    episode lifted (named, other, nothing) and the fingertips' median closest approach to each
+    object, over per-episode results."""
     n, k = len(rows), sum(r["success"] for r in rows)
     lo, hi = wilson_interval(k, n)
     steps = [r["steps_to_success"] for r in rows if r["success"] and r["steps_to_success"] is not None]
@@ -40,6 +42,11 @@ def summarize(rows: list[dict]) -> dict:
         "final_distance_m": {"mean": round(float(dist.mean()), 4), "median": round(float(np.median(dist)), 4)}
         if n else None,
     }
+    if rows and "outcome" in rows[0]:  # the grounding evaluation: which object was lifted, and how near each came
+        out["outcomes"] = {k: sum(r["outcome"] == k for r in rows) for k in ("named", "other", "nothing")}
+        closest = np.array([r["closest_m"] for r in rows], float)
+        out["closest_m_median"] = {name: round(float(np.median(closest[:, j])), 4)
+                                   for j, name in enumerate(("named", "other")[:closest.shape[1]])}
     if rows and "recorded_success" in rows[0]:
         mismatch = [r["source_id"] for r in rows if r["success"] != r["recorded_success"]]
         out["recorded_successes"] = sum(r["recorded_success"] for r in rows)
