@@ -144,6 +144,33 @@ stages:
       - dvclive/${item.dataset}/end_to_end:
           cache: false
 
+  train_spatial:
+    # the spatial variant: the frozen backbone's mid-level maps, keypoints, the state (sim and real)
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/train_spatial.py ${item.dataset}
+    deps:
+      - stages/train_spatial.py
+      - src/dmlram/__init__.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/features
+      - src/dmlram/models
+      - data/raw/${item.dataset}
+      - data/windows/${item.dataset}
+      - data/language/${item.dataset}
+    params:
+      - seed
+      - seeds
+      - spatial
+      - image.backbone
+      - image.weights
+      - language.encoder
+    outs:
+      - data/spatial/${item.dataset}
+      - dvclive/${item.dataset}/spatial:
+          cache: false
+
   train_state:
     matrix:
       dataset: ${datasets}
@@ -276,6 +303,7 @@ stages:
       - data/end_to_end
       - data/language
       - data/privileged
+      - data/spatial
       # the closed loop's results, for tables.md's closed-loop table (rollout@D writes them)
       - metrics/rollouts
     params:
@@ -425,6 +453,8 @@ stages:
       # the headline with language: the late-language fusion and whether it was fitted
       - data/strategies/${item.dataset}
       - data/language/${item.dataset}
+      # the spatial variant (and its language twin)
+      - data/spatial/${item.dataset}
     params:
       - data.${item.dataset}
       - rollout

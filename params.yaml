@@ -152,6 +152,17 @@ end_to_end:                     # the end-to-end baseline: a CNN over the 3 fram
   patience: 10
   batch_size: 64
 
+spatial:                        # the spatial variant of the image model (models/spatial.py): where in the frame things are
+  backbone: null                # whose frozen mid-level maps (null: image.backbone; any of the registry's, e.g. resnet)
+  keypoints: 32                 # the 1x1 convolution's channels, each read by the spatial softmax as an x, y
+  hidden: 64
+  dropout: 0.1
+  lr: 0.001
+  weight_decay: 0.0001
+  epochs: 200
+  patience: 15
+  batch_size: 128
+
 evaluate:
   bootstrap: 1000               # two-level resamples (test episodes, then seeds) for the 95% intervals
 

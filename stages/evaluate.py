@@ -54,6 +54,8 @@ def main() -> None:
         b = params.image.backbone  # the strategies are fitted for the headline pair only (fuse_strategies)
         language_skipped = not_run_reason(layout.language_dir(d))
         fits = layout.strategy_fits(params.fusion.compare, params.language.encoder, language=language_skipped is None)
+        spatial = [layout.SPATIAL] + ([layout.SPATIAL_LANGUAGE] if language_skipped is None else [])  # train_spatial's
+        preds[layout.SPATIAL] = {n: preds_on_test(layout.preds_path(d, n), windows, seeds)[0] for n in spatial}
         preds["strategies"] = {b: {name: preds_on_test(layout.strategies_dir(d, b) / layout.strategy_file(name), windows, seeds)[0]
                                    for name, _, _ in fits}}
         if not_run_reason(layout.privileged_dir(d)) is None:  # the privileged control: sim datasets only

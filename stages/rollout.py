@@ -1,6 +1,7 @@
 """rollout@D: closed-loop rollouts of the headline and its image model alone (and the end-to-end
 baseline where end_to_end.enabled, and the headline with language where the language models were
-fitted, with its blind control, and the end-to-end baseline with language where both: each
+fitted, with its blind control, the spatial variant and, where the instructions vary, its language
+twin with its blind control, and the end-to-end baseline with language where both: each
 episode's instruction given before its first step) from the same
 initial conditions as rollout_baselines@D, paired with the baselines' results (McNemar):
 metrics/rollouts/<D>.json and plots/<D>/rollouts.png (for a non-sim dataset both say that
@@ -15,6 +16,9 @@ from dmlram.analysis.rollout.closed_loop import (
     END_TO_END,
     END_TO_END_LANGUAGE,
     LEARNED,
+    SPATIAL,
+    SPATIAL_BLIND,
+    SPATIAL_LANGUAGE,
     WITH_LANGUAGE,
     initial_conditions,
     run_sets,
@@ -53,13 +57,14 @@ def main() -> None:
     varies = not_run_reason(layout.language_dir(d)) is None  # the instructions tell episodes apart
     e2e = params.end_to_end.enabled
     language = varies and "late_language" in params.fusion.compare
-    names = (LEARNED + ((END_TO_END,) if e2e else ()) + ((WITH_LANGUAGE, BLIND) if language else ())
-             + ((END_TO_END_LANGUAGE,) if e2e and varies else ()))
+    names = (LEARNED + (SPATIAL,) + ((END_TO_END,) if e2e else ()) + ((WITH_LANGUAGE, BLIND) if language else ())
+             + ((SPATIAL_LANGUAGE, SPATIAL_BLIND) if varies else ()) + ((END_TO_END_LANGUAGE,) if e2e and varies else ()))
     b = params.image.backbone
     policies = load_policies(layout.headline_dir(d), names,
                              {n: layout.model_path(d, n) for n in (END_TO_END, END_TO_END_LANGUAGE)},
                              layout.strategies_dir(d, b) / layout.strategy_file("late_language", layout.NETWORK_SUFFIX),
-                             layout.language_dir(d), scene=cfg.scene)  # the instructions' embeddings looked up: no text encoder loaded
+                             layout.language_dir(d), scene=cfg.scene,  # the instructions' embeddings looked up: no text encoder loaded
+                             spatial_models={n: layout.model_path(d, n) for n in (SPATIAL, SPATIAL_LANGUAGE)})
     rows, film, seconds = run_sets(cfg, conditions, policies)
     same_conditions(baselines, rows)
     # every set the baselines ran (the swapped one may hold only theirs), with this stage's policies beside them

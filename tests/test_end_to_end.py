@@ -53,3 +53,57 @@ def test_resize_keeps_uint8_channels_first():
     rgb = np.full((32, 32, 3), 200, np.uint8)
     out = resize_frames([rgb, rgb], 16)
     assert out.shape == (2, 3, 16, 16) and out.dtype == np.uint8 and (out == 200).all()
+
+
+def _two_blobs(n: int, size: int, rng):
+    """Frames holding a red and a green square at random columns, an instruction naming one
+    (one-hot: red, green), and the named square's column as the target."""
+    frames = np.zeros((n, 9, size, size), np.uint8)
+    cols = rng.integers(0, size - 4, (n, 2))
+    named = rng.integers(0, 2, n)
+    for i, (red, green) in enumerate(cols):
+        frames[i, 0::3, 2:6, red:red + 4] = 255  # the red channel of each of the 3 frames
+        frames[i, 1::3, 10:14, green:green + 4] = 255
+    text = np.eye(2, dtype=np.float32)[named]
+    target = cols[np.arange(n), named].astype(np.float32)
+    return frames, text, ((target - target.mean()) / target.std())[:, None]
+
+
+def _fit_blobs(text_dim: int) -> float:
+    torch.manual_seed(0)
+    frames, text, target = _two_blobs(512, 16, np.random.default_rng(0))
+    net = EndToEndNet(image_size=16, state_dim=2, action_dim=1, channels=[8, 8], hidden=32, dropout=0.0, shift=0,
+                      text_dim=text_dim)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    x, s, y = torch.from_numpy(frames), torch.zeros(len(frames), 2), torch.from_numpy(target)
+    t = torch.from_numpy(text) if text_dim else None
+    for _ in range(300):
+        opt.zero_grad()
+        loss = torch.nn.functional.mse_loss(net(x, s, t), y)
+        loss.backward()
+        opt.step()
+    return loss.item()
+
+
+def test_the_instruction_picks_which_of_two_blobs_the_net_points_at():
+    """Two blobs, the instruction names one, the target is where the named one is: the net with
+    FiLM on its maps learns it; the same net without the instruction cannot (it can only guess
+    between the two, about half the target's variance left at best)."""
+    with_language, without = _fit_blobs(2), _fit_blobs(0)
+    assert with_language < 0.15 and without > 0.35, (with_language, without)
+
+
+def test_the_film_shift_acts_on_the_keypoints():
+    """FiLM's shift comes before the ReLU: with the scale at zero, two shifts move the keypoints
+    (a shift after the nonlinearity adds a constant a spatial softmax ignores)."""
+    torch.manual_seed(0)
+    net = EndToEndNet(image_size=16, state_dim=2, action_dim=1, channels=[4, 4], hidden=8, dropout=0.0, shift=0,
+                      text_dim=2).eval()
+    with torch.no_grad():
+        net.film.weight.zero_()
+        net.film.bias.zero_()
+        net.film.weight[4:, 0] = -3.0  # text (1, 0): every channel shifted down by 3; (0, 1): no shift
+    frames = torch.from_numpy(_two_blobs(2, 16, np.random.default_rng(1))[0])
+    a = net.keypoints_of(frames, torch.tensor([[1.0, 0.0]] * 2))
+    b = net.keypoints_of(frames, torch.tensor([[0.0, 1.0]] * 2))
+    assert not torch.allclose(a, b, atol=1e-4)

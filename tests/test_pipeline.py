@@ -121,6 +121,9 @@ def test_repro_writes_every_output(project):
         assert m["weights"] == {"resnet": "random", "vit": "random"}
         # the privileged control beside them, with the headline minus it, and said to be privileged
         assert set(m["privileged"]) == {"privileged"} and m["headline"]["vs_privileged"]["model"] == "privileged"
+        # the spatial variant and its language twin, each with its comparison
+        assert set(m["spatial"]) == {"spatial", "spatial_language"} and m["headline"]["vs_spatial"]["model"] == "spatial"
+        assert m["language"]["spatial_language"]["without"] == "spatial"
         assert "### The privileged control (sim only: not a competitor)" in (repo / "metrics/tables.md").read_text()
         for fig in ("fig2_image_models", "fig3_state_models", "fig4_fusion_models", "headline_pred_vs_actual"):
             assert (repo / "plots" / d / f"{fig}.png").stat().st_size > 1000
@@ -128,7 +131,7 @@ def test_repro_writes_every_output(project):
         # curves: one dvclive custom plot per trained model, nothing else in its folder
         curves = sorted(str(f.relative_to(repo / "dvclive" / d)) for f in (repo / "dvclive" / d).rglob("*") if f.is_file())
         models = ["end_to_end/end_to_end", "end_to_end/end_to_end_language", "fusion/fusion-resnet+rf", "fusion/fusion-vit+rf",
-                  "image/image-resnet", "image/image-vit"] + [
+                  "image/image-resnet", "image/image-vit", "spatial/spatial", "spatial/spatial_language"] + [
             f"strategies/resnet/{s}" for s in ("early", "hybrid", "stack_state", "late_language", "late_language_random",
                                                "early_language", "early_language_random")]  # the headline backbone's only
         assert curves == sorted(f"{m}/plots/custom/loss.json" for m in models)
@@ -339,7 +342,9 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
     recorded = {e["source_id"]: e["success"] for e in meta["episode_info"] if e["episode"] in test_eps}
     assert set(out) == {"scripted", "scripted_nearer", "privileged", "headline", "image_only", "state_only", "mean_action",
-                        "end_to_end", "headline_language", "headline_language_blind", "end_to_end_language"}
+                        "spatial", "end_to_end", "headline_language", "headline_language_blind", "spatial_language",
+                        "spatial_language_blind", "end_to_end_language"}
+    assert set(out["spatial_language"]["paired"]) == {"vs_spatial_language_blind", "vs_spatial"}
     assert set(out["end_to_end_language"]["paired"]) == {"vs_end_to_end"}  # with minus without language, paired
     assert set(out["headline_language"]["paired"]) == {"vs_headline_language_blind"}  # and against its blind control
     assert set(out["privileged"]["paired"]) == {"vs_headline"}
@@ -348,7 +353,7 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
         assert sum(block["outcomes"].values()) == block["episodes"] and block["outcomes"]["named"] == block["successes"]
         assert all(len(r["closest_m"]) == 2 and len(r["other_lift_m"]) == 1 for r in block["per_episode"]), name
     swapped = result["fresh_swapped"]
-    assert set(swapped) == {"scripted", "privileged", "headline_language", "end_to_end_language"}
+    assert set(swapped) == {"scripted", "privileged", "headline_language", "spatial_language", "end_to_end_language"}
     assert all(block["swap"]["conditions"] == len(block["per_episode"]) for block in swapped.values())
     flipped = {r["source_id"]: r["instruction"] for r in swapped["scripted"]["per_episode"]}
     assert all(flipped[r["source_id"]] != r["instruction"] for r in result["fresh_conditions"]["scripted"]["per_episode"])
@@ -366,7 +371,8 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert {r["source_id"]: r["success"] for r in out["scripted"]["per_episode"]} == recorded
     assert all(r["steps"] == 12 for r in out["headline"]["per_episode"])  # a learned policy plays the budget
     paired = out["headline"]["paired"]  # McNemar on the same initial conditions
-    assert set(paired) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language", "vs_end_to_end_language"}
+    assert set(paired) == {"vs_state_only", "vs_image_only", "vs_spatial", "vs_end_to_end", "vs_headline_language",
+                           "vs_end_to_end_language"}
     assert all(c["episodes"] == len(test_eps) for c in paired.values())
     # fresh conditions: rollout.fresh_conditions of them, none a fetched episode's, the same for every policy
     fresh = result["fresh_conditions"]
@@ -375,8 +381,8 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert len(ids) == n_fresh > 0 and not set(ids) & {e["source_id"] for e in meta["episode_info"]}
     assert all([r["source_id"] for r in block["per_episode"]] == ids for block in fresh.values())
     assert "reproduces_recorded" not in fresh["scripted"]
-    assert set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only", "vs_end_to_end", "vs_headline_language",
-                                                "vs_end_to_end_language"}
+    assert set(fresh["headline"]["paired"]) == {"vs_state_only", "vs_image_only", "vs_spatial", "vs_end_to_end",
+                                                "vs_headline_language", "vs_end_to_end_language"}
     assert (repo / "plots/tiny/rollouts.png").stat().st_size > 5000
     # the baselines (scripted, mean action, state model alone) in a stage of their own, which a
     # headline backbone change leaves alone

@@ -60,10 +60,9 @@ TRACEBACK_DIR = "logs"  # beside params.yaml; git ignores it
 def keep_traceback(exc: BaseException) -> str:
     """Write exc's traceback to logs/<stage>-<UTC time>.txt; returns its path (or, where that
     folder cannot be written, says so)."""
+    import re
     import time
     from pathlib import Path
-
-    import re
 
     stage = re.sub(r"[^\w@.+-]", "_", timing.stage_name())  # one file name whatever the arguments hold
     path = Path(TRACEBACK_DIR) / f"{stage}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{os.getpid()}.txt"

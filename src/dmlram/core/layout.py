@@ -115,15 +115,28 @@ def privileged_dir(dataset: str) -> Path:
 
 
 PRIVILEGED = "privileged"  # the privileged control's model id
+SPATIAL = "spatial"  # the spatial variant of the image model (dmlram.models.spatial)
+SPATIAL_LANGUAGE = "spatial_language"  # its language-conditioned twin, where the instructions vary
+
+
+def spatial_dir(dataset: str) -> Path:
+    """The spatial models of a dataset (train_spatial@D): spatial.parquet (predictions) and
+    spatial.safetensors (replicate 0), likewise spatial_language.* where the instructions vary,
+    or only NOT_RUN_FILE for a recorded dataset whose frames are not square."""
+    return DATA / "spatial" / dataset
 
 NOT_RUN_FILE = "not_run.json"  # what a stage whose model is switched off writes instead (why, and how to turn it on)
 
 # the models whose stage writes all of a dataset's models of that kind into one folder
-_ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir, END_TO_END: end_to_end_dir, PRIVILEGED: privileged_dir}
+_ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir, END_TO_END: end_to_end_dir, PRIVILEGED: privileged_dir,
+                       SPATIAL: spatial_dir}
 
 
 def _kind(model: str) -> str:
-    return END_TO_END if model.startswith(END_TO_END) else model.split("-", 1)[0]
+    for kind in (END_TO_END, SPATIAL):  # a model and its language twin
+        if model.startswith(kind):
+            return kind
+    return model.split("-", 1)[0]
 
 
 def preds_path(dataset: str, model: str) -> Path:

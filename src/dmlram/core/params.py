@@ -261,6 +261,14 @@ class EndToEndParams(TrainingParams):
     shift: Annotated[int, Field(ge=0)]  # random-shift augmentation, pixels
 
 
+class SpatialParams(TrainingParams):
+    # the spatial variant of the image model (dmlram.models.spatial): the frozen backbone's
+    # mid-level maps through a 1x1 convolution and a spatial softmax
+    backbone: Optional[Backbone]  # whose maps (null: image.backbone, the headline's)
+    keypoints: PosInt
+    hidden: PosInt
+
+
 class EvaluateParams(_Strict):
     bootstrap: PosInt
     # no `ci`: every interval is 95% (the metric keys say ci95, and each test is at the 5% level
@@ -286,8 +294,14 @@ class Params(_Strict):
     fusion: FusionParams
     end_to_end: EndToEndParams
     language: LanguageParams
+    spatial: SpatialParams
     evaluate: EvaluateParams
     rollout: RolloutParams
+
+    @property
+    def spatial_backbone(self) -> str:
+        """Whose maps the spatial variant reads: spatial.backbone, or the headline's."""
+        return self.spatial.backbone or self.image.backbone
 
     @model_validator(mode="after")
     def _check(self):
@@ -298,6 +312,10 @@ class Params(_Strict):
                 raise ValueError(f"data.{name}: dataset names may hold only letters, digits and _")
         for name in self.datasets:
             _member("datasets", name, list(entries), "the entries under data")
+        arch = backbone_architecture(self.spatial_backbone)[0]
+        if isinstance(self.image.weights, dict) and arch not in self.image.weights:
+            raise ValueError(f"image.weights: has no entry for {arch} (spatial.backbone {self.spatial_backbone} reads its maps); "
+                             f"add `{arch}: imagenet` or `{arch}: random`")
         return self
 
     def dataset(self, name: str) -> SimData | RldsData:

@@ -17,6 +17,14 @@ def damaged(path, what: str, exc: BaseException, writer: str) -> ContractError:
     return ContractError(f"{path}: damaged, not {what} ({type(exc).__name__}: {first}); {RESTORE} ({writer} writes it)")
 
 
+def file_sha256(path) -> str:
+    """The sha256 of a file's bytes, read in blocks."""
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
 def read_json(path, writer: str):
     """A JSON file this project wrote; `writer`: the stage that writes it, for the error."""
     try:

@@ -4,7 +4,6 @@ torch nor the models."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from importlib import metadata
@@ -13,6 +12,7 @@ from pathlib import Path
 from dmlram.core import layout
 from dmlram.core.atomic import atomic_path
 from dmlram.core.errors import ContractError
+from dmlram.core.readers import file_sha256
 
 MANIFEST = layout.POLICY_MANIFEST
 # 2: safetensors networks and a skops state model (1, before: torch .pt files and a pickled model)
@@ -24,9 +24,7 @@ MODEL_KEYS = ("image_head", "state_model", "fusion")
 VERSIONED = ("torch", "safetensors", "scikit-learn", "skops")  # the libraries the folder's files need
 
 
-def sha256(path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
+sha256 = file_sha256  # what the manifest records of each file
 
 
 def write_folder(folder, write_model, norm: dict, manifest: dict) -> dict:

@@ -17,7 +17,10 @@ KNN_CHOICES = (1, 2, 5, 10, 20, 50)
 STACKER = "stack_state"  # the late fusion without its image input (dmlram.models.fusion)
 END_TO_END = layout.END_TO_END  # the end-to-end baseline from pixels (dmlram.models.end_to_end), when it ran
 PRIVILEGED = layout.PRIVILEGED  # the privileged control (sim only: dmlram.models.privileged)
-GROUPS = ("image", "state", "fusion", "baseline", END_TO_END, PRIVILEGED)
+SPATIAL = layout.SPATIAL  # the spatial variant of the image model (dmlram.models.spatial)
+GROUPS = ("image", "state", "fusion", "baseline", END_TO_END, PRIVILEGED, SPATIAL)
+# models with a language twin outside the fusion strategies: (with language, without)
+LANGUAGE_TWINS = {END_TO_END: (layout.END_TO_END_LANGUAGE, END_TO_END), SPATIAL: (layout.SPATIAL_LANGUAGE, SPATIAL)}
 
 
 def paper_counterpart(meta: dict) -> str:
@@ -140,7 +143,9 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
     if "strategies" in scored:  # what language buys, and whether the text encoder's pre-training matters
         result["language"] = ({"skipped": language_skipped} if language_skipped else
                               language_ablation(scored["strategies"].get(b, {}), scored["fusion"][pair], draws, ci,
-                                                end_to_end=scored.get(END_TO_END, {})))
+                                                twins={g: scored.get(g, {}) for g in LANGUAGE_TWINS}))
+    if SPATIAL in scored:  # does reading where things are (keypoints on mid-level maps) beat the pooled embedding?
+        result["headline"]["vs_spatial"] = {"model": SPATIAL, **paired(head, scored[SPATIAL][SPATIAL], draws, ci)}
     if PRIVILEGED in scored:  # what perception costs: the headline against a head told where the object is
         result["headline"]["vs_privileged"] = {"model": PRIVILEGED, **paired(head, scored[PRIVILEGED][PRIVILEGED], draws, ci)}
     if END_TO_END in scored:  # does the frozen-feature late fusion beat a policy trained from pixels?
@@ -151,16 +156,18 @@ def evaluate_dataset(windows, preds: dict[str, dict], *, weights: dict, headline
     return result
 
 
-def language_ablation(strategies: dict[str, Scored], late: Scored, draws, ci, end_to_end: dict | None = None) -> dict:
+def language_ablation(strategies: dict[str, Scored], late: Scored, draws, ci, twins: dict | None = None) -> dict:
     """For each language strategy L fitted (late_language, early_language): its test MSE, L minus
     the same strategy without the instruction (late, early), and L minus L fitted on the text
-    encoder's random twin's embeddings (L_random), paired, with two-level intervals; and, where
-    the end-to-end baselines ran, end_to_end_language minus end_to_end."""
+    encoder's random twin's embeddings (L_random), paired, with two-level intervals; and for the
+    other models with a language twin (`twins`: {group: {model: scored}} of LANGUAGE_TWINS' groups,
+    the spatial variant and the end-to-end baseline where they ran), the twin minus the model."""
     out = {}
-    e2e = end_to_end or {}
-    if layout.END_TO_END_LANGUAGE in e2e and END_TO_END in e2e:
-        out[layout.END_TO_END_LANGUAGE] = {"mse": float(e2e[layout.END_TO_END_LANGUAGE].mse), "without": END_TO_END,
-                                           "minus_without": paired(e2e[layout.END_TO_END_LANGUAGE], e2e[END_TO_END], draws, ci)}
+    for group, (with_language, without) in LANGUAGE_TWINS.items():
+        scored = (twins or {}).get(group, {})
+        if with_language in scored and without in scored:
+            out[with_language] = {"mse": float(scored[with_language].mse), "without": without,
+                                  "minus_without": paired(scored[with_language], scored[without], draws, ci)}
     for name in LANGUAGE_STRATEGIES:
         if name not in strategies:
             continue
@@ -218,11 +225,11 @@ def pretraining_ablation(scored: dict[str, dict[str, Scored]], draws, ci, *, reg
     return out
 
 
-def _best(models: dict, prefix: str = "") -> dict:
+def _best(models: dict) -> dict:
     """The model of lowest test MSE: a pick on the rows that score it, so its number is optimistic
     (README and the tables say "picked on test"); the headline is fixed in params beforehand."""
     name = min(models, key=lambda m: models[m]["mse"])
-    return {"name": f"{prefix}{name}", "mse": models[name]["mse"]}
+    return {"name": name, "mse": models[name]["mse"]}
 
 
 def compact_summary(result: dict) -> dict:
@@ -252,7 +259,9 @@ def compact_summary(result: dict) -> dict:
         "headline_vs_input": diff(h["vs_best_input"], "model"),
         **({"headline_vs_stack_state": diff(h["vs_stacker"])} if "vs_stacker" in h else {}),
         **({"headline_vs_end_to_end": diff(h["vs_end_to_end"])} if "vs_end_to_end" in h else {}),
-        **({"language_minus_without": {name: diff(r["minus_without"]) for name, r in language.items() if r.get("minus_without")}}
+        # the fusion strategies' and the end-to-end baseline's (the spatial twin's is in metrics.json and the tables)
+        **({"language_minus_without": {name: diff(r["minus_without"]) for name, r in language.items()
+                                       if r.get("minus_without") and not name.startswith(SPATIAL)}}
            if language and "skipped" not in language else {}),
     }
 
@@ -321,6 +330,7 @@ def tables_markdown(metrics: dict, counterparts: dict[str, str], paper: dict, ro
             lines.append("")
         lines += headline_markdown(result)
         lines += end_to_end_markdown(result)
+        lines += spatial_markdown(result)
         lines += privileged_markdown(result)
         lines += decision_markdown(result)
         if rollouts is not None:
@@ -371,6 +381,22 @@ def end_to_end_markdown(result: dict) -> list[str]:
         c = result["headline"][f"vs_{name}"]
         lines.append(f"| {name} | {_fmt(m['mse'])} | {_ci(m['ci95']['mse'])} | {_fmt(m['seeds']['mse_sd'])} | "
                      f"{_fmt(c['mse_difference'])} | {_ci(c['ci95'])} | {_fmt(c['detectable_80'])} |")
+    return lines + [""]
+
+
+def spatial_markdown(result: dict) -> list[str]:
+    """The spatial variant's rows: keypoints on the frozen backbone's mid-level maps."""
+    if SPATIAL not in result:
+        return []
+    lines = ["### The spatial variant (keypoints on the frozen backbone's maps)", "",
+             "The frozen backbone's mid-level map of each frame (spatial.backbone; models/spatial.py) through a learned",
+             "1x1 convolution and a spatial softmax, with the state features; spatial_language: FiLM from the",
+             "instruction on the keypoint maps. Headline minus it: positive means the spatial variant is better.", "",
+             "| model | MSE | 95% CI | seed SD | headline minus it | 95% CI |", "|---|---|---|---|---|---|"]
+    for name, m in result[SPATIAL].items():
+        c = result["headline"]["vs_spatial"] if name == SPATIAL else None
+        lines.append(f"| {name} | {_fmt(m['mse'])} | {_ci(m['ci95']['mse'])} | {_fmt(m['seeds']['mse_sd'])} | "
+                     + (f"{_fmt(c['mse_difference'])} | {_ci(c['ci95'])} |" if c else "- | - |"))
     return lines + [""]
 
 

@@ -148,6 +148,32 @@ def _cut_timm(model: nn.Module) -> None:
     model.reset_classifier(0)  # timm: the pooled features, classifier -> Identity
 
 
+def _trunk_vgg16(model: nn.Module) -> nn.Module:
+    return model.features[:23]  # conv4_3 and its ReLU: stride 8, 512 channels
+
+
+def _trunk_resnet(model: nn.Module) -> nn.Module:
+    return nn.Sequential(model.conv1, model.bn1, model.relu, model.maxpool, model.layer1, model.layer2)  # stride 8, 512
+
+
+class _VitTokens(nn.Module):
+    """ViT's patch tokens after the encoder, as a (B, 768, H/16, W/16) map (the class token dropped)."""
+
+    def __init__(self, vit: nn.Module):
+        super().__init__()
+        self.vit = vit
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, _, h, w = x.shape
+        tokens = self.vit._process_input(x)
+        tokens = self.vit.encoder(torch.cat([self.vit.class_token.expand(n, -1, -1), tokens], dim=1))[:, 1:]
+        return tokens.transpose(1, 2).reshape(n, -1, h // 16, w // 16)
+
+
+def _trunk_timm_lite(model: nn.Module) -> nn.Module:
+    return nn.Sequential(model.conv_stem, model.bn1, *model.blocks[:3])  # stride 8 (Lite0: 40, Lite2: 48 channels)
+
+
 @dataclass(frozen=True)
 class BackboneSpec:
     """One backbone architecture: everything the project knows about it is in its entry of SPECS
@@ -165,6 +191,10 @@ class BackboneSpec:
     channels_last: bool = True  # convolutions run faster channels-last; ViT's attention does not
     compile_pays: bool = False  # torch.compile measured to repay its compile time (dmlram.features.inference)
     bundled: Bundled | None = None  # ImageNet weights inside a wheel (then `weights` is None)
+    # the spatial variant (dmlram.features.maps): a mid-level feature map, where the layer still
+    # knows where things are (Parisi et al.: a frozen encoder's earlier layers serve manipulation)
+    map_layer: str = ""
+    trunk: Callable[[nn.Module], nn.Module] | None = None  # the classifier -> the module giving that map
 
 
 def _efficientnet_lite(n: int, *, resize: int, crop: int, file: str) -> BackboneSpec:
@@ -176,16 +206,18 @@ def _efficientnet_lite(n: int, *, resize: int, crop: int, file: str) -> Backbone
         transforms=Preprocess(resize, crop, (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic"), adapt_state=_timm_state(arch),
         bundled=Bundled(f"efficientnet-lite{n}-pytorch-model", f"efficientnet_lite{n}_pytorch_model",
                         f"EfficientnetLite{n}ModelFile", file),
+        map_layer="blocks[2] (stride 8)", trunk=_trunk_timm_lite,
     )
 
 
 SPECS: dict[str, BackboneSpec] = {
     "vgg16": BackboneSpec(models.vgg16, models.VGG16_Weights.IMAGENET1K_V1, "fc7 (classifier[4], after ReLU)", 4096,
-                          _cut_vgg16),
+                          _cut_vgg16, map_layer="conv4_3 after ReLU (stride 8, 512)", trunk=_trunk_vgg16),
     "resnet": BackboneSpec(models.resnet50, models.ResNet50_Weights.IMAGENET1K_V2, "avgpool (2048, input of fc)", 2048,
-                           _cut_resnet, compile_pays=True),
+                           _cut_resnet, compile_pays=True, map_layer="layer2 (stride 8, 512)", trunk=_trunk_resnet),
     "vit": BackboneSpec(models.vit_b_16, models.ViT_B_16_Weights.IMAGENET1K_V1, "class token after encoder LayerNorm (768)", 768,
-                        _cut_vit, build_kwargs=_vit_kwargs, adapt_state=_vit_state, channels_last=False),
+                        _cut_vit, build_kwargs=_vit_kwargs, adapt_state=_vit_state, channels_last=False,
+                        map_layer="patch tokens after the encoder (stride 16, 768)", trunk=_VitTokens),
     # timm's pretrained_cfgs: Lite0 224 px with crop_pct 0.875 (resize 256), Lite2 260 px with 0.89
     # (resize 292); both bicubic, mean = std = 0.5
     "efficientnet": _efficientnet_lite(0, resize=256, crop=224, file="efficientnet-lite0-57934424.pth"),

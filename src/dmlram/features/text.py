@@ -29,6 +29,7 @@ import numpy as np
 from dmlram.core.errors import ContractError
 from dmlram.core.params import TEXT_ENCODERS as PARAMS_TEXT_ENCODERS
 from dmlram.core.params import TEXT_RANDOM_SUFFIX as RANDOM_SUFFIX
+from dmlram.core.readers import file_sha256
 
 
 @dataclass(frozen=True)
@@ -67,21 +68,13 @@ def encoder_spec(name: str) -> tuple[TextEncoderSpec, bool]:
     return TEXT_ENCODERS[base], random
 
 
-def _sha256(stream) -> str:
-    h = hashlib.sha256()
-    for block in iter(lambda: stream.read(1 << 20), b""):
-        h.update(block)
-    return h.hexdigest()
-
-
 def tree_digest(files: dict[str, bytes | Path]) -> str:
     """sha256 of "name sha256" lines, in name order, of a model's files (bytes, or paths to read)."""
     lines = []
     for name in sorted(files):
         content = files[name]
         if isinstance(content, Path):
-            with open(content, "rb") as f:
-                digest = _sha256(f)
+            digest = file_sha256(content)
         else:
             digest = hashlib.sha256(content).hexdigest()
         lines.append(f"{name} {digest}")

@@ -91,8 +91,10 @@ def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
 class EndToEndNet(SavedModule):
     """With `text_dim` > 0, conditioned on the instruction's embedding as language-conditioned
     behaviour cloning does (BC-Z, RT-1): FiLM on the last feature maps (a per-channel scale and
-    shift computed from the instruction, before the keypoints, so that the instruction can pick
-    which object's keypoints to read), and its projection beside the state in the head."""
+    shift computed from the instruction, applied before the last ReLU and the keypoints, so that
+    the instruction can switch off where a channel fires and pick which object's keypoints to
+    read: a shift after the nonlinearity would add a constant to a channel, which a spatial
+    softmax ignores), and its projection beside the state in the head."""
 
     def __init__(self, *, image_size: int, state_dim: int, action_dim: int, channels: list[int], hidden: int,
                  dropout: float, shift: int, text_dim: int = 0):
@@ -106,7 +108,7 @@ class EndToEndNet(SavedModule):
             layers += [nn.Conv2d(width, c, 5 if i == 0 else 3, stride=2 if i == 0 else 1, padding=2 if i == 0 else 1),
                        nn.ReLU()]
             width = c
-        self.conv = nn.Sequential(*layers)
+        self.conv = nn.Sequential(*layers[:-1])  # the last ReLU comes after FiLM (`keypoints_of`)
         self.keypoints = SpatialSoftmax()
         self.state = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU())
         self.film = nn.Linear(text_dim, 2 * width) if text_dim else None
@@ -117,16 +119,19 @@ class EndToEndNet(SavedModule):
     def forward(self, pixels: torch.Tensor, state: torch.Tensor, text: torch.Tensor | None = None) -> torch.Tensor:
         """pixels: (B, FRAMES * 3, S, S) uint8 or float in [0, 255]; state: (B, state_dim);
         text: (B, text_dim) the instruction's embedding, for a net built with text_dim."""
+        parts = [self.state(state)] + ([self.text(text)] if self.film is not None else [])
+        return self.head(torch.cat([self.keypoints_of(pixels, text), *parts], dim=1))
+
+    def keypoints_of(self, pixels: torch.Tensor, text: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 2C): the last maps' keypoints, FiLM-conditioned on `text` where the net reads one."""
         x = pixels.float() / 127.5 - 1.0
         if self.training and self.shift:
             x = random_shift(x, self.shift)
         maps = self.conv(x)
-        parts = [self.state(state)]
         if self.film is not None:
             scale, offset = self.film(text).chunk(2, dim=1)
             maps = maps * (1 + scale[:, :, None, None]) + offset[:, :, None, None]
-            parts.append(self.text(text))
-        return self.head(torch.cat([self.keypoints(maps), *parts], dim=1))
+        return self.keypoints(torch.relu(maps))
 
 
 class EndToEndModel:

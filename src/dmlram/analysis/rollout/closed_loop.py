@@ -113,6 +113,9 @@ NOTES = {
     "privileged": ("PRIVILEGED control: the headline's state regressor given the true start pose of the named object and "
                    "the place target (sim only), no frames: what perception and grounding cost"),
     "headline_language_blind": "the headline with language given another episode's instruction (the blind control)",
+    "spatial": "the spatial variant: keypoints on the frozen backbone's mid-level maps, with the state",
+    "spatial_language": "the spatial variant with FiLM from the instruction on its keypoint maps",
+    "spatial_language_blind": "the spatial variant with language given another episode's instruction (the blind control)",
     "headline": "HeadlinePolicy: the fused image + state models",
     "image_only": "the headline's image head alone",
     "state_only": "the headline's state regressor alone",
@@ -123,8 +126,9 @@ NOTES = {
 }
 # the McNemar pairs of each set: the headline against every other learned policy, and each
 # language-conditioned policy against itself without language
-PAIRS = {"headline": ("state_only", "image_only", "end_to_end", "headline_language", "end_to_end_language"),
+PAIRS = {"headline": ("state_only", "image_only", "spatial", "end_to_end", "headline_language", "end_to_end_language"),
          "headline_language": ("headline_language_blind",),
+         "spatial_language": ("spatial_language_blind", "spatial"),
          "end_to_end_language": ("end_to_end",),
          "privileged": ("headline",)}
 SETS = {"test_episodes": "the initial conditions of the held-out test episodes (scripted: must reproduce fetch's "
@@ -134,7 +138,7 @@ SETS = {"test_episodes": "the initial conditions of the held-out test episodes (
         "fresh_swapped": "the fresh conditions' worlds with the other object named (the instruction swap): the "
                          "policies that read the instruction or the task"}
 # the policies the instruction swap runs: the ones that can tell which object is named
-SWAP_POLICIES = ("scripted", "privileged", "headline_language", "end_to_end_language")
+SWAP_POLICIES = ("scripted", "privileged", "headline_language", "spatial_language", "end_to_end_language")
 
 
 def summarize_set(dataset: str, cfg, results: dict) -> dict:
@@ -156,6 +160,8 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
 BASELINES = ("scripted", "mean_action", "state_only", "privileged")  # rollout_baselines@D: none reads the image backbone
 NEARER = "scripted_nearer"  # rollout_baselines@D too, where the scene has two objects (bridge)
 BLIND = "headline_language_blind"  # rollout@D beside the headline with language
+SPATIAL, SPATIAL_LANGUAGE = "spatial", "spatial_language"  # rollout@D too (the language twin where it was fitted)
+SPATIAL_BLIND = "spatial_language_blind"
 LEARNED = ("headline", "image_only")  # rollout@D, paired with the baselines' results
 END_TO_END = "end_to_end"  # rollout@D too, where the end-to-end baseline was trained (end_to_end.enabled)
 WITH_LANGUAGE = "headline_language"  # and where the language models were fitted (instructions that vary)

@@ -13,7 +13,10 @@ from dmlram.core.errors import ContractError
 from dmlram.data.contract import GRIPPER_THRESHOLD
 
 POLICIES = ("scripted", "scripted_nearer", "privileged", "headline", "image_only", "state_only", "mean_action",
-            "end_to_end", "headline_language", "headline_language_blind", "end_to_end_language")
+            "spatial", "end_to_end", "headline_language", "headline_language_blind", "spatial_language",
+            "spatial_language_blind", "end_to_end_language")
+LANGUAGE_POLICIES = ("headline_language", "spatial_language")  # the ones with a blind control
+BLIND_SUFFIX = "_blind"
 SCRIPTED = {"scripted": "named", "scripted_nearer": "nearer"}  # the scene's own policies, and the object each takes
 
 
@@ -108,21 +111,29 @@ class ModelPolicy:
         return [to_command(a) for a in self.predict(which, rgbs, states, embedded)]
 
 
+def embed_with(embedder, rgbs):
+    """One backbone call over frames: the pooled embeddings of a backbone embedder
+    (`dmlram.deploy.policy.embed_frames`), or the maps of a `dmlram.features.maps.MapEmbedder`."""
+    if hasattr(embedder, "maps"):
+        return embedder.maps(rgbs)
+    from dmlram.deploy.policy import embed_frames
+
+    return embed_frames(embedder, rgbs)
+
+
 class Together:
     """Several batched policies, `episodes` episodes each, as one policy over
     len(policies) * episodes worlds stepped together (world j: policy j // episodes, episode
-    j % episodes), so that the backbone embeds every image policy's new frames in one call per
-    step: on a small CPU the call's fixed cost dominates, and a batch of 14 frames can cost less
-    than one of 7. (Batch composition can move bf16/fp32 rounding of an embedding; the run stays
-    deterministic for a fixed set of policies and episodes.)"""
+    j % episodes), so that each backbone embeds the new frames of every policy that reads it in
+    one call per step (the headline's pooled backbone, the spatial maps' trunk): on a small CPU
+    the call's fixed cost dominates, and a batch of 14 frames can cost less than one of 7.
+    (Batch composition can move bf16/fp32 rounding of an embedding; the run stays deterministic
+    for a fixed set of policies and episodes.)"""
 
     def __init__(self, policies: list, episodes: int):
-        embedders = {id(p.embedder) for p in policies if p.embedder is not None}
-        if len(embedders) > 1:
-            raise ValueError("policies stepped together must share one embedder")
         self.policies, self.n = policies, episodes
-        self.embedder = next((p.embedder for p in policies if p.embedder is not None), None)
-        self.needs_images = self.embedder is not None
+        self.embedders = list({id(p.embedder): p.embedder for p in policies if p.embedder is not None}.values())
+        self.needs_images = any(p.needs_images for p in policies)
 
     def reset(self, episodes: int | None = None) -> None:
         for policy in self.policies:
@@ -141,11 +152,12 @@ class Together:
                 policy.brief(task[k * self.n:(k + 1) * self.n])
 
     def __call__(self, which: list[int], rgbs, states) -> list:
-        from dmlram.deploy.policy import embed_frames
-
-        imaged = [pos for pos, j in enumerate(which) if self.policies[j // self.n].embedder is not None]
-        embedded = embed_frames(self.embedder, [rgbs[pos] for pos in imaged]) if imaged else None
-        row_of = {pos: row for row, pos in enumerate(imaged)}
+        embedded: dict = {}  # per embedder: (its frames' embeddings, the row of each position)
+        for embedder in self.embedders:
+            mine = [pos for pos, j in enumerate(which) if self.policies[j // self.n].embedder is embedder]
+            if mine:
+                embedded[id(embedder)] = (embed_with(embedder, [rgbs[pos] for pos in mine]),
+                                          {pos: row for row, pos in enumerate(mine)})
         out: list = [None] * len(which)
         for k, policy in enumerate(self.policies):
             mine = [pos for pos, j in enumerate(which) if j // self.n == k]
@@ -154,7 +166,8 @@ class Together:
             episodes = [which[pos] % self.n for pos in mine]
             kwargs = {}
             if policy.embedder is not None:
-                kwargs["embedded"] = embedded[[row_of[pos] for pos in mine]]
+                values, row_of = embedded[id(policy.embedder)]
+                kwargs["embedded"] = values[[row_of[pos] for pos in mine]]
             actions = policy(episodes, [rgbs[pos] for pos in mine], [states[pos] for pos in mine], **kwargs)
             for pos, action in zip(mine, actions):
                 out[pos] = action
@@ -194,25 +207,37 @@ class LanguageHeadlinePolicy:
         return self.headline.to_raw(z)
 
 
-class BlindLanguagePolicy(LanguageHeadlinePolicy):
-    """The blind control: the headline with language given, instead of its episode's instruction,
-    one drawn from every instruction the scene can give (`vocabulary`), seeded by the episode's
-    own instruction (the same whatever other episodes run beside it): the instructions shuffled
-    across episodes, so that they no longer say which object of the episode's own scene to take."""
+def blind_instruction(text: str, vocabulary: list[str]) -> str:
+    """The blind control's instruction for an episode: one of every instruction the scene can
+    give, drawn by a generator seeded with the episode's own instruction (so the same whichever
+    episodes are stepped beside it): the instructions shuffled across episodes."""
+    import zlib
 
-    def __init__(self, headline, net, encoder, vocabulary: list[str]):
-        super().__init__(headline, net, encoder)
-        self.vocabulary = list(vocabulary)
+    return vocabulary[np.random.default_rng(zlib.crc32(text.encode())).integers(len(vocabulary))]
+
+
+class Blind:
+    """The blind control of a policy that reads the instruction: the same policy, given
+    `blind_instruction` instead of its episode's own, so that the instruction no longer says
+    which object of the episode's scene to take."""
+
+    def __init__(self, inner, vocabulary: list[str]):
+        self.inner, self.vocabulary = inner, list(vocabulary)
+        self.needs_images, self.embedder = inner.needs_images, inner.embedder
+
+    def reset(self, episodes: int) -> None:
+        self.inner.reset(episodes)
 
     def instruct(self, instructions: list[str]) -> None:
-        import zlib
+        self.inner.instruct([blind_instruction(text, self.vocabulary) for text in instructions])
 
-        super().instruct([self.vocabulary[np.random.default_rng(zlib.crc32(text.encode())).integers(len(self.vocabulary))]
-                          for text in instructions])
+    def __call__(self, which: list[int], rgbs, states, **kwargs) -> list[np.ndarray]:
+        return self.inner(which, rgbs, states, **kwargs)
 
 
 def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None = None, language_model=None,
-                  language_dir=None, privileged_model=None, scene: str | None = None) -> dict:
+                  language_dir=None, privileged_model=None, scene: str | None = None,
+                  spatial_models: dict | None = None) -> dict:
     """{name: policy} for the learned and baseline policies among `names` (the scripted ones are
     None: the scene's own, `SCRIPTED`). A policy has `reset(episodes)`, `needs_images` and
     `(which, rgbs, states) -> [raw action]`, the batched form `run_lockstep` calls."""
@@ -220,63 +245,68 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
     if unknown:
         raise ValueError(f"unknown policies {unknown}; expected some of {POLICIES}")
     folder = Path(headline_dir)
-    out: dict = {}
-    loaded = None
-    for name in names:
+    shared: dict = {}  # the models every policy reads once: the headline's set, the spatial map embedder
+
+    def norm() -> dict:
+        path = folder / layout.NORM_FILE
+        if not path.is_file():
+            raise ContractError(f"{path}: not found; run `dvc repro` (the export stage writes it)")
+        return json.loads(path.read_text())
+
+    def make(name: str):
         if name in SCRIPTED:
-            out[name] = None
-        elif name == "privileged":
+            return None
+        if name.endswith(BLIND_SUFFIX):
+            from dmlram.sources.tasks import instruction_vocabulary
+
+            return Blind(make(name[:-len(BLIND_SUFFIX)]), instruction_vocabulary(scene))
+        if name == "privileged":
             from dmlram.deploy.policy import HeadlinePolicy
             from dmlram.models.state import load_estimator
 
             path = Path(privileged_model) if privileged_model else None
             if path is None or not path.is_file():
                 raise ContractError(f"{path}: not found; run `dvc repro` (train_privileged writes it)")
-            out[name] = PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(path))
-        elif name in ("end_to_end", "end_to_end_language"):
+            return PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(path))
+        if name in ("spatial", "spatial_language"):
+            from dmlram.models.spatial import SpatialPolicy
+
+            path = (spatial_models or {}).get(name)
+            if path is None or not Path(path).is_file():
+                raise ContractError(f"{path}: not found; run `dvc repro` (train_spatial writes it)")
+            policy = SpatialPolicy.from_files(path, norm(), language_dir, embedder=shared.get("maps"))
+            shared["maps"] = policy.embedder  # Together embeds every spatial policy's frames in one call per step
+            return ModelPolicy(policy)
+        if name in ("end_to_end", "end_to_end_language"):
             from dmlram.models.end_to_end import EndToEndPolicy
 
             path = (end_to_end_models or {}).get(name)
             if path is None or not Path(path).is_file():
                 raise ContractError(f"{path}: not found; run `dvc repro` with end_to_end.enabled: true")
-            norm = json.loads((folder / layout.NORM_FILE).read_text())
-            out[name] = ModelPolicy(EndToEndPolicy.from_files(path, norm, language_dir))
-        elif name == "mean_action":
-            norm = folder / layout.NORM_FILE
-            if not norm.is_file():
-                raise ContractError(f"{norm}: not found; run `dvc repro` (the export stage writes it)")
-            out[name] = MeanActionPolicy(json.loads(norm.read_text()))
-        else:
-            from dmlram.deploy.policy import HeadlinePolicy
+            return ModelPolicy(EndToEndPolicy.from_files(path, norm(), language_dir))
+        if name == "mean_action":
+            return MeanActionPolicy(norm())
+        from dmlram.deploy.policy import HeadlinePolicy
 
-            if loaded is None:
-                # one set of models for every learned policy; the state model alone needs no backbone
-                whole = any(n in ("headline", "image_only", "headline_language", "headline_language_blind") for n in names)
-                loaded = HeadlinePolicy.from_pretrained(folder, "headline" if whole else "state_only")
-            if name in ("headline_language", "headline_language_blind"):
-                blind = None
-                if name == "headline_language_blind":
-                    from dmlram.sources.tasks import instruction_vocabulary
+        if "headline" not in shared:
+            # one set of models for every learned policy; the state model alone needs no backbone
+            whole = any(n.startswith(("headline", "image_only")) for n in names)
+            shared["headline"] = HeadlinePolicy.from_pretrained(folder, "headline" if whole else "state_only")
+        if name == "headline_language":
+            return ModelPolicy(language_policy(shared["headline"].view("headline"), language_model, language_dir))
+        return ModelPolicy(shared["headline"].view(name))
 
-                    blind = instruction_vocabulary(scene)
-                out[name] = ModelPolicy(language_policy(loaded.view("headline"), language_model, language_dir, blind))
-            else:
-                out[name] = ModelPolicy(loaded.view(name))
-    return out
+    return {name: make(name) for name in names}
 
 
-def language_policy(headline, model_path, language_dir=None, blind: list[str] | None = None) -> LanguageHeadlinePolicy:
+def language_policy(headline, model_path, language_dir=None) -> LanguageHeadlinePolicy:
     """The headline's models with the late-language fusion saved at `model_path` (fuse_strategies'
     replicate 0) and the embeddings of the text encoder its info names (`end_to_end.text_embedder`:
-    embed_language's table in `language_dir`, or the encoder); with `blind` (the scene's
-    instruction vocabulary), the blind control."""
+    embed_language's table in `language_dir`, or the encoder)."""
     from dmlram.models.end_to_end import text_embedder
     from dmlram.models.fusion import LateLanguageNet
 
     if model_path is None or not Path(model_path).is_file():
         raise ContractError(f"{model_path}: not found; run `dvc repro` (fuse_strategies writes it)")
     net, info = LateLanguageNet.load(model_path)
-    encoder = text_embedder(info["text_encoder"], language_dir)
-    if blind is None:
-        return LanguageHeadlinePolicy(headline, net, encoder)
-    return BlindLanguagePolicy(headline, net, encoder, blind)
+    return LanguageHeadlinePolicy(headline, net, text_embedder(info["text_encoder"], language_dir))

@@ -1,0 +1,70 @@
+"""The spatial variant: the frozen backbones' mid-level maps, and the keypoint head that reads
+them with the instruction on the maps (the stage on a tiny trained pipeline: tests/test_pipeline.py)."""
+
+import numpy as np
+import pytest
+import torch
+
+from dmlram.models.spatial import SpatialNet
+
+
+@pytest.mark.parametrize("backbone, stride", [("resnet", 8), ("vgg16", 8), ("efficientnet", 8), ("vit", 16)])
+def test_each_backbone_gives_a_map_of_its_stated_stride(backbone, stride):
+    from dmlram.features.maps import MapEmbedder
+
+    m = MapEmbedder(backbone, "random", (32, 32), 0)
+    maps = m.maps(np.zeros((3, 32, 32, 3), np.uint8))
+    assert maps.shape == (3, *m.shape) and m.shape[1:] == (32 // stride, 32 // stride) and maps.dtype == np.float16
+    assert m.describe()["layer"] and MapEmbedder.from_description(m.describe()).shape == m.shape
+    with pytest.raises(ValueError, match=r"want \(N, 32, 32, 3\) uint8"):
+        m.maps(np.zeros((1, 16, 16, 3), np.uint8))
+
+
+def test_the_maps_of_a_pretrained_backbone_say_where_a_square_is():
+    """A frozen ImageNet EfficientNet-Lite2's stride-8 map moves with the object: the map of a
+    frame with a red square differs from the empty table's most near the square."""
+    from dmlram.features.maps import MapEmbedder
+
+    m = MapEmbedder("efficientnet_lite2", "imagenet", (128, 128), 0)
+    frames = np.full((2, 128, 128, 3), 120, np.uint8)
+    frames[1, 80:92, 24:36] = (220, 30, 20)
+    maps = m.maps(frames).astype(np.float32)
+    change = np.abs(maps[1] - maps[0]).sum(0)
+    y, x = np.unravel_index(change.argmax(), change.shape)
+    assert abs(y - 86 / 8) <= 1.5 and abs(x - 30 / 8) <= 1.5, (y, x)
+
+
+def _two_blob_maps(n: int, rng):
+    """Maps of 2 channels (a red and a green detector) holding one blob each at random cells, an
+    instruction naming one (one-hot), and the named blob's column as the target."""
+    maps = np.zeros((n, 3, 2, 8, 8), np.float16)
+    cells = rng.integers(0, 8, (n, 2, 2))
+    named = rng.integers(0, 2, n)
+    for i in range(n):
+        for c in range(2):
+            maps[i, :, c, cells[i, c, 0], cells[i, c, 1]] = 4.0
+    target = cells[np.arange(n), named, 1].astype(np.float32)
+    return maps, np.eye(2, dtype=np.float32)[named], ((target - target.mean()) / target.std())[:, None]
+
+
+def _fit(text_dim: int) -> float:
+    torch.manual_seed(0)
+    maps, text, target = _two_blob_maps(512, np.random.default_rng(0))
+    net = SpatialNet(channels=2, keypoints=4, state_dim=2, action_dim=1, hidden=32, dropout=0.0, text_dim=text_dim)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    x, s, y = torch.from_numpy(maps), torch.zeros(len(maps), 2), torch.from_numpy(target)
+    t = torch.from_numpy(text) if text_dim else None
+    for _ in range(250):
+        opt.zero_grad()
+        loss = torch.nn.functional.mse_loss(net(x, s, t), y)
+        loss.backward()
+        opt.step()
+    return loss.item()
+
+
+def test_the_instruction_on_the_maps_points_the_head_at_the_named_blob():
+    """Two blobs, the instruction names one, the target is where the named one is: with FiLM on
+    the keypoint maps the head learns it; without the instruction it can only guess between the
+    two (about half the target's variance left at best)."""
+    with_language, without = _fit(2), _fit(0)
+    assert with_language < 0.15 and without > 0.35, (with_language, without)
