@@ -163,7 +163,6 @@ stages:
       - seed
       - seeds
       - spatial
-      - image.backbone
       - image.weights
       - language.encoder
     outs:

@@ -153,7 +153,7 @@ end_to_end:                     # the end-to-end baseline: a CNN over the 3 fram
   batch_size: 64
 
 spatial:                        # the spatial variant of the image model (models/spatial.py): where in the frame things are
-  backbone: null                # whose frozen mid-level maps (null: image.backbone; any of the registry's, e.g. resnet)
+  backbone: efficientnet_lite2  # whose frozen mid-level maps: the headline's (any of the registry's, e.g. resnet; weights: image.weights)
   keypoints: 32                 # the 1x1 convolution's channels, each read by the spatial softmax as an x, y
   hidden: 64
   dropout: 0.1

@@ -1,5 +1,5 @@
 """train_spatial@D: the spatial variant of the image model (dmlram.models.spatial): the frozen
-backbone's (spatial.backbone, default the headline's) mid-level maps of every frame, then a 1x1
+backbone's (spatial.backbone; the headline's in the default) mid-level maps of every frame, then a 1x1
 convolution, a spatial softmax and an MLP with the state features, `seeds` times, each replicate
 fitted on the train episodes with early stopping on val and predicting every row (nothing stacks
 on it: no cross-fit); where the dataset's instructions vary also `spatial_language` (FiLM on the
@@ -25,7 +25,7 @@ from dmlram.models.training import log_curves
 @stage_main
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
-    d, hp, b = args.dataset, params.spatial, params.spatial_backbone
+    d, hp, b = args.dataset, params.spatial, params.spatial.backbone
     embedder = MapEmbedder(b, params.image.weights_for(b), read_index(layout.raw_dir(d))["image_shape"][:2], params.seed)
     maps = dataset_maps(layout.raw_dir(d), embedder)
     windows = read_windows(layout.windows_dir(d))

@@ -58,7 +58,7 @@ def tiny_params(**overrides) -> dict:
     p["state"].update({"compare": ["rf"], "regressor": "rf"})
     p["state"]["rf"]["n_estimators"] = 5
     p["fusion"].update({"channels": 4, "epochs": 5, "patience": 2})
-    p["spatial"].update({"keypoints": 4, "hidden": 8, "epochs": 3, "patience": 2})
+    p["spatial"].update({"backbone": "resnet", "keypoints": 4, "hidden": 8, "epochs": 3, "patience": 2})
     p["seeds"] = 2  # two replicates: every replicate path runs, at twice one's training time
     p["evaluate"]["bootstrap"] = 50
     p["rollout"]["fresh_conditions"] = 2

@@ -26,8 +26,11 @@ COMPACT_ROWS = (
     "headline minus its better input model (paired; smallest difference detectable at 80% power)",
     "headline minus stack_state, the late CNN without the image input (is the gain multimodal?)",
     "{backbone} image model, ImageNet minus random weights (paired)",
+    "spatial variant: keypoints on the frozen {spatial} maps, with the state",
+    "privileged control: the state regressor given the true object and target poses (no frames)",
     "late_language minus late, i.e. with minus without the instruction (paired)",
     "closed loop, fresh conditions: successes of scripted / headline / image only / state only / mean action",
+    "closed loop, fresh conditions: successes of privileged / spatial / spatial with language / scripted taking the nearer object",
     "closed loop, fresh conditions: headline vs state only, McNemar exact p",
 )
 START, END = "<!-- results: tools/readme_results.py -->", "<!-- /results -->"
@@ -54,6 +57,15 @@ def weights(metrics: dict, backbone: str) -> str:
     return "ImageNet" if metrics["weights"][backbone] == "imagenet" else "random weights"
 
 
+def _spatial_backbone(root: Path, headline_backbone: str) -> str:
+    """Whose maps the spatial variant read: the params of the run (spatial.backbone)."""
+    import yaml
+
+    path = root / "params.yaml"
+    params = yaml.safe_load(path.read_text()) if path.is_file() else {}
+    return (params.get("spatial") or {}).get("backbone") or headline_backbone  # a run before the spatial variant
+
+
 def best(models: dict) -> str:
     return min(models, key=lambda name: models[name]["mse"])
 
@@ -63,6 +75,7 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
     summary = json.loads((root / "metrics/summary.json").read_text())
     datasets = [d for d in summary if d != "headline"]
     backbone, regressor = summary["headline"].split("+")
+    spatial_backbone = _spatial_backbone(root, backbone)
     rows = {}
 
     for d in datasets:
@@ -101,19 +114,27 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
         pair = best(m["fusion"])
         add("pair of lowest test MSE (picked on test, so optimistic)",
             f"{pair} ({weights(m, pair.split('+')[0])}): {interval(m['fusion'][pair])}")
+        spatial = m.get("spatial", {}).get("spatial")
+        if spatial:
+            add(f"spatial variant: keypoints on the frozen {spatial_backbone} maps, with the state", interval(spatial))
+            add("headline minus the spatial variant (paired)", paired(head["vs_spatial"]))
+        if "privileged" in m:
+            add("privileged control: the state regressor given the true object and target poses (no frames)",
+                interval(m["privileged"]["privileged"]))
         ablation = m.get("pretraining", {}).get(backbone, {}).get("image")
         if ablation:
             lo, hi = ablation["ci95"]
             add(f"{backbone} image model, ImageNet minus random weights (paired)",
                 f"{ablation['pretrained_minus_random']:+.3f} [{lo:+.3f}, {hi:+.3f}]")
         language = m.get("language", {})
-        for name, without in (("late_language", "late"), ("early_language", "early"), ("end_to_end_language", "end_to_end")):
+        for name, without in (("late_language", "late"), ("early_language", "early"), ("spatial_language", "spatial"),
+                              ("end_to_end_language", "end_to_end")):
             r = language.get(name, {})
             said = ("not fitted: one instruction for every episode" if "one instruction" in language["skipped"]
                     else language["skipped"]) if "skipped" in language else "-"
             add(f"{name} minus {without}, i.e. with minus without the instruction (paired)",
                 paired(r["minus_without"]) if r.get("minus_without") else said)
-            if name != "end_to_end_language":
+            if name in ("late_language", "early_language"):
                 add(f"{name}: pre-trained minus random-weight text encoder (paired)",
                     paired(r["minus_random_encoder"]) if r.get("minus_random_encoder") else "-")
         policies = ("scripted", "headline", "image_only", "state_only", "mean_action")
@@ -123,7 +144,17 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
                 continue
             add(f"closed loop, {label}: successes of scripted / headline / image only / state only / mean action",
                 " / ".join(str(block[p]["successes"]) for p in policies) + f" of {block['headline']['episodes']}")
-            for name, vs in (("headline_language", "headline"), ("end_to_end", "headline"),
+            add(f"closed loop, {label}: successes of privileged / spatial / spatial with language / scripted taking the "
+                "nearer object", " / ".join(str(block[p]["successes"]) if p in block else "-" for p in
+                                            ("privileged", "spatial", "spatial_language", "scripted_nearer"))
+                + f" of {block['headline']['episodes']}")
+            for name in ("headline", "spatial", "headline_language", "spatial_language"):
+                o = block.get(name, {}).get("outcomes")
+                if o and "scripted_nearer" in block:  # two objects: which one was lifted
+                    add(f"closed loop, {label}: {name.replace('_', ' ')} lifted the named / the other / no object",
+                        f"{o['named']} / {o['other']} / {o['nothing']}")
+            for name, vs in (("headline_language", "headline"), ("headline_language_blind", "headline_language"),
+                             ("spatial_language_blind", "spatial_language"), ("end_to_end", "headline"),
                              ("end_to_end_language", "end_to_end")):
                 mc = block.get(vs, {}).get("paired", {}).get(f"vs_{name}")
                 add(f"closed loop, {label}: {name.replace('_', ' ')}, successes ({vs.replace('_', ' ')} vs it: McNemar p)",
@@ -134,10 +165,14 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
                 power = (f"; power {d['power']:.2f} for a +0.30 difference (designed), 80% needs "
                          f"{d['conditions_for_80pct_power'] or '> 2000'} conditions" if d else "")
                 add(f"closed loop, {label}: headline vs state only, McNemar exact p", f"{mc['mcnemar_exact_p']:.2f}{power}")
+        for name, w in ((n, b["swap"]) for n, b in rollouts.get("fresh_swapped", {}).items() if "swap" in b):
+            add(f"instruction swap, fresh conditions: {name.replace('_', ' ')} lifted the named object both times / the same "
+                "object whichever was named / neither", f"{w['follows_instruction']} / {w['same_object']} / {w['neither']} "
+                                                        f"of {w['conditions']}")
     seeds = m["fusion"][summary["headline"]]["seeds"]["replicates"]
     if compact:
         names = {"backbone": backbone, "regressor": regressor, "headline": summary["headline"],
-                 "weights": weights(metrics[datasets[0]], backbone)}
+                 "weights": weights(metrics[datasets[0]], backbone), "spatial": spatial_backbone}
         wanted = [label.format(**names) for label in COMPACT_ROWS]
         rows = {label: rows[label] for label in wanted if label in rows}
     lines = [f"| test MSE (standardised actions), mean over {seeds} training seeds, 95% interval over test episodes "

@@ -264,7 +264,9 @@ class EndToEndParams(TrainingParams):
 class SpatialParams(TrainingParams):
     # the spatial variant of the image model (dmlram.models.spatial): the frozen backbone's
     # mid-level maps through a 1x1 convolution and a spatial softmax
-    backbone: Optional[Backbone]  # whose maps (null: image.backbone, the headline's)
+    # whose maps: the headline's in the default, named (not "the headline's"), so that a headline
+    # experiment (`-S image.backbone=vit`) does not also re-make the maps of another architecture
+    backbone: Backbone
     keypoints: PosInt
     hidden: PosInt
 
@@ -298,11 +300,6 @@ class Params(_Strict):
     evaluate: EvaluateParams
     rollout: RolloutParams
 
-    @property
-    def spatial_backbone(self) -> str:
-        """Whose maps the spatial variant reads: spatial.backbone, or the headline's."""
-        return self.spatial.backbone or self.image.backbone
-
     @model_validator(mode="after")
     def _check(self):
         _unique("datasets", self.datasets)
@@ -312,9 +309,9 @@ class Params(_Strict):
                 raise ValueError(f"data.{name}: dataset names may hold only letters, digits and _")
         for name in self.datasets:
             _member("datasets", name, list(entries), "the entries under data")
-        arch = backbone_architecture(self.spatial_backbone)[0]
+        arch = backbone_architecture(self.spatial.backbone)[0]
         if isinstance(self.image.weights, dict) and arch not in self.image.weights:
-            raise ValueError(f"image.weights: has no entry for {arch} (spatial.backbone {self.spatial_backbone} reads its maps); "
+            raise ValueError(f"image.weights: has no entry for {arch} (spatial.backbone {self.spatial.backbone} reads its maps); "
                              f"add `{arch}: imagenet` or `{arch}: random`")
         return self
 
