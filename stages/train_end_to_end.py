@@ -14,11 +14,10 @@ from dmlram.core.atomic import atomic_path, write_json, write_text
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.core.parallel import available_cpus, parallel_map
 from dmlram.core.params import replicate_seed
-from dmlram.data.language import Instructions, not_run_reason
 from dmlram.data.preds import write_preds
 from dmlram.data.windows import read_windows
 from dmlram.models.crossfit import CrossFitResult
-from dmlram.models.end_to_end import EndToEndModel, Pixels
+from dmlram.models.end_to_end import EndToEndModel, Pixels, with_language_twin
 from dmlram.models.training import log_curves
 
 
@@ -41,10 +40,9 @@ def main() -> None:
     pixels = Pixels(layout.raw_dir(d), hp.image_size)
     train, val = np.flatnonzero(windows.mask("train")), np.flatnonzero(windows.mask("val"))
     rows = np.arange(len(windows))
-    models = {layout.END_TO_END: None}
-    if not_run_reason(layout.language_dir(d)) is None:  # the instructions vary: the language-conditioned twin too
-        text = Instructions(layout.language_dir(d), params.language.encoder)
-        models[layout.END_TO_END_LANGUAGE] = (text.for_windows(windows.frame_rows), text.info)
+    # where the instructions vary, the language-conditioned twin too
+    models = with_language_twin(layout.END_TO_END, layout.END_TO_END_LANGUAGE, layout.language_dir(d), params.language.encoder,
+                                windows.frame_rows)
 
     def fit_replicate(job):
         name, replicate = job

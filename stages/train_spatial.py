@@ -13,12 +13,12 @@ from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.core.params import replicate_seed
 from dmlram.data.contract import read_index
-from dmlram.data.language import Instructions, not_run_reason
 from dmlram.data.preds import write_preds
 from dmlram.data.windows import read_windows
 from dmlram.features.maps import MapEmbedder
 from dmlram.models.crossfit import CrossFitResult
-from dmlram.models.spatial import SpatialModel, dataset_maps
+from dmlram.models.end_to_end import with_language_twin
+from dmlram.models.spatial import Maps, SpatialModel, dataset_maps
 from dmlram.models.training import log_curves
 
 
@@ -27,14 +27,13 @@ def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
     d, hp, b = args.dataset, params.spatial, params.spatial.backbone
     embedder = MapEmbedder(b, params.image.weights_for(b), read_index(layout.raw_dir(d))["image_shape"][:2], params.seed)
-    maps = dataset_maps(layout.raw_dir(d), embedder)
+    maps = Maps(dataset_maps(layout.raw_dir(d), embedder))
     windows = read_windows(layout.windows_dir(d))
     train, val = np.flatnonzero(windows.mask("train")), np.flatnonzero(windows.mask("val"))
     rows = np.arange(len(windows))
-    models = {layout.SPATIAL: None}
-    if not_run_reason(layout.language_dir(d)) is None:  # the instructions vary: the language-conditioned twin too
-        text = Instructions(layout.language_dir(d), params.language.encoder)
-        models[layout.SPATIAL_LANGUAGE] = (text.for_windows(windows.frame_rows), text.info)
+    # where the instructions vary, the language-conditioned twin too
+    models = with_language_twin(layout.SPATIAL, layout.SPATIAL_LANGUAGE, layout.language_dir(d), params.language.encoder,
+                                windows.frame_rows)
     with atomic_path(layout.spatial_dir(d), is_dir=True) as out:
         epochs = {}
         for name, language in models.items():
@@ -52,7 +51,7 @@ def main() -> None:
             log_curves(layout.curves_dir(d, name), first, f"{d}/{name}")
             results = [CrossFitResult(preds, np.full(len(rows), -1, np.int32), f.summary(), {}) for f, preds in fits]
             write_preds(out / layout.preds_path(d, name).name, windows, results, info)
-    timing.record(models=list(models), replicates=params.seeds, frames=len(maps), map_shape=list(embedder.shape),
+    timing.record(models=list(models), replicates=params.seeds, frames=len(maps.maps), map_shape=list(embedder.shape),
                   epochs=epochs, threads=torch.get_num_threads())
 
 

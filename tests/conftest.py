@@ -42,6 +42,21 @@ def section(key: str, **changes):
     return node.model_copy(update=changes)
 
 
+def train_briefly(net, inputs, target, text=None, *, steps: int, lr: float) -> float:
+    """Full-batch Adam on net(inputs, zero state, text) against `target` (numpy arrays): the last loss."""
+    import torch
+
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    x, s, y = torch.from_numpy(inputs), torch.zeros(len(inputs), 2), torch.from_numpy(target)
+    t = torch.from_numpy(text) if text is not None else None
+    for _ in range(steps):
+        opt.zero_grad()
+        loss = torch.nn.functional.mse_loss(net(x, s, t), y)
+        loss.backward()
+        opt.step()
+    return loss.item()
+
+
 def tiny_params(**overrides) -> dict:
     """The project's params.yaml shrunk to seconds: one tiny sim dataset, small images, random weights."""
     p = base_params()

@@ -7,6 +7,8 @@ import torch
 
 from dmlram.models.end_to_end import EndToEndNet, SpatialSoftmax, random_shift, resize_frames
 
+from conftest import train_briefly
+
 
 def test_spatial_softmax_gives_the_peak_position():
     maps = torch.zeros(1, 2, 5, 7)
@@ -74,15 +76,7 @@ def _fit_blobs(text_dim: int) -> float:
     frames, text, target = _two_blobs(512, 16, np.random.default_rng(0))
     net = EndToEndNet(image_size=16, state_dim=2, action_dim=1, channels=[8, 8], hidden=32, dropout=0.0, shift=0,
                       text_dim=text_dim)
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    x, s, y = torch.from_numpy(frames), torch.zeros(len(frames), 2), torch.from_numpy(target)
-    t = torch.from_numpy(text) if text_dim else None
-    for _ in range(300):
-        opt.zero_grad()
-        loss = torch.nn.functional.mse_loss(net(x, s, t), y)
-        loss.backward()
-        opt.step()
-    return loss.item()
+    return train_briefly(net, frames, target, text if text_dim else None, steps=300, lr=3e-3)
 
 
 def test_the_instruction_picks_which_of_two_blobs_the_net_points_at():

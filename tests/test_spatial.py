@@ -7,6 +7,8 @@ import torch
 
 from dmlram.models.spatial import SpatialNet
 
+from conftest import train_briefly
+
 
 @pytest.mark.parametrize("backbone, stride", [("resnet", 8), ("vgg16", 8), ("efficientnet", 8), ("vit", 16)])
 def test_each_backbone_gives_a_map_of_its_stated_stride(backbone, stride):
@@ -51,15 +53,7 @@ def _fit(text_dim: int) -> float:
     torch.manual_seed(0)
     maps, text, target = _two_blob_maps(512, np.random.default_rng(0))
     net = SpatialNet(channels=2, keypoints=4, state_dim=2, action_dim=1, hidden=32, dropout=0.0, text_dim=text_dim)
-    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
-    x, s, y = torch.from_numpy(maps), torch.zeros(len(maps), 2), torch.from_numpy(target)
-    t = torch.from_numpy(text) if text_dim else None
-    for _ in range(250):
-        opt.zero_grad()
-        loss = torch.nn.functional.mse_loss(net(x, s, t), y)
-        loss.backward()
-        opt.step()
-    return loss.item()
+    return train_briefly(net, maps, target, text if text_dim else None, steps=250, lr=1e-2)
 
 
 def test_the_instruction_on_the_maps_points_the_head_at_the_named_blob():

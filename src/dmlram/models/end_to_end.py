@@ -134,66 +134,78 @@ class EndToEndNet(SavedModule):
         return self.keypoints(torch.relu(maps))
 
 
-class EndToEndModel:
-    """Fit/predict over window rows like the other models: frame rows, states and targets from
-    the windows in memory (`windows.read_windows`), pixels from `Pixels`."""
+class FramesModel:
+    """Fit/predict over window rows, like the other models, for a network that reads each
+    window's frames (`frames.take(frame_rows)`: pixels here, the spatial variant's maps), the
+    state features and, for a language-conditioned one, the instruction's embedding: frame rows,
+    states and targets from the windows in memory (`windows.read_windows`). A kind says how to
+    build its network (`build`) and may prepare it on the train rows (`prepare`)."""
 
-    def __init__(self, pixels: Pixels, windows, hp, instruction=None):
+    def __init__(self, frames, windows, hp, instruction=None):
         """`instruction`: the window rows' instruction embeddings (`data.language.WindowInstructions`),
         for the language-conditioned variant."""
-        self.pixels, self.windows, self.hp, self.instruction = pixels, windows, hp, instruction
+        self.frames, self.windows, self.hp, self.instruction = frames, windows, hp, instruction
         self.history = windows.norm["state_history"]
 
     def _take(self, rows: np.ndarray) -> dict:
         w = self.windows
-        batch = {"pixels": self.pixels.take(w.frame_rows[rows]), "state": state_features(w.state[rows], self.history),
+        batch = {"frames": self.frames.take(w.frame_rows[rows]), "state": state_features(w.state[rows], self.history),
                  "target": w.target[rows]}
         if self.instruction is not None:
             batch["text"] = self.instruction.take(rows)
         return batch
 
     @staticmethod
-    def _forward(model: EndToEndNet, batch: dict) -> torch.Tensor:
+    def _forward(model: nn.Module, batch: dict) -> torch.Tensor:
         text = torch.from_numpy(batch["text"]) if "text" in batch else None
-        return model(torch.from_numpy(batch["pixels"]), torch.from_numpy(batch["state"]), text)
+        return model(torch.from_numpy(batch["frames"]), torch.from_numpy(batch["state"]), text)
+
+    def dims(self) -> dict:
+        """The network's input and output sizes: the state features' width, the action's, the text's."""
+        return {"state_dim": state_features(self.windows.state[:1], self.history).shape[1],
+                "action_dim": self.windows.target.shape[1],
+                "text_dim": 0 if self.instruction is None else self.instruction.dim}
+
+    def build(self) -> nn.Module:
+        raise NotImplementedError
+
+    def prepare(self, model: nn.Module, train_rows: np.ndarray) -> None:
+        """Anything the network learns from the train rows before training (nothing by default)."""
 
     def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
         torch.manual_seed(seed)
-        model = EndToEndNet(image_size=self.pixels.frames.shape[-1],
-                            state_dim=state_features(self.windows.state[:1], self.history).shape[1],
-                            action_dim=self.windows.target.shape[1], channels=self.hp.channels,
-                            hidden=self.hp.hidden, dropout=self.hp.dropout, shift=self.hp.shift,
-                            text_dim=0 if self.instruction is None else self.instruction.dim)
+        model = self.build()
+        self.prepare(model, train_rows)
         return fit(model, self._forward, self._take, train_rows, val_rows, hp=self.hp, seed=seed)
 
     def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:
         return predict(fitted.model, self._forward, self._take, rows)
 
 
-class EndToEndPolicy:
-    """The saved end-to-end model as a policy batched over episodes, like
-    `dmlram.deploy.policy.HeadlinePolicy`: per episode the last FRAMES frames (resized as in
-    training) and the last `state_history` standardised states, an episode's first observation
-    repeated as its history, as the window stage pads it."""
+class EndToEndModel(FramesModel):
+    """The end-to-end baseline's fits: pixels from `Pixels`."""
+
+    def build(self) -> EndToEndNet:
+        return EndToEndNet(image_size=self.frames.frames.shape[-1], channels=self.hp.channels, hidden=self.hp.hidden,
+                           dropout=self.hp.dropout, shift=self.hp.shift, **self.dims())
+
+
+class FramesPolicy:
+    """A saved FramesModel network as a policy batched over episodes, like
+    `dmlram.deploy.policy.HeadlinePolicy`: per episode the last FRAMES frames (as the kind
+    prepares them: `inputs`) and the last `state_history` standardised states, an episode's first
+    observation repeated as its history, as the window stage pads it; a language-conditioned
+    network reads each episode's instruction (`instruct`, before its first step)."""
 
     needs_images = True
-    embedder = None  # it reads pixels, no frozen backbone
+    embedder = None  # what computes the frames' inputs for several policies at once (none: each its own)
 
-    def __init__(self, model: EndToEndNet, norm: dict, encoder=None):
-        """`encoder`: the text encoder (`features.text.TextEncoder`) of a language-conditioned
-        model; `instruct` then embeds each episode's instruction before its first step."""
+    def __init__(self, model: nn.Module, norm: dict, encoder=None):
+        """`encoder`: what embeds a language-conditioned model's instructions (`text_embedder`)."""
         self.model, self.norm, self.encoder, self.text = model.eval(), norm, encoder, None
-        self.size, self.history = model.config["image_size"], norm["state_history"]
+        self.history = norm["state_history"]
         self.s_mean, self.s_std = np.asarray(norm["state_mean"]), np.asarray(norm["state_std"])
         self.reset()
-
-    @classmethod
-    def from_files(cls, model_path, norm: dict, language_dir=None) -> EndToEndPolicy:
-        """The saved model; a language-conditioned one with the embeddings of the text encoder its
-        info names: looked up in `language_dir` (embed_language's table) when given, else
-        computed by the encoder."""
-        model, info = EndToEndNet.load(model_path)
-        return cls(model, norm, text_embedder(info["text_encoder"], language_dir) if model.config.get("text_dim") else None)
 
     def instruct(self, instructions: list[str]) -> None:
         if self.encoder is not None:
@@ -206,15 +218,25 @@ class EndToEndPolicy:
         self.states = [deque(maxlen=self.history) for _ in range(episodes)]
         self.text = None
 
-    def select_action(self, images, states, episodes: list[int] | None = None) -> np.ndarray:
-        """(N, A) raw actions (float32) for N episodes' new HxWx3 uint8 frames and raw states."""
+    def inputs(self, images, embedded=None) -> np.ndarray:
+        """Each new frame as the network reads it (one per episode)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def stack(frames: list) -> np.ndarray:
+        """One episode's last FRAMES inputs as the network's input for it."""
+        raise NotImplementedError
+
+    def select_action(self, images, states, episodes: list[int] | None = None, embedded=None) -> np.ndarray:
+        """(N, A) raw actions (float32) for N episodes' new HxWx3 uint8 frames (or their inputs,
+        `embedded`, computed by `embedder` for several policies at once) and raw states."""
         from dmlram.data.windows import raw_actions
 
         which = list(range(len(states))) if episodes is None else list(episodes)
-        for frame, state, i in zip(resize_frames(images, self.size), states, which):
+        for frame, state, i in zip(self.inputs(images, embedded), states, which):
             push_history(self.frames[i], frame)
             push_history(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
-        pixels = np.stack([np.concatenate(list(self.frames[i])) for i in which])
+        x = np.stack([self.stack(list(self.frames[i])) for i in which])
         window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
         text = None
         if self.encoder is not None:
@@ -222,8 +244,40 @@ class EndToEndPolicy:
                 raise ValueError("a language-conditioned policy needs each episode's instruction first (instruct)")
             text = torch.from_numpy(self.text[which])
         with torch.inference_mode():
-            z = self.model(torch.from_numpy(pixels), torch.from_numpy(state_features(window, self.history)), text).numpy()
+            z = self.model(torch.from_numpy(x), torch.from_numpy(state_features(window, self.history)), text).numpy()
         return raw_actions(z, self.norm).astype(np.float32)
+
+
+class EndToEndPolicy(FramesPolicy):
+    """The saved end-to-end model: frames resized as in training, stacked on the channel axis."""
+
+    @classmethod
+    def from_files(cls, model_path, norm: dict, language_dir=None) -> EndToEndPolicy:
+        """The saved model; a language-conditioned one with the embeddings of the text encoder its
+        info names: looked up in `language_dir` (embed_language's table) when given, else
+        computed by the encoder."""
+        model, info = EndToEndNet.load(model_path)
+        return cls(model, norm, text_embedder(info["text_encoder"], language_dir) if model.config.get("text_dim") else None)
+
+    def inputs(self, images, embedded=None) -> np.ndarray:
+        return resize_frames(images, self.model.config["image_size"])
+
+    @staticmethod
+    def stack(frames: list) -> np.ndarray:
+        return np.concatenate(frames)
+
+
+def with_language_twin(name: str, twin: str, language_dir, encoder: str, frame_rows: np.ndarray) -> dict:
+    """{model: None} and, where the dataset's instructions vary (embed_language wrote embeddings),
+    {twin: (the window rows' instruction embeddings, the encoder's info)}: a model and its
+    language-conditioned twin, as train_end_to_end and train_spatial fit them."""
+    from dmlram.data.language import Instructions, not_run_reason
+
+    models = {name: None}
+    if not_run_reason(language_dir) is None:
+        text = Instructions(language_dir, encoder)
+        models[twin] = (text.for_windows(frame_rows), text.info)
+    return models
 
 
 def text_embedder(text_encoder: dict, language_dir=None):

@@ -19,15 +19,13 @@ the pooled features are.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 import torch
 from torch import nn
 
-from dmlram.data.windows import FRAMES, push_history, state_features
-from dmlram.models.end_to_end import SpatialSoftmax
-from dmlram.models.training import Fitted, SavedModule, fit, predict
+from dmlram.data.windows import FRAMES
+from dmlram.models.end_to_end import FramesModel, FramesPolicy, SpatialSoftmax
+from dmlram.models.training import SavedModule
 
 
 def dataset_maps(raw_dir, embedder) -> np.ndarray:
@@ -76,57 +74,39 @@ class SpatialNet(SavedModule):
         return self.head(torch.cat(parts, dim=1))
 
 
-class SpatialModel:
-    """Fit/predict over window rows like the other models: frame rows, states and targets from
-    the windows in memory, maps by frame row (`dataset_maps`)."""
+class Maps:
+    """Every frame's map of a dataset by global row (`dataset_maps`); `take` gives each window's
+    frames' maps (B, FRAMES, C, H, W), as FramesModel reads its frames."""
 
-    def __init__(self, maps: np.ndarray, windows, hp, instruction=None):
-        self.maps, self.windows, self.hp, self.instruction = maps, windows, hp, instruction
-        self.history = windows.norm["state_history"]
+    def __init__(self, maps: np.ndarray):
+        self.maps = maps
 
-    def _take(self, rows: np.ndarray) -> dict:
-        w = self.windows
-        batch = {"maps": self.maps[w.frame_rows[rows]], "state": state_features(w.state[rows], self.history),
-                 "target": w.target[rows]}
-        if self.instruction is not None:
-            batch["text"] = self.instruction.take(rows)
-        return batch
+    def take(self, frame_rows: np.ndarray) -> np.ndarray:
+        return self.maps[frame_rows]
 
-    @staticmethod
-    def _forward(model: SpatialNet, batch: dict) -> torch.Tensor:
-        text = torch.from_numpy(batch["text"]) if "text" in batch else None
-        return model(torch.from_numpy(batch["maps"]), torch.from_numpy(batch["state"]), text)
 
-    def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int) -> Fitted:
-        torch.manual_seed(seed)
-        model = SpatialNet(channels=self.maps.shape[1], keypoints=self.hp.keypoints,
-                           state_dim=state_features(self.windows.state[:1], self.history).shape[1],
-                           action_dim=self.windows.target.shape[1], hidden=self.hp.hidden, dropout=self.hp.dropout,
-                           text_dim=0 if self.instruction is None else self.instruction.dim)
-        frames = np.unique(self.windows.frame_rows[train_rows])  # the train frames' channel statistics
-        x = self.maps[frames].astype(np.float32)
+class SpatialModel(FramesModel):
+    """The spatial variant's fits (`FramesModel`: window rows, state features, the instruction):
+    the maps from `Maps`, standardised per channel with the train frames' statistics."""
+
+    def build(self) -> SpatialNet:
+        return SpatialNet(channels=self.frames.maps.shape[1], keypoints=self.hp.keypoints, hidden=self.hp.hidden,
+                          dropout=self.hp.dropout, **self.dims())
+
+    def prepare(self, model: SpatialNet, train_rows: np.ndarray) -> None:
+        x = self.frames.maps[np.unique(self.windows.frame_rows[train_rows])].astype(np.float32)
         model.map_mean.copy_(torch.from_numpy(x.mean(axis=(0, 2, 3))))
         model.map_std.copy_(torch.from_numpy(np.maximum(x.std(axis=(0, 2, 3)), 1e-3)))
-        return fit(model, self._forward, self._take, train_rows, val_rows, hp=self.hp, seed=seed)
-
-    def predict(self, fitted: Fitted, rows: np.ndarray) -> np.ndarray:
-        return predict(fitted.model, self._forward, self._take, rows)
 
 
-class SpatialPolicy:
-    """The saved spatial model as a policy batched over episodes (as `EndToEndPolicy`): per
-    episode the last FRAMES maps and `state_history` standardised states, an episode's first
-    observation repeated as its history. `embedder` (a MapEmbedder) computes the maps: the
-    rollouts' `Together` computes them once per step for every policy sharing it, and passes them
-    in as `embedded`."""
-
-    needs_images = True
+class SpatialPolicy(FramesPolicy):
+    """The saved spatial model as a policy batched over episodes (`FramesPolicy`). Its
+    `embedder` (a MapEmbedder) computes the maps: the rollouts' `Together` computes them once per
+    step for every policy sharing it and passes them in as `embedded`."""
 
     def __init__(self, model: SpatialNet, norm: dict, embedder, encoder=None):
-        self.model, self.norm, self.embedder, self.encoder = model.eval(), norm, embedder, encoder
-        self.history = norm["state_history"]
-        self.s_mean, self.s_std = np.asarray(norm["state_mean"]), np.asarray(norm["state_std"])
-        self.reset()
+        super().__init__(model, norm, encoder)
+        self.embedder = embedder
 
     @classmethod
     def from_files(cls, model_path, norm: dict, language_dir=None, embedder=None) -> SpatialPolicy:
@@ -139,32 +119,9 @@ class SpatialPolicy:
         encoder = text_embedder(info["text_encoder"], language_dir) if model.config.get("text_dim") else None
         return cls(model, norm, embedder, encoder)
 
-    def instruct(self, instructions: list[str]) -> None:
-        if self.encoder is not None:
-            self.text = self.encoder.embed(instructions)
+    def inputs(self, images, embedded=None) -> np.ndarray:
+        return self.embedder.maps(images) if embedded is None else embedded
 
-    def reset(self, episodes: int = 1) -> None:
-        self.frames = [deque(maxlen=FRAMES) for _ in range(episodes)]
-        self.states = [deque(maxlen=self.history) for _ in range(episodes)]
-        self.text = None
-
-    def select_action(self, images, states, episodes: list[int] | None = None, embedded=None) -> np.ndarray:
-        """(N, A) raw actions (float32) for N episodes' new frames (or their maps, `embedded`)
-        and raw states."""
-        from dmlram.data.windows import raw_actions
-
-        which = list(range(len(states))) if episodes is None else list(episodes)
-        maps = self.embedder.maps(images) if embedded is None else embedded
-        for m, state, i in zip(maps, states, which):
-            push_history(self.frames[i], m)
-            push_history(self.states[i], (np.asarray(state, np.float64) - self.s_mean) / self.s_std)
-        x = np.stack([np.stack(list(self.frames[i])) for i in which])
-        window = np.stack([np.concatenate(list(self.states[i])) for i in which]).astype(np.float32)
-        text = None
-        if self.encoder is not None:
-            if self.text is None:
-                raise ValueError("a language-conditioned policy needs each episode's instruction first (instruct)")
-            text = torch.from_numpy(self.text[which])
-        with torch.inference_mode():
-            z = self.model(torch.from_numpy(x), torch.from_numpy(state_features(window, self.history)), text).numpy()
-        return raw_actions(z, self.norm).astype(np.float32)
+    @staticmethod
+    def stack(frames: list) -> np.ndarray:
+        return np.stack(frames)
