@@ -203,6 +203,9 @@ stages:
       - src/dmlram/models
       - data/raw/${item.dataset}
       - data/windows/${item.dataset}
+      # the headline's regressor: checked by the headline stage first (a regressor outside
+      # state.compare is its one line, before this stage would fail on it)
+      - data/headline.json
     params:
       - seed
       - seeds

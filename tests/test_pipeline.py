@@ -49,6 +49,7 @@ def bridge_params() -> dict:
                        "weights": "imagenet", "input_size": {"efficientnet": 64}})
     # the strategies the sim project does not already cover on real data: the control and language
     p["fusion"]["compare"] = ["late", "stack_state", "late_language"]
+    p["spatial"]["backbone"] = "efficientnet"  # the maps of the bundled ImageNet Lite0, on the slice's own frames
     p["data"]["bridge_debug"] = {"source": "rlds", "path": str(BRIDGE_SLICE), "layout": "bridge_dataset",
                                  "splits": ["train"], "max_episodes": 25, "camera": "image_0",
                                  "image_size": None, "resize": "pad"}
@@ -101,6 +102,7 @@ def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
     assert "bridge_debug (mirrors the paper's bridge data)" in tables and "| efficientnet | " in tables
     assert "end_to_end" not in m and "Not run: end_to_end.enabled is false" in tables  # off: said, not an error
     assert "privileged" not in m and json.loads((repo / "data/privileged/bridge_debug/not_run.json").read_text())["reason"]
+    assert set(m["spatial"]) == {"spatial", "spatial_language"}  # the spatial variant runs on recorded data too
     assert set(m["language"]) == {"late_language"}  # fitted on the slice's four tasks
     assert m["language"]["late_language"]["minus_without"]["ci95"][0] <= m["language"]["late_language"]["minus_without"]["mse_difference"]
     assert "### Does pre-training help?" in tables
@@ -253,8 +255,9 @@ def test_dvc_metrics_and_plots_commands_work(project):
     charts = json.loads(run(["dvc", "plots", "show", "--json"], repo).stdout)["data"]
     curves = {k: v for k, v in charts.items() if k.startswith("dvclive/")}
     # one chart per model, train and val loss together: 4 late-pipeline, the headline's 7 strategies (3, and the
-    # two language ones with each text encoder), the end-to-end baseline and its language-conditioned twin
-    assert len(curves) == 13
+    # two language ones with each text encoder), the end-to-end baseline and the spatial variant, each with its
+    # language-conditioned twin
+    assert len(curves) == 15
     for chart in curves.values():
         fields = {row["field"] for row in chart[0]["content"]["data"]["values"]}
         assert fields == {"train_loss", "val_loss"}

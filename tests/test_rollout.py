@@ -300,14 +300,13 @@ def test_the_grounding_summary_counts_which_object_was_lifted_and_the_swap_says_
 def test_the_blind_control_gets_an_instruction_that_does_not_depend_on_its_batch():
     """The blind instruction is a function of the episode's own: the same whichever episodes are
     stepped beside it, drawn from the scene's vocabulary, and not always the episode's own."""
-    from dmlram.analysis.rollout.policies import BlindLanguagePolicy
+    from dmlram.analysis.rollout.policies import Blind
     from dmlram.sources.tasks import instruction_vocabulary
 
     said = []
-    encoder = SimpleNamespace(embed=lambda texts: said.append(list(texts)) or np.zeros((len(texts), 2), np.float32))
-    headline = SimpleNamespace(embedder=None)
+    inner = SimpleNamespace(needs_images=True, embedder=None, instruct=lambda texts: said.append(list(texts)))
     vocabulary = instruction_vocabulary("bridge")
-    blind = BlindLanguagePolicy(headline, SimpleNamespace(eval=lambda: None), encoder, vocabulary)
+    blind = Blind(inner, vocabulary)
     mine = vocabulary[:6]
     blind.instruct(mine)
     blind.instruct(mine[2:4])
