@@ -103,7 +103,7 @@ def test_the_full_pipeline_runs_on_the_real_bridge_slice(tmp_path):
     assert "end_to_end" not in m and "Not run: end_to_end.enabled is false" in tables  # off: said, not an error
     assert "privileged" not in m and json.loads((repo / "data/privileged/bridge_debug/not_run.json").read_text())["reason"]
     assert set(m["spatial"]) == {"spatial", "spatial_language"}  # the spatial variant runs on recorded data too
-    assert set(m["language"]) == {"late_language"}  # fitted on the slice's four tasks
+    assert set(m["language"]) == {"late_language", "spatial_language"}  # fitted on the slice's four tasks
     assert m["language"]["late_language"]["minus_without"]["ci95"][0] <= m["language"]["late_language"]["minus_without"]["mse_difference"]
     assert "### Does pre-training help?" in tables
     assert (repo / "plots/bridge_debug/fig4_fusion_models.png").is_file()
@@ -607,9 +607,11 @@ def headline_vit(shared):
 
 def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(headline_vit):
     ran, diff = headline_vit
-    # fuse_strategies too: the strategies are fitted for the headline pair only; the baseline
-    # rollouts (scripted, mean action, state model alone) read nothing that changed
-    assert ran == {"headline", "fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny", "explain@tiny", "plot@tiny"}
+    # fuse_strategies too: the strategies are fitted for the headline pair only; train_privileged
+    # re-runs after the headline's check (data/headline.json) and gives the same bytes, so the
+    # baseline rollouts (scripted, mean action, state model alone, privileged) read nothing that changed
+    assert ran == {"headline", "train_privileged@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny",
+                   "explain@tiny", "plot@tiny"}
     assert "summary.json" in diff and "tiny.headline.pair" in diff
     assert len(diff.strip().splitlines()) <= 40, diff
 

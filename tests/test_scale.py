@@ -363,3 +363,19 @@ def test_a_signal_to_the_wrapper_reaches_dvc_and_stops_the_whole_head(tmp_path, 
             if p.info["status"] != psutil.STATUS_ZOMBIE and any(head_dir in c for c in p.info["cmdline"] or ()):
                 named.append(p.pid)
     assert named == [] and not os.path.exists(head_dir)  # no process of the head, no temp dir
+
+
+def test_a_command_that_ignores_the_forwarded_signal_is_killed_after_the_grace(tmp_path):
+    """run_forwarding_signals, signalled while it waits: CMD gets the signal; one that ignores it
+    is SIGKILLed once CHILD_GRACE_S is up (here 2 s), and the wrapper returns."""
+    ignoring = "import pathlib, signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); pathlib.Path('ready').touch(); time.sleep(300)"
+    wrapper_code = ("import sys; import dmlram.core.cluster as c; c.CHILD_GRACE_S = 2.0; "
+                    f"sys.exit(c.run_forwarding_signals([sys.executable, '-c', {ignoring!r}]))")
+    wrapper = subprocess.Popen([sys.executable, "-c", wrapper_code], cwd=tmp_path)
+    deadline = time.time() + 60
+    while not (tmp_path / "ready").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    assert (tmp_path / "ready").exists()
+    time.sleep(0.5)  # the wrapper is inside its wait when the signal comes
+    wrapper.send_signal(signal.SIGINT)
+    assert wrapper.wait(timeout=60) == 128 + signal.SIGKILL  # killed after the grace, not waited on forever

@@ -300,6 +300,7 @@ def _interrupt(_signum, _frame):
 
 
 CHILD_GRACE_S = 60.0  # after a forwarded signal, how long CMD (dvc and its stage) may take to clean up
+POLL_S = 0.5  # how often the wrapper looks whether CMD is done
 
 
 def run_forwarding_signals(argv: list[str], env: Mapping[str, str] | None = None) -> int:
@@ -319,14 +320,21 @@ def run_forwarding_signals(argv: list[str], env: Mapping[str, str] | None = None
                 os.killpg(child.pid, signum)
 
     previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
+    deadline = None
     try:
-        while True:
-            try:
-                code = child.wait(timeout=CHILD_GRACE_S if got else None)
-                break
-            except subprocess.TimeoutExpired:  # signalled, and still not done: no more grace
+        # short waits, not one blocking one: a wait started before the signal would go on with no
+        # timeout after the handler ran, and a CMD that ignores the signal would keep the wrapper
+        # (and the head) forever
+        while (code := child.poll()) is None:
+            if got and deadline is None:
+                deadline = time.monotonic() + CHILD_GRACE_S
+            if deadline is not None and time.monotonic() > deadline:  # signalled, and still not done: no more grace
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(child.pid, signal.SIGKILL)
+                code = child.wait()
+                break
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.wait(timeout=POLL_S)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
