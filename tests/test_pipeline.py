@@ -232,6 +232,13 @@ def stages_run(output: str) -> set[str]:
     return {line.split("'")[1] for line in output.splitlines() if line.startswith("Running stage")}
 
 
+def stages_redone(output: str) -> set[str]:
+    """The stages DVC ran or restored from its run-cache: whether a stage whose deps changed is
+    run or restored depends on what an earlier test happened to run (the queued sweep runs
+    image.backbone=vit too), so a test of what a change touches counts both."""
+    return stages_run(output) | {line.split("'")[1] for line in output.splitlines() if "is cached - skipping run" in line}
+
+
 def repro_with(repo, **params) -> tuple[set[str], str]:
     """Set params in the project's params.yaml and `dvc repro`: (the stages that ran, `dvc metrics diff`)."""
     set_params(repo, **params)
@@ -496,8 +503,7 @@ def test_killed_mid_write_then_resumed_gives_identical_metrics(project):
     assert list(folder.glob("vit.tmp-*")), "the kill came too late to test anything"
     assert not (folder / "vit").exists()
     resumed = run(["dvc", "repro"], repo)
-    redone = stages_run(resumed.stdout) | {line.split("'")[1] for line in resumed.stdout.splitlines()
-                                           if "is cached - skipping run" in line}  # DVC's run-cache
+    redone = stages_redone(resumed.stdout)
     assert "featurize@tiny-vit" in redone
     assert (repo / "metrics/metrics.json").read_text() == before
     # DVC's run-cache may restore the stage without running it, and nothing after it re-runs: the
@@ -597,7 +603,7 @@ def headline_vit(shared):
     a variant: (the stages it ran, `dvc metrics diff` against the committed results). One
     experiment for the tests that read it: what re-ran, and how it travels through a git remote."""
     repo, _, _ = shared
-    ran = stages_run(run(["dvc", "exp", "run", "--name", "headline-vit", "-S", "image.backbone=vit"], repo).stdout)
+    ran = stages_redone(run(["dvc", "exp", "run", "--name", "headline-vit", "-S", "image.backbone=vit"], repo).stdout)
     diff = run(["dvc", "metrics", "diff"], repo).stdout
     # back to the committed results (the experiment lives on in its git ref and the DVC cache),
     # so that an experiment queued after this one starts from them, whatever the test order
