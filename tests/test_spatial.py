@@ -52,7 +52,7 @@ def _two_blob_maps(n: int, rng):
 def _fit(text_dim: int) -> float:
     torch.manual_seed(0)
     maps, text, target = _two_blob_maps(512, np.random.default_rng(0))
-    net = SpatialNet(channels=2, keypoints=4, state_dim=2, action_dim=1, hidden=32, dropout=0.0, text_dim=text_dim)
+    net = SpatialNet(channels=2, map_hw=(8, 8), keypoints=4, state_dim=2, action_dim=1, hidden=32, dropout=0.0, text_dim=text_dim)
     return train_briefly(net, maps, target, text if text_dim else None, steps=250, lr=1e-2)
 
 
@@ -62,3 +62,33 @@ def test_the_instruction_on_the_maps_points_the_head_at_the_named_blob():
     two (about half the target's variance left at best)."""
     with_language, without = _fit(2), _fit(0)
     assert with_language < 0.15 and without > 0.35, (with_language, without)
+
+
+@pytest.mark.parametrize("text_dim", [0, 3])
+def test_training_on_a_batch_s_distinct_frames_computes_what_the_closed_loop_does(text_dim):
+    """Training reads each distinct frame of a batch once (windows share frames) and the closed
+    loop reads every window's frames: the same predictions, and the same keypoint layout as the
+    spatial softmax of the end-to-end model (each keypoint's expected x, then y)."""
+    from dmlram.models.end_to_end import SpatialSoftmax
+
+    torch.manual_seed(0)
+    net = SpatialNet(channels=5, map_hw=(4, 6), keypoints=3, state_dim=2, action_dim=2, hidden=8, dropout=0.0,
+                     text_dim=text_dim).eval()
+    net.map_mean.uniform_(-1, 1)
+    net.map_std.uniform_(0.5, 2)
+    frames = torch.randn(7, 5, 4, 6).half()
+    # two episodes' windows: frames 0-2 and 3-6 (an episode's start repeats its first frame)
+    inverse = torch.tensor([[0, 0, 1], [0, 1, 2], [4, 5, 6], [5, 6, 3]])
+    episode_text = torch.randn(2, text_dim)
+    text = episode_text[torch.tensor([0, 0, 1, 1])] if text_dim else None
+    frame_text = episode_text[torch.tensor([0, 0, 0, 1, 1, 1, 1])] if text_dim else None
+    state = torch.randn(4, 2)
+    with torch.no_grad():
+        closed_loop = net(frames[inverse], state, text)
+        training = net.forward_unique(net.standardise(frames), inverse, state, text, frame_text)
+        assert torch.allclose(training, closed_loop, atol=1e-6)
+        if text_dim:
+            return
+        x = (frames.float() - net.map_mean[:, None, None]) / net.map_std[:, None, None]
+        as_conv = SpatialSoftmax()(torch.relu(net.points(x)))
+        assert torch.allclose(net.cell_keypoints(net.standardise(frames)), as_conv, atol=1e-6)

@@ -149,11 +149,15 @@ class FramesModel:
 
     def _take(self, rows: np.ndarray) -> dict:
         w = self.windows
-        batch = {"frames": self.frames.take(w.frame_rows[rows]), "state": state_features(w.state[rows], self.history),
+        batch = {**self.frame_inputs(w.frame_rows[rows]), "state": state_features(w.state[rows], self.history),
                  "target": w.target[rows]}
         if self.instruction is not None:
             batch["text"] = self.instruction.take(rows)
         return batch
+
+    def frame_inputs(self, frame_rows: np.ndarray) -> dict:
+        """A batch's frames as `_forward` reads them, from each window's frame rows (B, FRAMES)."""
+        return {"frames": self.frames.take(frame_rows)}
 
     @staticmethod
     def _forward(model: nn.Module, batch: dict) -> torch.Tensor:

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from dmlram.data.windows import FRAMES
-from dmlram.models.end_to_end import FramesModel, FramesPolicy, SpatialSoftmax
+from dmlram.models.end_to_end import FramesModel, FramesPolicy
 from dmlram.models.training import SavedModule
 
 
@@ -44,34 +44,64 @@ def dataset_maps(raw_dir, embedder) -> np.ndarray:
 
 
 class SpatialNet(SavedModule):
-    def __init__(self, *, channels: int, keypoints: int, state_dim: int, action_dim: int, hidden: int,
-                 dropout: float, text_dim: int = 0):
+    def __init__(self, *, channels: int, map_hw: tuple[int, int], keypoints: int, state_dim: int, action_dim: int,
+                 hidden: int, dropout: float, text_dim: int = 0):
         super().__init__()
-        self.config = {"channels": channels, "keypoints": keypoints, "state_dim": state_dim, "action_dim": action_dim,
-                       "hidden": hidden, "dropout": dropout, "text_dim": text_dim}
+        self.config = {"channels": channels, "map_hw": [int(map_hw[0]), int(map_hw[1])], "keypoints": keypoints,
+                       "state_dim": state_dim, "action_dim": action_dim, "hidden": hidden, "dropout": dropout,
+                       "text_dim": text_dim}
         self.register_buffer("map_mean", torch.zeros(channels))
         self.register_buffer("map_std", torch.ones(channels))
         self.points = nn.Conv2d(channels, keypoints, 1)
         self.film = nn.Linear(text_dim, 2 * keypoints) if text_dim else None
-        self.keypoints = SpatialSoftmax()
         self.state = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU())
         self.text = nn.Sequential(nn.Linear(text_dim, hidden), nn.ReLU()) if text_dim else None
         self.head = nn.Sequential(nn.Linear(FRAMES * 2 * keypoints + hidden * (2 if text_dim else 1), hidden), nn.ReLU(),
                                   nn.Dropout(dropout), nn.Linear(hidden, action_dim))
 
-    def keypoints_of(self, maps: torch.Tensor, text: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, FRAMES * 2K): each frame's keypoints; maps (B, FRAMES, C, H, W)."""
-        b, f = maps.shape[:2]
-        x = (maps.flatten(0, 1).float() - self.map_mean[:, None, None]) / self.map_std[:, None, None]
-        x = self.points(x)
+    def standardise(self, maps: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, W) maps -> (N, H*W, C) float32, each channel standardised, channels last: the
+        1x1 convolution is then one matrix product over every cell."""
+        x = maps.float().flatten(2).transpose(1, 2)
+        return (x - self.map_mean) / self.map_std
+
+    def cell_keypoints(self, x: torch.Tensor, text: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, 2K) keypoints of N standardised maps (N, H*W, C) and, with language, each map's
+        instruction embedding (N, D): the 1x1 convolution's weights as a matrix, FiLM per
+        keypoint, the ReLU and the spatial softmax (each keypoint's expected x, then y)."""
+        h, w = self.map_hw
+        z = self.points.weight.flatten(1) @ x.transpose(1, 2) + self.points.bias[:, None]  # (N, K, H*W)
         if self.film is not None:
-            scale, shift = self.film(text).repeat_interleave(f, dim=0).chunk(2, dim=1)
-            x = x * (1 + scale[:, :, None, None]) + shift[:, :, None, None]
-        return self.keypoints(torch.relu(x)).view(b, -1)
+            scale, shift = self.film(text).chunk(2, dim=1)
+            z = z * (1 + scale[:, :, None]) + shift[:, :, None]
+        attention = torch.softmax(torch.relu(z), dim=-1)
+        xs, ys = torch.linspace(-1, 1, w), torch.linspace(-1, 1, h)
+        cells = torch.stack([xs.repeat(h), ys.repeat_interleave(w)], dim=1)  # (H*W, 2): each cell's x, y
+        points = attention @ cells  # (N, K, 2)
+        return torch.cat([points[..., 0], points[..., 1]], dim=1)
+
+    def head_of(self, keypoints: torch.Tensor, state: torch.Tensor, text: torch.Tensor | None) -> torch.Tensor:
+        parts = [keypoints, self.state(state)] + ([self.text(text)] if self.film is not None else [])
+        return self.head(torch.cat(parts, dim=1))
 
     def forward(self, maps: torch.Tensor, state: torch.Tensor, text: torch.Tensor | None = None) -> torch.Tensor:
-        parts = [self.keypoints_of(maps, text), self.state(state)] + ([self.text(text)] if self.film is not None else [])
-        return self.head(torch.cat(parts, dim=1))
+        """maps (B, FRAMES, C, H, W) as MapEmbedder gives them (the closed loop)."""
+        b, f = maps.shape[:2]
+        frame_text = text.repeat_interleave(f, dim=0) if self.film is not None else None
+        keypoints = self.cell_keypoints(self.standardise(maps.flatten(0, 1)), frame_text).view(b, -1)
+        return self.head_of(keypoints, state, text)
+
+    def forward_unique(self, x: torch.Tensor, inverse: torch.Tensor, state: torch.Tensor,
+                       text: torch.Tensor | None = None, frame_text: torch.Tensor | None = None) -> torch.Tensor:
+        """What `forward` computes, from a batch's distinct frames (training: windows share
+        frames): x (U, H*W, C) standardised, `inverse` (B, FRAMES) each window's frames' places in
+        x, `frame_text` (U, D) each distinct frame's instruction (an episode's frames share one)."""
+        keypoints = self.cell_keypoints(x, frame_text)[inverse].flatten(1)
+        return self.head_of(keypoints, state, text)
+
+    @property
+    def map_hw(self) -> tuple[int, int]:
+        return self.config["map_hw"]
 
 
 class Maps:
@@ -90,13 +120,29 @@ class SpatialModel(FramesModel):
     the maps from `Maps`, standardised per channel with the train frames' statistics."""
 
     def build(self) -> SpatialNet:
-        return SpatialNet(channels=self.frames.maps.shape[1], keypoints=self.hp.keypoints, hidden=self.hp.hidden,
-                          dropout=self.hp.dropout, **self.dims())
+        return SpatialNet(channels=self.frames.maps.shape[1], map_hw=self.frames.maps.shape[2:], keypoints=self.hp.keypoints,
+                          hidden=self.hp.hidden, dropout=self.hp.dropout, **self.dims())
 
     def prepare(self, model: SpatialNet, train_rows: np.ndarray) -> None:
         x = self.frames.maps[np.unique(self.windows.frame_rows[train_rows])].astype(np.float32)
         model.map_mean.copy_(torch.from_numpy(x.mean(axis=(0, 2, 3))))
         model.map_std.copy_(torch.from_numpy(np.maximum(x.std(axis=(0, 2, 3)), 1e-3)))
+        # every frame standardised once per fit, not once per window and epoch (~0.1 GB a sim)
+        with torch.no_grad():
+            self.standardised = model.standardise(torch.from_numpy(self.frames.maps)).contiguous()
+
+    def frame_inputs(self, frame_rows: np.ndarray) -> dict:
+        """The batch's distinct frames once each (a window shares two of its three frames with
+        the next one), where each window's frames are among them, and the first window of each."""
+        unique, first, inverse = np.unique(frame_rows, return_index=True, return_inverse=True)
+        return {"maps": self.standardised[torch.from_numpy(unique)], "inverse": torch.from_numpy(inverse.reshape(frame_rows.shape)),
+                "first_window": first // frame_rows.shape[1]}
+
+    @staticmethod
+    def _forward(model: SpatialNet, batch: dict) -> torch.Tensor:
+        text = torch.from_numpy(batch["text"]) if "text" in batch else None
+        frame_text = text[torch.from_numpy(batch["first_window"])] if text is not None else None
+        return model.forward_unique(batch["maps"], batch["inverse"], torch.from_numpy(batch["state"]), text, frame_text)
 
 
 class SpatialPolicy(FramesPolicy):
