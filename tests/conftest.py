@@ -156,7 +156,7 @@ def on_ray(ray_head, monkeypatch):
 
 # Under pytest-xdist (`-n 2 --dist loadgroup`, as `make test` runs), the tests that share one
 # expensive fixture run in one worker, so it is built once; the rest go to whichever worker is free.
-SHARED_BY_GROUP = {"ray": {"ray_head"}, "pipeline": {"project", "shared"}}
+SHARED_BY_GROUP = {"ray": {"ray_head", "two_nodes"}, "pipeline": {"project", "shared"}}
 
 
 def pytest_collection_modifyitems(items):

@@ -219,6 +219,110 @@ def test_an_actor_killed_mid_featurize_is_retried_and_the_output_is_identical(ra
     assert np.array_equal(a, b) and np.array_equal(keys_a, keys_b)
 
 
+@pytest.fixture
+def two_nodes(monkeypatch):
+    """A Ray cluster of two nodes on this machine (`ray.cluster_utils.Cluster`: a head that runs
+    nothing and two worker nodes of one CPU each, all on loopback, with a token of their own; a
+    node is declared dead after ~2 s of missed health checks instead of Ray's ~15 s), and this
+    test's fetch and featurize pointed at it by RAY_ADDRESS, as a user points the stages at theirs.
+    Yields (the cluster, its two worker nodes)."""
+    import secrets
+    import shutil
+    import tempfile
+
+    import ray
+    from ray.cluster_utils import Cluster
+
+    from dmlram.core.cluster import LOOPBACK_ENV
+
+    ray.shutdown()  # this process's connection to the session's private head, if it has one
+    temp = Path(tempfile.mkdtemp(prefix="ray2n-"))  # short: Ray's sockets live under it
+    token = temp / "token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
+    for key, value in {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0",
+                       **LOOPBACK_ENV}.items():
+        monkeypatch.setenv(key, value)
+    health = {"health_check_period_ms": 500, "health_check_failure_threshold": 4, "health_check_initial_delay_ms": 0}
+    cluster = Cluster(initialize_head=True, head_node_args={
+        "num_cpus": 0, "node_ip_address": "127.0.0.1", "include_dashboard": False, "temp_dir": str(temp / "ray"),
+        "_system_config": health})
+    try:
+        nodes = [cluster.add_node(num_cpus=1, node_ip_address="127.0.0.1") for _ in range(2)]
+        monkeypatch.setenv("RAY_ADDRESS", cluster.address)
+        monkeypatch.setenv("DMLRAM_ENGINE", "ray")
+        yield cluster, nodes
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_fetch_and_featurize_on_two_nodes_give_the_local_engine_s_bytes(two_nodes, raw_two_parts, tmp_path):
+    import ray
+
+    from dmlram.core.cluster import connect
+
+    connect()
+    assert sum(1 for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0) == 2
+    meta = fetch_dataset("tiny", sim_cfg(10), tmp_path / "raw", "drop", engine="ray")
+    source = open_source("tiny", sim_cfg(10))
+    write_episodes(tmp_path / "ref", source.meta, source.episodes())
+    assert len(meta["parts"]) == 2 and all_columns(tmp_path / "raw").equals(all_columns(tmp_path / "ref"))
+    assert featurize(raw_two_parts, tmp_path / "ray", JOB, engine="ray")["engine"] == "ray"
+    featurize_local_as_an_actor(raw_two_parts, tmp_path / "local", JOB)
+    a, info_a, keys_a = read_features(tmp_path / "ray")
+    b, info_b, keys_b = read_features(tmp_path / "local")
+    assert np.array_equal(a, b) and np.array_equal(keys_a, keys_b) and info_a == info_b
+
+
+def test_a_node_killed_mid_featurize_is_retried_on_the_other_and_the_output_is_identical(two_nodes, raw_two_parts, tmp_path,
+                                                                                          monkeypatch):
+    """The first actor to get a part stalls; its whole node (raylet, workers) is then killed. Ray
+    Data restarts the actor and retries the part on the node that is left: the same bytes."""
+    import threading
+
+    import ray
+
+    import dmlram.features.featurize
+
+    cluster, nodes = two_nodes
+    marker = tmp_path / "stalled-on"
+
+    class StallsOnce(dmlram.features.featurize.EmbedActor):
+        def __call__(self, parts):
+            if not marker.exists():
+                marker.write_text(ray.get_runtime_context().get_node_id())
+                time.sleep(60)  # killed with its node long before
+            return super().__call__(parts)
+
+    killed = []
+
+    def kill_the_stalled_node():
+        deadline = time.time() + 120
+        while not marker.exists() and time.time() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)  # the node id written whole
+        node = next((n for n in nodes if marker.exists() and n.node_id == marker.read_text()), None)
+        if node is not None:
+            cluster.remove_node(node, allow_graceful=False)
+            killed.append(node.node_id)
+
+    featurize_local_as_an_actor(raw_two_parts, tmp_path / "clean", JOB)
+    monkeypatch.setattr(dmlram.features.featurize, "EmbedActor", StallsOnce)
+    killer = threading.Thread(target=kill_the_stalled_node, daemon=True)
+    killer.start()
+    featurize(raw_two_parts, tmp_path / "faulty", JOB, engine="ray")
+    killer.join()
+    assert killed, "no actor stalled on a worker node"
+    alive = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
+    assert killed[0] not in alive and len(alive) == 2  # the head and the node that finished the job
+    a, _, keys_a = read_features(tmp_path / "faulty")
+    b, _, keys_b = read_features(tmp_path / "clean")
+    assert np.array_equal(a, b) and np.array_equal(keys_a, keys_b)
+
+
 def test_a_private_head_stops_all_of_its_processes_and_nothing_else(ray_head):
     """While up: its processes (found by its session), every one listening on loopback only, no
     Ray Client server. After exit: none of them is left, by pid or by session, and the session's
