@@ -155,6 +155,7 @@ end_to_end:                     # the end-to-end baseline: a CNN over the 3 fram
 spatial:                        # the spatial variant of the image model (models/spatial.py): where in the frame things are
   backbone: efficientnet_lite2  # whose frozen mid-level maps: the headline's (any of the registry's, e.g. resnet; weights: image.weights)
   keypoints: 32                 # the 1x1 convolution's channels, each read by the spatial softmax as an x, y
+  shift: 1                      # random-shift augmentation of the maps while training, in cells (1 cell: 8 px of the 128 px frame)
   hidden: 64
   dropout: 0.1
   lr: 0.001

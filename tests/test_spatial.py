@@ -92,3 +92,23 @@ def test_training_on_a_batch_s_distinct_frames_computes_what_the_closed_loop_doe
         x = (frames.float() - net.map_mean[:, None, None]) / net.map_std[:, None, None]
         as_conv = SpatialSoftmax()(torch.relu(net.points(x)))
         assert torch.allclose(net.cell_keypoints(net.standardise(frames)), as_conv, atol=1e-6)
+
+
+def test_the_random_shift_moves_each_map_by_at_most_its_cells_and_only_in_training():
+    torch.manual_seed(0)
+    net = SpatialNet(channels=3, map_hw=(6, 7), keypoints=2, state_dim=2, action_dim=1, hidden=4, dropout=0.0, shift=1)
+    x = torch.randn(16, 6 * 7, 3)
+    grids, moved = x.view(16, 6, 7, 3), net.shifted(x).view(16, 6, 7, 3)
+    offsets = set()
+    for g, m in zip(grids, moved):
+        # the cell (r, c) of the moved map is the original's (r + dy - 1, c + dx - 1): compare inside the edges
+        found = [(dy, dx) for dy in range(3) for dx in range(3)
+                 if torch.equal(m[1:-1, 1:-1], g[dy:dy + 4, dx:dx + 5])]
+        assert found, "a map moved by more than one cell"
+        offsets.add(found[0])
+    assert len(offsets) > 3  # each map its own offset
+    inverse, state = torch.tensor([[0, 1, 2], [3, 4, 5]]), torch.zeros(2, 2)
+    net.train()  # no dropout here: only the shift can make two passes differ
+    assert not torch.equal(net.forward_unique(x[:6], inverse, state), net.forward_unique(x[:6], inverse, state))
+    net.eval()
+    assert torch.equal(net.forward_unique(x[:6], inverse, state), net.forward_unique(x[:6], inverse, state))

@@ -44,11 +44,12 @@ ENGINES = ("auto", "local", "ray")
 
 def engine_from_env() -> str:
     """The engine fetch and featurize run on, `local` or `ray`, from DMLRAM_ENGINE (default
-    `auto`): with `auto`, Ray when RAY_ADDRESS names a cluster, in-process otherwise. On one
-    machine Ray never measured faster here (featurize x0.76 of local's frames/s at the default
-    size, x0.93 at 8x it, 2-core Skylake), and starting it costs seconds per stage. The outputs
-    are the same either way (tests/test_scale.py); the engine used is recorded in each stage's
-    metrics/timing/ file, outside the cached data."""
+    `auto`): with `auto`, Ray when RAY_ADDRESS names a cluster, this machine's processes
+    otherwise. On one machine both put one single-threaded worker on each core and embed alike
+    (VGG16, sim_kuka, 2-core AMD EPYC: Ray 38-40 frames/s, the old one-process local engine 28:
+    bench/results/featurize-engines-vgg16-amd-epyc.json), and starting Ray costs seconds per
+    stage. The outputs are the same either way (tests/test_scale.py); the engine used is
+    recorded in each stage's metrics/timing/ file, outside the cached data."""
     engine = os.environ.get(ENGINE_ENV, "") or "auto"
     if engine not in ENGINES:
         raise DmlramError(f"{ENGINE_ENV}={engine!r}: expected one of {', '.join(ENGINES)} (unset: auto)")

@@ -19,7 +19,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 _job: Callable | None = None
 _items: Sequence = ()
@@ -57,20 +57,29 @@ def parallel_map(fn: Callable, items: Sequence, workers: int | None = None, star
     an exception in a worker is raised here. Call it before this process runs any backward pass:
     torch refuses autograd in a child forked after that (the stages start workers before their
     first fit)."""
+    return list(parallel_imap(fn, items, workers, start_method))
+
+
+def parallel_imap(fn: Callable, items: Sequence, workers: int | None = None, start_method: str | None = None) -> Iterator:
+    """`parallel_map`, each result yielded as soon as it and those before it are done (a stage
+    can write and count them as they come)."""
     global _job, _items
     workers = min(len(items), workers or available_cpus())
     if workers <= 1:
-        return [fn(item) for item in items]
+        yield from (fn(item) for item in items)
+        return
     method = start_method or default_start_method()
     if method == "spawn":
         from joblib import Parallel, delayed
 
         uses_torch = "torch" in sys.modules
-        return Parallel(n_jobs=workers, backend="loky")(delayed(_one_thread)(fn, item, uses_torch) for item in items)
+        yield from Parallel(n_jobs=workers, backend="loky", return_as="generator")(
+            delayed(_one_thread)(fn, item, uses_torch) for item in items)
+        return
     _job, _items = fn, items
     try:
         # the pool is torn down before the stage goes on, so no thread of this process races a fork
         with multiprocessing.get_context("fork").Pool(workers) as pool:
-            return pool.map(_run, range(len(items)), chunksize=1)
+            yield from pool.imap(_run, range(len(items)), chunksize=1)
     finally:
         _job, _items = None, ()

@@ -269,6 +269,7 @@ class SpatialParams(TrainingParams):
     backbone: Backbone
     keypoints: PosInt
     hidden: PosInt
+    shift: Annotated[int, Field(ge=0)]  # random-shift augmentation while training, in map cells (a cell: 8 px)
 
 
 class EvaluateParams(_Strict):

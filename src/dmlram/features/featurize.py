@@ -5,8 +5,9 @@ Two engines give the same features, through the same reader of the steps parts
 (`decoded_parts`); `dmlram.core.cluster.engine_from_env` picks one (local on one machine, Ray on
 a cluster). `ray` hands the parts to an actor pool with Ray Data (one actor per GPU; on CPUs up
 to MAX_CPU_ACTORS_PER_NODE per node, sharing its cores), each actor reading and decoding the
-parts it is given, so the same stage runs on every node of a cluster. `local` runs it in this
-process, a thread decoding ahead of the model (`read_ahead`).
+parts it is given, so the same stage runs on every node of a cluster. `local` hands them to
+worker processes of one thread each on CPUs (`dmlram.core.parallel`), and on a GPU runs them in
+this process, a thread decoding ahead of the model (`read_ahead`).
 Every batch has exactly `batch_size` rows (the last one padded), so a frame's embedding does
 not depend on which frames share its batch, and the engines agree bit for bit at the same torch
 thread count (across thread counts a backbone whose reductions torch splits over threads, e.g.
@@ -148,17 +149,49 @@ def featurize(raw_dir, out_dir, job: EmbedJob, engine: str = "local") -> dict:
 
 
 def _embed_local(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> tuple[dict, int]:
+    """On CPUs the parts go to worker processes of one thread each, one per core (VGG16 at 64 px
+    on 2 cores: ~1.4x the frames/s of one process of two threads, bench/results), so the features
+    are the same bytes on any number of cores; on a GPU, or where the backbone is compiled (each
+    worker would compile it again), this process, a thread decoding ahead."""
+    from dmlram.core.parallel import available_cpus, parallel_imap
+
+    parts = _part_list(raw_dir, meta)
     embedder = job.embedder(meta["steps"])
+    workers = 1 if embedder.device.type != "cpu" or embedder.compiled else min(available_cpus(), len(parts))
+    timing.record(workers=workers)
     writer.describe(embedder.describe())
     proc = psutil.Process()
     peak_rss = proc.memory_info().rss
     with progress(total=meta["steps"], desc=f"featurize {meta['dataset']}/{job.backbone}", unit="frame") as bar:
-        for batch in read_ahead(decoded_parts(_part_list(raw_dir, meta), job.batch_size)):
-            emb = embedder.embed(_nchw(batch["frames"]))
-            writer.add(batch["episode"], batch["step"], emb)
-            bar.update(len(emb))
-            peak_rss = max(peak_rss, proc.memory_info().rss)
+        if workers > 1:  # the embedder is built here, before the fork: the workers share its weights
+            for batches in parallel_imap(lambda part: _embed_part(embedder, part, job.batch_size), parts, workers):
+                for episode, step, emb in batches:
+                    writer.add(episode, step, emb)
+                    bar.update(len(emb))
+                peak_rss = max(peak_rss, _tree_rss(proc))
+        else:
+            for batch in read_ahead(decoded_parts(parts, job.batch_size)):
+                emb = embedder.embed(_nchw(batch["frames"]))
+                writer.add(batch["episode"], batch["step"], emb)
+                bar.update(len(emb))
+                peak_rss = max(peak_rss, proc.memory_info().rss)
     return embedder.describe(), peak_rss
+
+
+def _tree_rss(proc: psutil.Process) -> int:
+    """RSS of this process and its workers (their shared weights counted in each: an upper bound)."""
+    total = 0
+    for p in [proc, *proc.children()]:
+        try:
+            total += p.memory_info().rss
+        except psutil.Error:  # a worker that has just exited
+            pass
+    return total
+
+
+def _embed_part(embedder, part: dict, batch_size: int) -> list[tuple]:
+    """One part's (episode, step, embedding) batches, as the Ray engine's actor embeds them."""
+    return [(b["episode"], b["step"], embedder.embed(_nchw(b["frames"]))) for b in decoded_parts([part], batch_size)]
 
 
 def _part_list(raw_dir, meta: dict) -> list[dict]:

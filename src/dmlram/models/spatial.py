@@ -12,9 +12,9 @@ with language, an MLP of the instruction's embedding go to the head. The backbon
 Fitted once per replicate on the train episodes with the project's protocol (`training.fit`);
 nothing stacks on it, so it is not cross-fitted.
 
-Gaps: no random-shift augmentation of the maps (a one-cell shift is 8 pixels); the maps of a
-dataset are held in memory (the sims: ~60 MB for EfficientNet-Lite2's), not read part by part as
-the pooled features are.
+While training, each map may be moved by up to `spatial.shift` cells at random (random shift;
+a cell is 8 pixels of the 128 px frame). Gap: the maps of a dataset are held in memory (the
+sims: ~60 MB for EfficientNet-Lite2's), not read part by part as the pooled features are.
 """
 
 from __future__ import annotations
@@ -45,11 +45,12 @@ def dataset_maps(raw_dir, embedder) -> np.ndarray:
 
 class SpatialNet(SavedModule):
     def __init__(self, *, channels: int, map_hw: tuple[int, int], keypoints: int, state_dim: int, action_dim: int,
-                 hidden: int, dropout: float, text_dim: int = 0):
+                 hidden: int, dropout: float, text_dim: int = 0, shift: int = 0):
         super().__init__()
         self.config = {"channels": channels, "map_hw": [int(map_hw[0]), int(map_hw[1])], "keypoints": keypoints,
                        "state_dim": state_dim, "action_dim": action_dim, "hidden": hidden, "dropout": dropout,
-                       "text_dim": text_dim}
+                       "text_dim": text_dim, "shift": shift}
+        self.shift = shift  # the random-shift augmentation, in training mode only (like dropout)
         self.register_buffer("map_mean", torch.zeros(channels))
         self.register_buffer("map_std", torch.ones(channels))
         self.points = nn.Conv2d(channels, keypoints, 1)
@@ -96,8 +97,21 @@ class SpatialNet(SavedModule):
         """What `forward` computes, from a batch's distinct frames (training: windows share
         frames): x (U, H*W, C) standardised, `inverse` (B, FRAMES) each window's frames' places in
         x, `frame_text` (U, D) each distinct frame's instruction (an episode's frames share one)."""
+        if self.training and self.shift:
+            x = self.shifted(x)
         keypoints = self.cell_keypoints(x, frame_text)[inverse].flatten(1)
         return self.head_of(keypoints, state, text)
+
+    def shifted(self, x: torch.Tensor) -> torch.Tensor:
+        """Each standardised map (U, H*W, C) moved by up to `shift` cells each way at random, its
+        edge cells repeated (random shift, as robomimic and Diffusion Policy crop their frames):
+        one gather of each cell's source, the padding as clamped indices."""
+        (h, w), s = self.map_hw, self.shift
+        dy, dx = torch.randint(0, 2 * s + 1, (2, len(x), 1)) - s
+        rows = (torch.arange(h) + dy).clamp(0, h - 1)  # (U, H)
+        cols = (torch.arange(w) + dx).clamp(0, w - 1)  # (U, W)
+        source = (rows[:, :, None] * w + cols[:, None, :]).flatten(1)  # (U, H*W)
+        return x[torch.arange(len(x))[:, None], source]
 
     @property
     def map_hw(self) -> tuple[int, int]:
@@ -121,7 +135,7 @@ class SpatialModel(FramesModel):
 
     def build(self) -> SpatialNet:
         return SpatialNet(channels=self.frames.maps.shape[1], map_hw=self.frames.maps.shape[2:], keypoints=self.hp.keypoints,
-                          hidden=self.hp.hidden, dropout=self.hp.dropout, **self.dims())
+                          hidden=self.hp.hidden, dropout=self.hp.dropout, shift=self.hp.shift, **self.dims())
 
     def prepare(self, model: SpatialNet, train_rows: np.ndarray) -> None:
         x = self.frames.maps[np.unique(self.windows.frame_rows[train_rows])].astype(np.float32)
