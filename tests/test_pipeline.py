@@ -600,24 +600,28 @@ def experiments(repo) -> dict[str, tuple[dict, dict]]:
 @pytest.fixture(scope="module")
 def headline_vit(shared):
     """`dvc exp run -S image.backbone=vit` in the shared project's workspace, as README says to try
-    a variant: (the stages it ran, `dvc metrics diff` against the committed results). One
-    experiment for the tests that read it: what re-ran, and how it travels through a git remote."""
+    a variant: (the stages it ran, those it restored from DVC's run-cache, `dvc metrics diff`
+    against the committed results). One experiment for the tests that read it: what re-ran, and
+    how it travels through a git remote."""
     repo, _, _ = shared
-    ran = stages_redone(run(["dvc", "exp", "run", "--name", "headline-vit", "-S", "image.backbone=vit"], repo).stdout)
+    out = run(["dvc", "exp", "run", "--name", "headline-vit", "-S", "image.backbone=vit"], repo).stdout
     diff = run(["dvc", "metrics", "diff"], repo).stdout
     # back to the committed results (the experiment lives on in its git ref and the DVC cache),
     # so that an experiment queued after this one starts from them, whatever the test order
     run("git checkout -q -- . && dvc checkout --force -q", repo)
-    return ran, diff
+    return stages_run(out), stages_redone(out) - stages_run(out), diff
 
 
 def test_changing_the_headline_backbone_reruns_only_what_depends_on_it(headline_vit):
-    ran, diff = headline_vit
+    ran, restored, diff = headline_vit
     # fuse_strategies too: the strategies are fitted for the headline pair only; train_privileged
     # re-runs after the headline's check (data/headline.json) and gives the same bytes, so the
-    # baseline rollouts (scripted, mean action, state model alone, privileged) read nothing that changed
-    assert ran == {"headline", "train_privileged@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny",
-                   "explain@tiny", "plot@tiny"}
+    # baseline rollouts (scripted, mean action, state model alone, privileged) read nothing that changed.
+    # Where an earlier test ran the same change (the queued sweep has image.backbone=vit), DVC
+    # restores some of these from its run-cache instead of running them: nothing outside them runs
+    expected = {"headline", "train_privileged@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny", "rollout@tiny",
+                "explain@tiny", "plot@tiny"}
+    assert ran <= expected and expected <= ran | restored, (ran, restored)
     assert "summary.json" in diff and "tiny.headline.pair" in diff
     assert len(diff.strip().splitlines()) <= 40, diff
 
