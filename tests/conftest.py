@@ -150,6 +150,11 @@ def on_ray(ray_head, monkeypatch):
         monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
         for key, value in ray_head.env.items():
             monkeypatch.setenv(key, value)
+        from ray._private import ray_constants
+
+        # Ray reads the head's loopback switch once, when first imported: where this process
+        # imported it before, it would look for the head at the machine's external address
+        monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
     monkeypatch.setenv("DMLRAM_ENGINE", "ray")
     return ray_head
 

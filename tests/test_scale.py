@@ -230,12 +230,8 @@ def two_nodes(monkeypatch):
     import shutil
     import tempfile
 
-    import ray
-    from ray.cluster_utils import Cluster
-
     from dmlram.core.cluster import LOOPBACK_ENV
 
-    ray.shutdown()  # this process's connection to the session's private head, if it has one
     temp = Path(tempfile.mkdtemp(prefix="ray2n-"))  # short: Ray's sockets live under it
     token = temp / "token"
     token.write_text(secrets.token_hex(32))
@@ -244,6 +240,14 @@ def two_nodes(monkeypatch):
     for key, value in {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0",
                        **LOOPBACK_ENV}.items():
         monkeypatch.setenv(key, value)
+    import ray
+    from ray._private import ray_constants
+    from ray.cluster_utils import Cluster
+
+    # Ray reads LOOPBACK_ENV once, when first imported: where an earlier test imported it without,
+    # this process would look for the nodes at this machine's external address, not on loopback
+    monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
+    ray.shutdown()  # this process's connection to the session's private head, if it has one
     health = {"health_check_period_ms": 500, "health_check_failure_threshold": 4, "health_check_initial_delay_ms": 0}
     cluster = Cluster(initialize_head=True, head_node_args={
         "num_cpus": 0, "node_ip_address": "127.0.0.1", "include_dashboard": False, "temp_dir": str(temp / "ray"),
