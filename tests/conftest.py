@@ -147,16 +147,23 @@ def on_ray(ray_head, monkeypatch):
     """This test's fetch and featurize (in this process and in the stages it starts) run on Ray:
     the session's private head, or the user's RAY_ADDRESS cluster."""
     if ray_head is not None:
-        monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
-        for key, value in ray_head.env.items():
-            monkeypatch.setenv(key, value)
-        from ray._private import ray_constants
-
-        # Ray reads the head's loopback switch once, when first imported: where this process
-        # imported it before, it would look for the head at the machine's external address
-        monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
+        point_ray_at(monkeypatch, ray_head.env)
     monkeypatch.setenv("DMLRAM_ENGINE", "ray")
     return ray_head
+
+
+def point_ray_at(monkeypatch, env: dict) -> None:
+    """This test's Ray clients (this process and the stages it starts) pointed at a cluster on
+    loopback that has a token of its own: `env` (Ray's variables, `dmlram.core.cluster.LOOPBACK_ENV`
+    among them) set, a RAY_AUTH_TOKEN of the user's removed (Ray would prefer it)."""
+    monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    from ray._private import ray_constants
+
+    # Ray reads the loopback switch once, when first imported: where this process imported it
+    # before, it would look for the nodes at the machine's external address and hang
+    monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
 
 
 # Under pytest-xdist (`-n 2 --dist loadgroup`, as `make test` runs), the tests that share one

@@ -26,7 +26,7 @@ from dmlram.sources.fetch import fetch_dataset
 from dmlram.sources.source import open_source
 
 import rlds_fixtures as fx
-from conftest import ROOT, tiny_params
+from conftest import ROOT, point_ray_at, tiny_params
 from memory import write_episodes
 
 
@@ -236,17 +236,11 @@ def two_nodes(monkeypatch):
     token = temp / "token"
     token.write_text(secrets.token_hex(32))
     token.chmod(0o600)
-    monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
-    for key, value in {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0",
-                       **LOOPBACK_ENV}.items():
-        monkeypatch.setenv(key, value)
+    point_ray_at(monkeypatch, {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0",
+                               **LOOPBACK_ENV})
     import ray
-    from ray._private import ray_constants
     from ray.cluster_utils import Cluster
 
-    # Ray reads LOOPBACK_ENV once, when first imported: where an earlier test imported it without,
-    # this process would look for the nodes at this machine's external address, not on loopback
-    monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
     ray.shutdown()  # this process's connection to the session's private head, if it has one
     health = {"health_check_period_ms": 500, "health_check_failure_threshold": 4, "health_check_initial_delay_ms": 0}
     cluster = Cluster(initialize_head=True, head_node_args={
