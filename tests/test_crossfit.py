@@ -92,3 +92,31 @@ def test_replicates_differ_only_in_their_seeds_and_a_forest_predicts_a_few_rows_
         few = x[:4].astype(np.float64)
         assert np.array_equal(predict_few(forest, few), forest.predict(few))
         assert predict_few(forest, few).dtype == forest.predict(few).dtype
+
+
+def test_refit_replicates_in_workers_are_what_each_fit_gives_in_this_process(tiny_steps):
+    """train_spatial and train_end_to_end fit their (model, replicate) jobs in forked one-thread
+    workers: the predictions and curves must be the bytes of the same fits run here, one by one."""
+    import torch
+
+    from dmlram.models.crossfit import refit_replicates
+    from dmlram.models.fusion import FusionModel
+
+    w = windows(tiny_steps)
+    rng = np.random.default_rng(0)
+    noisy = {name: (w.target + rng.normal(scale=s, size=w.target.shape)).astype(np.float32)
+             for name, s in (("a", 0.3), ("b", 1.0))}
+    hp = section("fusion").model_copy(update={"epochs": 4})
+    kinds = {name: (lambda x=x: FusionModel(x, x[:, ::-1].copy(), w.target, hp)) for name, x in noisy.items()}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as each worker runs
+    try:
+        here = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=1)
+    finally:
+        torch.set_num_threads(threads)
+    apart = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=2)
+    for name in kinds:
+        for r in range(2):
+            assert np.array_equal(apart[name][r].preds, here[name][r].preds)
+            assert apart[name][r].final.history == here[name][r].final.history
+        assert not np.array_equal(here[name][0].preds, here[name][1].preds)  # two replicates, two seeds

@@ -14,7 +14,7 @@ def test_spatial_softmax_gives_the_peak_position():
     maps = torch.zeros(1, 2, 5, 7)
     maps[0, 0, 0, 6] = 50.0  # top right
     maps[0, 1, 4, 0] = 50.0  # bottom left
-    x0, x1, y0, y1 = SpatialSoftmax()(maps)[0].tolist()
+    x0, x1, y0, y1 = SpatialSoftmax((5, 7))(maps)[0].tolist()
     assert np.allclose([x0, y0, x1, y1], [1, -1, -1, 1], atol=1e-6)
 
 

@@ -90,7 +90,7 @@ def test_training_on_a_batch_s_distinct_frames_computes_what_the_closed_loop_doe
         if text_dim:
             return
         x = (frames.float() - net.map_mean[:, None, None]) / net.map_std[:, None, None]
-        as_conv = SpatialSoftmax()(torch.relu(net.points(x)))
+        as_conv = SpatialSoftmax((4, 6))(torch.relu(net.points(x)))
         assert torch.allclose(net.cell_keypoints(net.standardise(frames)), as_conv, atol=1e-6)
 
 

@@ -164,15 +164,17 @@ def _embed_local(raw_dir, meta: dict, job: EmbedJob, writer: FeaturesWriter) -> 
     peak_rss = proc.memory_info().rss
     with progress(total=meta["steps"], desc=f"featurize {meta['dataset']}/{job.backbone}", unit="frame") as bar:
         if workers > 1:  # the embedder is built here, before the fork: the workers share its weights
-            for batches in parallel_imap(lambda part: _embed_part(embedder, part, job.batch_size), parts, workers):
+            def embed_part(part: dict) -> list[tuple]:
+                return list(embedded_batches(embedder, [part], job.batch_size))
+
+            for batches in parallel_imap(embed_part, parts, workers):
                 for episode, step, emb in batches:
                     writer.add(episode, step, emb)
                     bar.update(len(emb))
                 peak_rss = max(peak_rss, _tree_rss(proc))
         else:
-            for batch in read_ahead(decoded_parts(parts, job.batch_size)):
-                emb = embedder.embed(_nchw(batch["frames"]))
-                writer.add(batch["episode"], batch["step"], emb)
+            for episode, step, emb in embedded_batches(embedder, parts, job.batch_size, ahead=True):
+                writer.add(episode, step, emb)
                 bar.update(len(emb))
                 peak_rss = max(peak_rss, proc.memory_info().rss)
     return embedder.describe(), peak_rss
@@ -189,9 +191,14 @@ def _tree_rss(proc: psutil.Process) -> int:
     return total
 
 
-def _embed_part(embedder, part: dict, batch_size: int) -> list[tuple]:
-    """One part's (episode, step, embedding) batches, as the Ray engine's actor embeds them."""
-    return [(b["episode"], b["step"], embedder.embed(_nchw(b["frames"]))) for b in decoded_parts([part], batch_size)]
+def embedded_batches(embedder, parts: Iterable[dict], batch_size: int, ahead: bool = False) -> Iterator[tuple]:
+    """(episode, step, embedding) of each batch of `decoded_parts`: what both engines embed (the
+    local engine's workers a part each, the Ray engine's actors what they are given). `ahead`:
+    decode in a thread ahead of the model (on a GPU it overlaps the device's work; on CPUs a
+    thread beside a single-threaded model measured slower, as did one beside two threads)."""
+    batches = decoded_parts(parts, batch_size)
+    for b in read_ahead(batches) if ahead else batches:
+        yield b["episode"], b["step"], embedder.embed(_nchw(b["frames"]))
 
 
 def _part_list(raw_dir, meta: dict) -> list[dict]:
@@ -299,11 +306,8 @@ class EmbedActor:
             raise self.error
         items = [{"path": p, "first_row": r} for p, r in zip(parts["path"], parts["first_row"])]
         held: list[tuple] = []
-        batches = decoded_parts(items, self.batch_size)
-        # on a GPU the decode thread overlaps the device's work; on CPUs the actors fill the cores
-        # (a thread beside a single-threaded model measured slower, as did one beside two threads)
-        for batch in read_ahead(batches) if self.on_gpu else batches:
-            held.append((batch["episode"], batch["step"], self.embedder.embed(_nchw(batch["frames"]))))
+        for batch in embedded_batches(self.embedder, items, self.batch_size, ahead=self.on_gpu):
+            held.append(batch)
             if sum(len(h[0]) for h in held) >= OUTPUT_ROWS:
                 yield self._block(held)
                 held = []

@@ -99,6 +99,38 @@ def refit_replicate(windows: Windows | WindowIndex, model, *, seed: int, replica
     return CrossFitResult(preds, np.full(len(rows), -1, np.int32), final, {})
 
 
+def refit_replicates(models: dict[str, Callable[[], object]], windows: Windows, *, seed: int, seeds: int,
+                     label: str, workers: int | None = None) -> dict[str, list[CrossFitResult]]:
+    """`refit_replicate` of every model (name -> a function that makes its fit/predict kind) and
+    replicate, in forked workers of one thread each, up to one per core (`parallel_map`): {name:
+    results by replicate}, each with its Fitted as `final` (for the stage to save replicate 0's).
+    Each fit is what it is alone, so the results do not depend on the number of workers."""
+    from dmlram.core.parallel import parallel_map
+
+    jobs = [(name, r) for name in models for r in range(seeds)]
+    done = parallel_map(lambda job: refit_replicate(windows, models[job[0]](), seed=seed, replicate=job[1],
+                                                    label=f"{label}/{job[0]}"), jobs, workers)
+    out: dict = {name: [None] * seeds for name in models}
+    for (name, r), result in zip(jobs, done):
+        out[name][r] = result
+    return out
+
+
+def save_refits(out, dataset: str, name: str, windows: Windows, results: list[CrossFitResult], info: dict) -> None:
+    """Into a stage's output folder `out`: replicate 0's network and curves, and every replicate's
+    predictions, of a model fitted by `refit_replicates`; `info` (what the files record) gains the
+    replicates' fit summaries."""
+    from dmlram.core import layout
+    from dmlram.data.preds import write_preds
+    from dmlram.models.training import log_curves
+
+    first = results[0].final
+    info = {**info, "refit": first.summary(), "refit_replicates": [r.final.summary() for r in results]}
+    first.model.save(out / layout.model_path(dataset, name).name, info)
+    log_curves(layout.curves_dir(dataset, name), first, f"{dataset}/{name}")
+    write_preds(out / layout.preds_path(dataset, name).name, windows, [lean(r) for r in results], info)
+
+
 Key = TypeVar("Key")
 
 

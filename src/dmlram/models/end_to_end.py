@@ -67,14 +67,24 @@ class Pixels:
 
 
 class SpatialSoftmax(nn.Module):
-    """(B, C, H, W) feature maps -> (B, 2C): each map's softmax-weighted mean x and y in [-1, 1]."""
+    """Feature maps -> keypoints: each map's softmax-weighted mean x and y in [-1, 1], every
+    map's x, then every map's y ((B, 2C)). The one keypoint layer of the end-to-end net and of
+    the spatial variant (`flat`: maps already flattened to (B, C, H*W), channels last upstream)."""
+
+    def __init__(self, map_hw: tuple[int, int]):
+        super().__init__()
+        h, w = map_hw
+        xs, ys = torch.linspace(-1, 1, w), torch.linspace(-1, 1, h)
+        # each cell's (x, y), rows first: a buffer so it follows the module to a device, not saved
+        self.register_buffer("cells", torch.stack([xs.repeat(h), ys.repeat_interleave(w)], dim=1), persistent=False)
+
+    def flat(self, logits: torch.Tensor) -> torch.Tensor:
+        points = torch.softmax(logits, dim=-1) @ self.cells  # (B, C, 2)
+        return torch.cat([points[..., 0], points[..., 1]], dim=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        b, c, h, w = x.shape
-        attention = torch.softmax(x.flatten(2), dim=-1).view(b, c, h, w)
-        ys = torch.linspace(-1, 1, h, dtype=x.dtype)
-        xs = torch.linspace(-1, 1, w, dtype=x.dtype)
-        return torch.cat([(attention.sum(2) * xs).sum(-1), (attention.sum(3) * ys).sum(-1)], dim=1)
+        """x: (B, C, H, W)."""
+        return self.flat(x.flatten(2))
 
 
 def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
@@ -109,7 +119,7 @@ class EndToEndNet(SavedModule):
                        nn.ReLU()]
             width = c
         self.conv = nn.Sequential(*layers[:-1])  # the last ReLU comes after FiLM (`keypoints_of`)
-        self.keypoints = SpatialSoftmax()
+        self.keypoints = SpatialSoftmax(((image_size - 1) // 2 + 1,) * 2)  # the first layer's output (stride 2)
         self.state = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU())
         self.film = nn.Linear(text_dim, 2 * width) if text_dim else None
         self.text = nn.Sequential(nn.Linear(text_dim, hidden), nn.ReLU()) if text_dim else None

@@ -24,20 +24,23 @@ import torch
 from torch import nn
 
 from dmlram.data.windows import FRAMES
-from dmlram.models.end_to_end import FramesModel, FramesPolicy
+from dmlram.models.end_to_end import FramesModel, FramesPolicy, SpatialSoftmax
 from dmlram.models.training import SavedModule
 
 
 def dataset_maps(raw_dir, embedder) -> np.ndarray:
     """(frames, C, H, W) maps of every frame of a raw folder, by global row (the windows'
-    frame_rows), a part at a time."""
+    frame_rows): the parts in forked workers of one thread each, one per core (`parallel_map`, as
+    featurize embeds them), in row order."""
+    from dmlram.core.parallel import parallel_map
     from dmlram.core.readers import read_table
     from dmlram.data.contract import decode_image, part_paths, read_meta
 
+    def part_maps(path) -> np.ndarray:
+        return embedder.maps([decode_image(b) for b in read_table(path, "the fetch stage", columns=["image"])["image"].to_pylist()])
+
     meta = read_meta(raw_dir)
-    chunks = [embedder.maps([decode_image(b) for b in read_table(path, "the fetch stage", columns=["image"])["image"].to_pylist()])
-              for path in part_paths(raw_dir, meta)]
-    maps = np.concatenate(chunks)
+    maps = np.concatenate(parallel_map(part_maps, part_paths(raw_dir, meta)))
     if len(maps) != meta["steps"]:
         raise ValueError(f"{raw_dir}: {len(maps)} frames read, its index says {meta['steps']}")
     return maps
@@ -54,6 +57,7 @@ class SpatialNet(SavedModule):
         self.register_buffer("map_mean", torch.zeros(channels))
         self.register_buffer("map_std", torch.ones(channels))
         self.points = nn.Conv2d(channels, keypoints, 1)
+        self.keypoints = SpatialSoftmax(map_hw)
         self.film = nn.Linear(text_dim, 2 * keypoints) if text_dim else None
         self.state = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU())
         self.text = nn.Sequential(nn.Linear(text_dim, hidden), nn.ReLU()) if text_dim else None
@@ -70,16 +74,11 @@ class SpatialNet(SavedModule):
         """(N, 2K) keypoints of N standardised maps (N, H*W, C) and, with language, each map's
         instruction embedding (N, D): the 1x1 convolution's weights as a matrix, FiLM per
         keypoint, the ReLU and the spatial softmax (each keypoint's expected x, then y)."""
-        h, w = self.map_hw
         z = self.points.weight.flatten(1) @ x.transpose(1, 2) + self.points.bias[:, None]  # (N, K, H*W)
         if self.film is not None:
             scale, shift = self.film(text).chunk(2, dim=1)
             z = z * (1 + scale[:, :, None]) + shift[:, :, None]
-        attention = torch.softmax(torch.relu(z), dim=-1)
-        xs, ys = torch.linspace(-1, 1, w), torch.linspace(-1, 1, h)
-        cells = torch.stack([xs.repeat(h), ys.repeat_interleave(w)], dim=1)  # (H*W, 2): each cell's x, y
-        points = attention @ cells  # (N, K, 2)
-        return torch.cat([points[..., 0], points[..., 1]], dim=1)
+        return self.keypoints.flat(torch.relu(z))
 
     def head_of(self, keypoints: torch.Tensor, state: torch.Tensor, text: torch.Tensor | None) -> torch.Tensor:
         parts = [keypoints, self.state(state)] + ([self.text(text)] if self.film is not None else [])
