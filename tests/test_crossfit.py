@@ -94,29 +94,49 @@ def test_replicates_differ_only_in_their_seeds_and_a_forest_predicts_a_few_rows_
         assert predict_few(forest, few).dtype == forest.predict(few).dtype
 
 
+
+REFITS_HERE_AND_THERE = """
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, "tests")
+from conftest import section
+from memory import build_windows
+
+from dmlram.data.contract import read_steps
+from dmlram.models.crossfit import refit_replicates
+from dmlram.models.fusion import FusionModel
+
+steps, meta = read_steps(sys.argv[1])
+w = build_windows(steps, meta, section("window", folds=3), seed=0)
+rng = np.random.default_rng(0)
+noisy = {name: (w.target + rng.normal(scale=s, size=w.target.shape)).astype(np.float32) for name, s in (("a", 0.3), ("b", 1.0))}
+hp = section("fusion").model_copy(update={"epochs": 4})
+kinds = {name: (lambda x=x: FusionModel(x, x[:, ::-1].copy(), w.target, hp)) for name, x in noisy.items()}
+apart = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=2)  # forked before any backward here
+torch.set_num_threads(1)  # as each worker runs
+here = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=1)
+for name in kinds:
+    for r in range(2):
+        assert np.array_equal(apart[name][r].preds, here[name][r].preds), (name, r)
+        assert apart[name][r].final.history == here[name][r].final.history, (name, r)
+    assert not np.array_equal(here[name][0].preds, here[name][1].preds)  # two replicates, two seeds
+print("same bits")
+"""
+
+
 def test_refit_replicates_in_workers_are_what_each_fit_gives_in_this_process(tiny_steps):
     """train_spatial and train_end_to_end fit their (model, replicate) jobs in forked one-thread
-    workers: the predictions and curves must be the bytes of the same fits run here, one by one."""
-    import torch
+    workers: the predictions and curves must be the bytes of the same fits run one by one in the
+    parent. In a fresh interpreter: torch refuses autograd in a process forked after its parent
+    ran a backward pass, and this test process may have trained already."""
+    import subprocess
+    import sys
+    from pathlib import Path
 
-    from dmlram.models.crossfit import refit_replicates
-    from dmlram.models.fusion import FusionModel
-
-    w = windows(tiny_steps)
-    rng = np.random.default_rng(0)
-    noisy = {name: (w.target + rng.normal(scale=s, size=w.target.shape)).astype(np.float32)
-             for name, s in (("a", 0.3), ("b", 1.0))}
-    hp = section("fusion").model_copy(update={"epochs": 4})
-    kinds = {name: (lambda x=x: FusionModel(x, x[:, ::-1].copy(), w.target, hp)) for name, x in noisy.items()}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as each worker runs
-    try:
-        here = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=1)
-    finally:
-        torch.set_num_threads(threads)
-    apart = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=2)
-    for name in kinds:
-        for r in range(2):
-            assert np.array_equal(apart[name][r].preds, here[name][r].preds)
-            assert apart[name][r].final.history == here[name][r].final.history
-        assert not np.array_equal(here[name][0].preds, here[name][1].preds)  # two replicates, two seeds
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", REFITS_HERE_AND_THERE, str(tiny_steps[0])], cwd=root,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "same bits" in proc.stdout, proc.stderr[-2000:]

@@ -236,8 +236,10 @@ def two_nodes(monkeypatch):
     token = temp / "token"
     token.write_text(secrets.token_hex(32))
     token.chmod(0o600)
+    # RAY_TMPDIR: the cluster's address file goes under `temp` too, not into /tmp/ray (which
+    # Cluster does not create: on a machine that never ran Ray the head failed to start)
     point_ray_at(monkeypatch, {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0",
-                               **LOOPBACK_ENV})
+                               "RAY_TMPDIR": str(temp), **LOOPBACK_ENV})
     import ray
     from ray.cluster_utils import Cluster
 
