@@ -245,17 +245,19 @@ def two_nodes(monkeypatch):
 
     ray.shutdown()  # this process's connection to the session's private head, if it has one
     health = {"health_check_period_ms": 500, "health_check_failure_threshold": 4, "health_check_initial_delay_ms": 0}
-    cluster = Cluster(initialize_head=True, head_node_args={
-        "num_cpus": 0, "node_ip_address": "127.0.0.1", "include_dashboard": False, "temp_dir": str(temp / "ray"),
-        "_system_config": health})
-    try:
+    cluster = None
+    try:  # the temp dir goes even when the head fails to start
+        cluster = Cluster(initialize_head=True, head_node_args={
+            "num_cpus": 0, "node_ip_address": "127.0.0.1", "include_dashboard": False, "temp_dir": str(temp / "ray"),
+            "_system_config": health})
         nodes = [cluster.add_node(num_cpus=1, node_ip_address="127.0.0.1") for _ in range(2)]
         monkeypatch.setenv("RAY_ADDRESS", cluster.address)
         monkeypatch.setenv("DMLRAM_ENGINE", "ray")
         yield cluster, nodes
     finally:
         ray.shutdown()
-        cluster.shutdown()
+        if cluster is not None:
+            cluster.shutdown()
         shutil.rmtree(temp, ignore_errors=True)
 
 
