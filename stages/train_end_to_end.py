@@ -42,13 +42,13 @@ def main() -> None:
         return lambda: EndToEndModel(pixels, windows, hp, models[name][0] if models[name] else None)
 
     with atomic_path(out_dir, is_dir=True) as out:
-        fits = refit_replicates({name: kind(name) for name in models}, windows, seed=params.seed, seeds=params.seeds,
+        fits, seconds = refit_replicates({name: kind(name) for name in models}, windows, seed=params.seed, seeds=params.seeds,
                                 label=d)
         for name, language in models.items():
             info = {"model": name, "dataset": d, "end_to_end": hp.model_dump(), "trained_on": "the train episodes (no cross-fit)",
                     **({"text_encoder": language[1]} if language else {})}
             save_refits(out, d, name, windows, fits[name], info)
-    timing.record(models=list(models), replicates=params.seeds, frames=len(pixels.frames),
+    timing.record(models=list(models), replicates=params.seeds, model_s=seconds, frames=len(pixels.frames),
                   workers=min(len(models) * params.seeds, available_cpus()),
                   epochs={f"{n}/{r}": len(x.final.history) for n, xs in fits.items() for r, x in enumerate(xs)})
 

@@ -40,13 +40,13 @@ def main() -> None:
         return lambda: SpatialModel(maps, windows, hp, models[name][0] if models[name] else None)
 
     with atomic_path(layout.spatial_dir(d), is_dir=True) as out:
-        fits = refit_replicates({name: kind(name) for name in models}, windows, seed=params.seed, seeds=params.seeds,
+        fits, seconds = refit_replicates({name: kind(name) for name in models}, windows, seed=params.seed, seeds=params.seeds,
                                 label=d)
         for name, language in models.items():
             info = {"model": name, "dataset": d, "spatial": hp.model_dump(), "maps": embedder.describe(),
                     "trained_on": "the train episodes (no cross-fit)", **({"text_encoder": language[1]} if language else {})}
             save_refits(out, d, name, windows, fits[name], info)
-    timing.record(models=list(models), replicates=params.seeds, frames=len(maps.maps), map_shape=list(embedder.shape),
+    timing.record(models=list(models), replicates=params.seeds, model_s=seconds, frames=len(maps.maps), map_shape=list(embedder.shape),
                   epochs={f"{n}/{r}": len(x.final.history) for n, xs in fits.items() for r, x in enumerate(xs)},
                   workers=min(len(models) * params.seeds, available_cpus()))
 

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from dmlram.data.contract import read_steps
 from dmlram.models.crossfit import crossfit
@@ -67,11 +68,11 @@ def test_forest_fits_on_a_bounded_seeded_subsample_of_train_rows(tiny_steps):
 
 def test_replicates_differ_only_in_their_seeds_and_a_forest_predicts_a_few_rows_bit_for_bit(tiny_steps):
     """Replicate r's fits use their own seeds (replicate_seed), never another replicate's; and
-    predict_few (the closed loop's per-step path) gives a forest's own predict to the bit."""
+    predict_in_order (the closed loop's per-step path) gives a forest's own predict to the bit."""
     from sklearn.ensemble import RandomForestRegressor
 
     from dmlram.models.crossfit import replicate_seed
-    from dmlram.models.state import predict_few
+    from dmlram.models.state import predict_in_order
 
     seeds_used = []
     w = windows(tiny_steps)
@@ -90,9 +91,26 @@ def test_replicates_differ_only_in_their_seeds_and_a_forest_predicts_a_few_rows_
     for forest in (RandomForestRegressor(n_estimators=20, random_state=0, n_jobs=1).fit(x, y),
                    RandomForestRegressor(n_estimators=20, random_state=0, n_jobs=1).fit(x, y[:, 0])):
         few = x[:4].astype(np.float64)
-        assert np.array_equal(predict_few(forest, few), forest.predict(few))
-        assert predict_few(forest, few).dtype == forest.predict(few).dtype
+        assert np.array_equal(predict_in_order(forest, few), forest.predict(few))
+        assert predict_in_order(forest, few).dtype == forest.predict(few).dtype
 
+
+
+def test_a_forest_s_predictions_do_not_depend_on_which_thread_finishes_first(tiny_steps, monkeypatch):
+    """The state model fits its forest on every core (n_jobs=-1), whose own predict would then sum
+    the trees in the order its threads finish: the last bits changed between runs, and DVC re-ran
+    what read them. StateModel.predict sums them in their order: a one-thread predict's bits."""
+    from sklearn.ensemble import RandomForestRegressor
+
+    w = windows(tiny_steps)
+    model = StateModel("rf", w, section("state"))
+    train, test = np.flatnonzero(w.split == "train"), np.flatnonzero(w.split == "test")
+    forest = model.fit(train, np.flatnonzero(w.split == "val"), seed=0)
+    assert forest.n_jobs == -1  # what the fit uses: the predictions below must not
+    want = forest.set_params(n_jobs=1).predict(model.xy(test)[0]).astype(np.float32)
+    forest.set_params(n_jobs=-1)
+    monkeypatch.setattr(RandomForestRegressor, "predict", lambda *a, **k: pytest.fail("threaded predict"))
+    assert np.array_equal(model.predict(forest, test), want)
 
 
 REFITS_HERE_AND_THERE = """
@@ -115,9 +133,9 @@ rng = np.random.default_rng(0)
 noisy = {name: (w.target + rng.normal(scale=s, size=w.target.shape)).astype(np.float32) for name, s in (("a", 0.3), ("b", 1.0))}
 hp = section("fusion").model_copy(update={"epochs": 4})
 kinds = {name: (lambda x=x: FusionModel(x, x[:, ::-1].copy(), w.target, hp)) for name, x in noisy.items()}
-apart = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=2)  # forked before any backward here
+apart, _ = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=2)  # forked before any backward here
 torch.set_num_threads(1)  # as each worker runs
-here = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=1)
+here, _ = refit_replicates(kinds, w, seed=5, seeds=2, label="t", workers=1)
 for name in kinds:
     for r in range(2):
         assert np.array_equal(apart[name][r].preds, here[name][r].preds), (name, r)

@@ -197,7 +197,7 @@ class HeadlinePolicy:
         histories advanced: what the fusion reads (a language fusion too)."""
         import torch
 
-        from dmlram.models.state import predict_few
+        from dmlram.models.state import predict_in_order
 
         which = list(range(len(states))) if episodes is None else list(episodes)
         with torch.inference_mode():
@@ -209,7 +209,7 @@ class HeadlinePolicy:
                     push_history(self.embeddings[i], embedded[row])
                 image_pred = self.head(torch.stack([torch.stack(list(self.embeddings[i])) for i in which])).numpy()
             if self.kind != "image_only":
-                state_pred = predict_few(self.state_model, self.state_inputs(states, which))
+                state_pred = predict_in_order(self.state_model, self.state_inputs(states, which))
         return image_pred, state_pred
 
     def state_inputs(self, states, which: list[int]) -> np.ndarray:

@@ -99,21 +99,37 @@ def refit_replicate(windows: Windows | WindowIndex, model, *, seed: int, replica
     return CrossFitResult(preds, np.full(len(rows), -1, np.int32), final, {})
 
 
-def refit_replicates(models: dict[str, Callable[[], object]], windows: Windows, *, seed: int, seeds: int,
-                     label: str, workers: int | None = None) -> dict[str, list[CrossFitResult]]:
-    """`refit_replicate` of every model (name -> a function that makes its fit/predict kind) and
-    replicate, in forked workers of one thread each, up to one per core (`parallel_map`): {name:
-    results by replicate}, each with its Fitted as `final` (for the stage to save replicate 0's).
-    Each fit is what it is alone, so the results do not depend on the number of workers."""
+Key = TypeVar("Key")
+
+
+def fit_replicates(keys: list[Key], seeds: int, fit_one: Callable[[Key, int], tuple[CrossFitResult, float]],
+                   workers: int | None = None) -> tuple[dict[Key, list[CrossFitResult]], dict[Key, list[float]]]:
+    """fit_one(key, replicate) -> (result, seconds) for every model key and replicate, in forked
+    workers of one thread each, up to one per core or `workers` (`parallel_map`; each fit is what it
+    is alone, so the outputs do not depend on the number of workers). Returns ({key: results by
+    replicate}, {key: seconds by replicate})."""
     from dmlram.core.parallel import parallel_map
 
-    jobs = [(name, r) for name in models for r in range(seeds)]
-    done = parallel_map(lambda job: refit_replicate(windows, models[job[0]](), seed=seed, replicate=job[1],
-                                                    label=f"{label}/{job[0]}"), jobs, workers)
-    out: dict = {name: [None] * seeds for name in models}
-    for (name, r), result in zip(jobs, done):
-        out[name][r] = result
-    return out
+    jobs = [(key, r) for key in keys for r in range(seeds)]
+    results: dict = {key: [None] * seeds for key in keys}
+    seconds: dict = {key: [None] * seeds for key in keys}
+    for (key, r), (result, s) in zip(jobs, parallel_map(lambda job: fit_one(*job), jobs, workers)):
+        results[key][r], seconds[key][r] = result, s
+    return results, seconds
+
+
+def refit_replicates(models: dict[str, Callable[[], object]], windows: Windows, *, seed: int, seeds: int,
+                     label: str, workers: int | None = None
+                     ) -> tuple[dict[str, list[CrossFitResult]], dict[str, list[float]]]:
+    """`refit_replicate` of every model (name -> a function that makes its fit/predict kind) and
+    replicate, through `fit_replicates`: ({name: results by replicate}, {name: seconds}), each
+    result with its Fitted as `final` (for the stage to save replicate 0's)."""
+    def fit_one(name: str, replicate: int) -> tuple[CrossFitResult, float]:
+        start = time.perf_counter()
+        result = refit_replicate(windows, models[name](), seed=seed, replicate=replicate, label=f"{label}/{name}")
+        return result, round(time.perf_counter() - start, 3)
+
+    return fit_replicates(list(models), seeds, fit_one, workers)
 
 
 def save_refits(out, dataset: str, name: str, windows: Windows, results: list[CrossFitResult], info: dict) -> None:
@@ -129,21 +145,3 @@ def save_refits(out, dataset: str, name: str, windows: Windows, results: list[Cr
     first.model.save(out / layout.model_path(dataset, name).name, info)
     log_curves(layout.curves_dir(dataset, name), first, f"{dataset}/{name}")
     write_preds(out / layout.preds_path(dataset, name).name, windows, [lean(r) for r in results], info)
-
-
-Key = TypeVar("Key")
-
-
-def fit_replicates(keys: list[Key], seeds: int, fit_one: Callable[[Key, int], tuple[CrossFitResult, float]]
-                   ) -> tuple[dict[Key, list[CrossFitResult]], dict[Key, list[float]]]:
-    """fit_one(key, replicate) -> (lean result, seconds) for every model key and replicate, in
-    forked workers, one per core (`parallel_map`; each fit is what it is alone, so the outputs do not
-    depend on the number of workers). Returns ({key: results by replicate}, {key: seconds})."""
-    from dmlram.core.parallel import parallel_map
-
-    jobs = [(key, r) for key in keys for r in range(seeds)]
-    results: dict = {key: [None] * seeds for key in keys}
-    seconds: dict = {key: [None] * seeds for key in keys}
-    for (key, r), (result, s) in zip(jobs, parallel_map(lambda job: fit_one(*job), jobs)):
-        results[key][r], seconds[key][r] = result, s
-    return results, seconds

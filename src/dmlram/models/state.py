@@ -54,11 +54,13 @@ def _batches(rows: np.ndarray):
         yield rows[i:i + BATCH_ROWS]
 
 
-def predict_few(model, x: np.ndarray) -> np.ndarray:
-    """model.predict(x) for a few rows (a closed loop's step): a forest's trees are summed here
-    in their order and divided by their number, as RandomForestRegressor.predict does with
-    n_jobs=1 (the same bits), without joblib's dispatch per tree (~0.3 ms each, 100 trees: most
-    of a step's state prediction). Any other model: its own predict."""
+def predict_in_order(model, x: np.ndarray) -> np.ndarray:
+    """model.predict(x), the same bits on any machine: a forest's trees are summed here in their
+    order and divided by their number, as RandomForestRegressor.predict does with n_jobs=1. Its
+    own predict with n_jobs=-1 sums them in the order its threads finish, so the last bit of a
+    prediction changed from run to run (and DVC re-ran whatever read it). No joblib dispatch per
+    tree either (~0.3 ms each: most of a closed-loop step's state prediction). Any other model:
+    its own predict."""
     if not isinstance(model, RandomForestRegressor):
         return model.predict(x)
     x = np.ascontiguousarray(x, dtype=np.float32)  # the trees' dtype, as predict converts it
@@ -210,5 +212,5 @@ class StateModel:
         return make_pipeline(scaler, regressor), epochs.tolist()
 
     def predict(self, model, rows: np.ndarray) -> np.ndarray:
-        out = [model.predict(self.xy(batch)[0]).astype(np.float32) for batch in _batches(np.asarray(rows))]
+        out = [predict_in_order(model, self.xy(batch)[0]).astype(np.float32) for batch in _batches(np.asarray(rows))]
         return np.concatenate(out) if out else np.zeros((0, len(self.store.norm["action_mean"])), np.float32)

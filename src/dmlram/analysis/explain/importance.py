@@ -94,6 +94,7 @@ def state_importance(state_model, fusion, windows, image_pred: np.ndarray, *, n_
     `image_pred`: the image model's predictions of every row of `windows` (which may hold the
     test rows only, as the stage reads them)."""
     from dmlram.data.windows import state_features
+    from dmlram.models.state import predict_in_order
 
     norm = windows.norm
     names = norm["state_names"]
@@ -105,7 +106,7 @@ def state_importance(state_model, fusion, windows, image_pred: np.ndarray, *, n_
     image_test = image_pred[test]
 
     def predict(features):
-        s = np.asarray(state_model.predict(features), np.float32).reshape(len(features), -1)
+        s = np.asarray(predict_in_order(state_model, features), np.float32).reshape(len(features), -1)
         return {"state_model": s, "headline": fusion_predict(fusion, image_test, s)}
 
     result = group_permutation_importance(predict, x, windows.target[test], columns, n_repeats=n_repeats, seed=seed)

@@ -71,12 +71,12 @@ class PrivilegedPolicy:
 
     def __call__(self, which: list[int], rgbs, states) -> list[np.ndarray]:
         from dmlram.models.privileged import privileged_inputs
-        from dmlram.models.state import predict_few
+        from dmlram.models.state import predict_in_order
 
         if self.task is None:
             raise ValueError("the privileged control needs each episode's task features first (brief)")
         x = privileged_inputs(self.states.state_inputs(states, which), self.task[which])
-        return [to_command(a) for a in self.states.to_raw(predict_few(self.model, x))]
+        return [to_command(a) for a in self.states.to_raw(predict_in_order(self.model, x))]
 
 
 class ModelPolicy:
