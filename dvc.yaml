@@ -390,6 +390,41 @@ stages:
           x: actual
           y: predicted
 
+  dagger:
+    # DAgger rounds of the privileged control: roll out, label the visited states with the
+    # corrective expert, refit (sim only; dagger.rounds: 0 writes only why not)
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/dagger.py ${item.dataset}
+    deps:
+      - stages/dagger.py
+      - src/dmlram/__init__.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/sources/__init__.py
+      - src/dmlram/sources/scene.py
+      - src/dmlram/sources/robots.py
+      - src/dmlram/sources/expert.py
+      - src/dmlram/sources/lockstep.py
+      - src/dmlram/sources/tasks.py
+      - src/dmlram/features
+      - src/dmlram/models
+      - src/dmlram/deploy
+      - src/dmlram/analysis/__init__.py
+      - src/dmlram/analysis/rollout
+      - data/raw/${item.dataset}
+      - data/windows/${item.dataset}
+      - models/${item.dataset}/headline/norm.json
+      - models/${item.dataset}/headline/state_model.skops
+      - data/privileged/${item.dataset}
+    params:
+      - seed
+      - data.${item.dataset}
+      - state
+      - dagger
+    outs:
+      - data/dagger/${item.dataset}
+
   rollout_baselines:
     # the policies that do not read the image backbone (scripted, mean action, the state model
     # alone): a headline backbone change leaves their inputs byte-identical, so DVC skips them
@@ -418,6 +453,7 @@ stages:
       - models/${item.dataset}/headline/norm.json
       - models/${item.dataset}/headline/state_model.skops
       - data/privileged/${item.dataset}
+      - data/dagger/${item.dataset}
     params:
       - data.${item.dataset}
       - rollout

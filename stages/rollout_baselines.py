@@ -1,11 +1,11 @@
 """rollout_baselines@D: closed-loop rollouts of the policies that do not read the image backbone
 (the scripted one, on bridge also the scripted one taking the nearer object, the mean action,
-the state model alone, the privileged control) from the initial conditions of D's
+the state model alone, the privileged control and, after dagger@D's rounds, its DAgger refit) from the initial conditions of D's
 test episodes and from `rollout.fresh_conditions` fresh ones: per-episode results in
 data/rollouts/<D>/baselines.json, which rollout@D pairs with the headline's (for a non-sim
 dataset the file says that rollouts are not available)."""
 
-from dmlram.analysis.rollout.closed_loop import BASELINES, NEARER, initial_conditions, run_sets, summarize_sets
+from dmlram.analysis.rollout.closed_loop import BASELINES, DAGGER, NEARER, initial_conditions, run_sets, summarize_sets
 from dmlram.analysis.rollout.policies import load_policies
 from dmlram.core import layout, timing
 from dmlram.core.atomic import write_json
@@ -24,8 +24,9 @@ def main() -> None:
         return
     conditions = initial_conditions(cfg, layout.raw_dir(d), layout.windows_dir(d), params.rollout.fresh_conditions)
     names = BASELINES + ((NEARER,) if cfg.scene == "bridge" else ())  # two objects: which one the layout alone gives
-    policies = load_policies(layout.headline_dir(d), names,
-                             privileged_model=layout.model_path(d, layout.PRIVILEGED))
+    models = {name: layout.model_path(d, name) for name in (layout.PRIVILEGED, DAGGER)}
+    names += (DAGGER,) if models[DAGGER].is_file() else ()  # dagger@D ran its rounds
+    policies = load_policies(layout.headline_dir(d), names, privileged_models=models)
     rows, _, seconds = run_sets(cfg, conditions, policies)
     summarize_sets(d, cfg, rows)  # checks that the scripted policy reproduces fetch's outcomes, before writing
     write_json(out, {"available": True, **rows})

@@ -351,19 +351,22 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     test_eps = sorted(windows.loc[windows["split"] == "test", "episode"].unique())
     meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
     recorded = {e["source_id"]: e["success"] for e in meta["episode_info"] if e["episode"] in test_eps}
-    assert set(out) == {"scripted", "scripted_nearer", "privileged", "headline", "image_only", "state_only", "mean_action",
+    assert set(out) == {"scripted", "scripted_nearer", "privileged", "privileged_dagger", "headline", "image_only",
+                        "state_only", "mean_action",
                         "spatial", "end_to_end", "headline_language", "headline_language_blind", "spatial_language",
                         "spatial_language_blind", "end_to_end_language"}
     assert set(out["spatial_language"]["paired"]) == {"vs_spatial_language_blind", "vs_spatial"}
     assert set(out["end_to_end_language"]["paired"]) == {"vs_end_to_end"}  # with minus without language, paired
     assert set(out["headline_language"]["paired"]) == {"vs_headline_language_blind"}  # and against its blind control
     assert set(out["privileged"]["paired"]) == {"vs_headline"}
+    assert set(out["privileged_dagger"]["paired"]) == {"vs_privileged"}  # after the DAgger rounds minus before
     # the grounding evaluation: which object each rollout lifted, and how near the fingers came to each
     for name, block in out.items():
         assert sum(block["outcomes"].values()) == block["episodes"] and block["outcomes"]["named"] == block["successes"]
         assert all(len(r["closest_m"]) == 2 and len(r["other_lift_m"]) == 1 for r in block["per_episode"]), name
     swapped = result["fresh_swapped"]
-    assert set(swapped) == {"scripted", "privileged", "headline_language", "spatial_language", "end_to_end_language"}
+    assert set(swapped) == {"scripted", "privileged", "privileged_dagger", "headline_language", "spatial_language",
+                            "end_to_end_language"}
     assert all(block["swap"]["conditions"] == len(block["per_episode"]) for block in swapped.values())
     flipped = {r["source_id"]: r["instruction"] for r in swapped["scripted"]["per_episode"]}
     assert all(flipped[r["source_id"]] != r["instruction"] for r in result["fresh_conditions"]["scripted"]["per_episode"])
@@ -402,7 +405,15 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
         assert timing["episodes"] == {"test_episodes": len(test_eps), "fresh_conditions": n_fresh,
                                       "fresh_swapped": n_fresh}, stage
     baselines = json.loads((repo / "data/rollouts/tiny/baselines.json").read_text())
-    assert set(baselines["test_episodes"]) == {"scripted", "scripted_nearer", "mean_action", "state_only", "privileged"}
+    assert set(baselines["test_episodes"]) == {"scripted", "scripted_nearer", "mean_action", "state_only", "privileged",
+                                               "privileged_dagger"}
+    # the DAgger rounds behind privileged_dagger: the expert's own states, then a mixture with the
+    # learner's, each round on conditions of its own, every step of every episode labelled
+    dagger = json.loads((repo / "data/dagger/tiny/dagger.json").read_text())
+    hp = yaml.safe_load((repo / "params.yaml").read_text())["dagger"]
+    assert [r["expert_share"] for r in dagger["rounds"]] == [hp["beta"] ** r for r in range(hp["rounds"])]
+    assert all(r["rows_added"] == hp["conditions"] * 12 for r in dagger["rounds"])  # the learner plays the budget
+    assert dagger["rounds"][-1]["rows_fitted"] == dagger["demonstration_rows"] + hp["rounds"] * hp["conditions"] * 12
     assert baselines["test_episodes"]["state_only"] == out["state_only"]["per_episode"]
 
 
@@ -719,5 +730,5 @@ def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(own_project
     ran, _ = repro_with(repo, **{"state.rf.n_estimators": 6})
     # rf is the headline's regressor: its export, the hybrid fusions and the privileged control (which read it) re-run too
     assert ran == {"train_state@tiny-rf", "train_privileged@tiny", "fuse@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny",
-                   "rollout_baselines@tiny", "rollout@tiny",
+                   "dagger@tiny", "rollout_baselines@tiny", "rollout@tiny",
                    "explain@tiny", "plot@tiny"}

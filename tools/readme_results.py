@@ -30,7 +30,8 @@ COMPACT_ROWS = (
     "privileged control: the state regressor given the true object and target poses (no frames)",
     "late_language minus late, i.e. with minus without the instruction (paired)",
     "closed loop, fresh conditions: successes of scripted / headline / image only / state only / mean action",
-    "closed loop, fresh conditions: successes of privileged / spatial / spatial with language / scripted taking the nearer object",
+    "closed loop, fresh conditions: successes of privileged / privileged after DAgger / spatial / spatial with language / "
+    "scripted taking the nearer object",
     "closed loop, fresh conditions: headline vs state only, McNemar exact p",
 )
 START, END = "<!-- results: tools/readme_results.py -->", "<!-- /results -->"
@@ -144,9 +145,10 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
                 continue
             add(f"closed loop, {label}: successes of scripted / headline / image only / state only / mean action",
                 " / ".join(str(block[p]["successes"]) for p in policies) + f" of {block['headline']['episodes']}")
-            add(f"closed loop, {label}: successes of privileged / spatial / spatial with language / scripted taking the "
-                "nearer object", " / ".join(str(block[p]["successes"]) if p in block else "-" for p in
-                                            ("privileged", "spatial", "spatial_language", "scripted_nearer"))
+            add(f"closed loop, {label}: successes of privileged / privileged after DAgger / spatial / spatial with "
+                "language / scripted taking the nearer object", " / ".join(
+                    str(block[p]["successes"]) if p in block else "-"
+                    for p in ("privileged", "privileged_dagger", "spatial", "spatial_language", "scripted_nearer"))
                 + f" of {block['headline']['episodes']}")
             for name in ("headline", "spatial", "headline_language", "spatial_language"):
                 o = block.get(name, {}).get("outcomes")

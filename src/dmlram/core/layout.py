@@ -115,6 +115,15 @@ def privileged_dir(dataset: str) -> Path:
 
 
 PRIVILEGED = "privileged"  # the privileged control's model id
+PRIVILEGED_DAGGER = "privileged_dagger"  # the privileged control after the DAgger rounds
+DAGGER_FILE = "dagger.json"  # the DAgger rounds' record (dagger@D)
+
+
+def dagger_dir(dataset: str) -> Path:
+    """The DAgger rounds of a sim dataset's privileged control (dagger@D; dmlram.analysis.rollout.dagger):
+    PRIVILEGED_DAGGER.skops and DAGGER_FILE, or only NOT_RUN_FILE (dagger.rounds: 0, a recorded
+    dataset, or a regressor the rounds do not refit)."""
+    return DATA / "dagger" / dataset
 SPATIAL = "spatial"  # the spatial variant of the image model (dmlram.models.spatial)
 SPATIAL_LANGUAGE = "spatial_language"  # its language-conditioned twin, where the instructions vary
 
@@ -147,6 +156,8 @@ def preds_path(dataset: str, model: str) -> Path:
 def model_path(dataset: str, model: str) -> Path:
     """A fitted model: torch modules as .safetensors beside their predictions, scikit-learn
     estimators (the state models, one stage each) as .skops in data/models/D/ (neither is pickle)."""
+    if model == PRIVILEGED_DAGGER:
+        return dagger_dir(dataset) / f"{model}{ESTIMATOR_SUFFIX}"
     if _kind(model) == PRIVILEGED:  # a state regressor, in its own stage's folder
         return privileged_dir(dataset) / f"{model}{ESTIMATOR_SUFFIX}"
     if _kind(model) in _ONE_STAGE_PER_KIND:

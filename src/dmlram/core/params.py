@@ -284,6 +284,16 @@ class RolloutParams(_Strict):
     fresh_conditions: Annotated[int, Field(ge=0, le=10_000)]
 
 
+class DaggerParams(_Strict):
+    # DAgger rounds of the privileged control (dagger@D): roll it out from `conditions` initial
+    # conditions of their own, label the states it met with the corrective expert, refit on the
+    # demonstrations and every label so far; 0: off
+    rounds: Annotated[int, Field(ge=0, le=20)]
+    conditions: Annotated[int, Field(gt=0, le=10_000)]
+    # round r's steps are the expert's with probability beta ** (r - 1) (round 1: all of them)
+    beta: Annotated[float, Field(ge=0.0, le=1.0)]
+
+
 class Params(_Strict):
     seed: int
     # training replicates of every trained model (replicate_seed); the
@@ -300,6 +310,7 @@ class Params(_Strict):
     spatial: SpatialParams
     evaluate: EvaluateParams
     rollout: RolloutParams
+    dagger: DaggerParams
 
     @model_validator(mode="after")
     def _check(self):

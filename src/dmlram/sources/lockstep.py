@@ -18,7 +18,8 @@ if TYPE_CHECKING:
 
 def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: Callable | None = None, *,
                  images: bool | list[bool] = True, keep_frames: list[bool] | None = None,
-                 swaps: list[bool] | None = None, take: str = "named") -> list[Rollout]:
+                 swaps: list[bool] | None = None, take: str = "named", label: bool = False,
+                 expert_share: float = 0.0) -> list[Rollout]:
     """`Scene.run_policy` for several episodes at once, one scene (PyBullet world) each, stepped
     together so that a policy can act on all of them in one batch: `policy(which, rgbs, states)`
     gets the indices (into `scenes`) of the episodes still running and their observations, and
@@ -29,7 +30,11 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
     is given each episode's instruction (one per scene) before the first step, and one with a
     `brief(tasks)` method each episode's `Scene.task_features` (the privileged control).
     `swaps` (one per scene): that episode's world with the other object named (bridge).
-    `take`: the object the scripted policy goes for (`Scene.start_episode`)."""
+    `take`: the object the scripted policy goes for (`Scene.start_episode`). `label`: each
+    rollout's `labels` hold the expert's action for every state the policy met
+    (`dmlram.sources.expert.CorrectiveExpert`: DAgger's labels), and each step plays that label
+    instead of the policy's action with probability `expert_share` (DAgger's beta; drawn from a
+    child of the episode's generator, so the same episode mixes the same steps)."""
     if len(scenes) != len(rngs) or len({id(s) for s in scenes}) != len(scenes):
         raise ValueError("one distinct scene per episode")
     keep = list(keep_frames) if keep_frames is not None else [False] * len(scenes)
@@ -37,7 +42,7 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
     if len(keep) != len(scenes) or len(render) != len(scenes):
         raise ValueError("images and keep_frames need one entry per scene")
     swap = list(swaps) if swaps is not None else [False] * len(scenes)
-    loops = [_ClosedLoop(scene, rng, k, s, take) for scene, rng, k, s in zip(scenes, rngs, keep, swap)]
+    loops = [_ClosedLoop(scene, rng, k, s, take, label) for scene, rng, k, s in zip(scenes, rngs, keep, swap)]
     if policy is not None and hasattr(policy, "instruct"):  # a policy that reads the instruction gets each episode's
         policy.instruct([loop.instruction for loop in loops])
     if policy is not None and hasattr(policy, "brief"):  # a privileged one, what the scene knows of the task
@@ -53,7 +58,10 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
             if len(actions) != len(active):
                 raise ValueError(f"the policy gave {len(actions)} actions for {len(active)} episodes")
         for i, action in zip(active, actions):
-            loops[i].act(action)
+            loop = loops[i]
+            if loop.expert is not None and action is not None and loop.mix.random() < expert_share:
+                action = loop._label
+            loop.act(action)
         active = [i for i in active if not loops[i].finished]
     return [loop.result(scripted=policy is None) for loop in loops]
 
@@ -65,9 +73,14 @@ class _ClosedLoop:
     approach to it (the named object first)."""
 
     def __init__(self, scene: Scene, rng: np.random.Generator, keep_frames: bool, swap: bool = False,
-                 take: str = "named"):
+                 take: str = "named", label: bool = False):
+        from dmlram.sources.expert import CorrectiveExpert
+
         self.scene, self.keep_frames = scene, keep_frames
         self.script = scene.start_episode(rng, swap=swap, take=take)
+        self.expert = CorrectiveExpert(scene, scene.obj) if label else None
+        self.mix = rng.spawn(1)[0] if label else None  # which steps the expert plays (run_lockstep's expert_share)
+        self.labels, self._label = [], None
         self.instruction = scene.instruction
         self.frames, self.actions = [], []
         self.lifted_max, self.lift_step = 0.0, None
@@ -80,6 +93,7 @@ class _ClosedLoop:
     def observe(self, images: bool) -> tuple[np.ndarray | None, np.ndarray]:
         s = self.scene
         self._rgb = decode_image(s._image()) if images or self.keep_frames else None
+        self._label = self.expert.label() if self.expert is not None else None
         return (self._rgb if images else None), s._state()
 
     def act(self, action) -> None:
@@ -88,6 +102,8 @@ class _ClosedLoop:
             return
         if self.keep_frames:
             self.frames.append(self._rgb)
+        if self._label is not None:
+            self.labels.append(self._label.astype(np.float32))
         action = np.asarray(action, dtype=np.float64)
         self.actions.append(action.astype(np.float32))
         lift = self.scene.apply_action(action)
@@ -112,7 +128,8 @@ class _ClosedLoop:
                        action=np.stack(self.actions) if self.actions else np.zeros((0, len(ACTION_NAMES)), np.float32),
                        frames=self.frames, completed_plan=self.script.done if scripted else None,
                        instruction=self.instruction, other_lift_m=[round(m, 4) for m in self.lifted[1:]],
-                       closest_m=[round(m, 4) for m in self.closest])
+                       closest_m=[round(m, 4) for m in self.closest],
+                       labels=np.stack(self.labels) if self.labels else None)
 
 
 @dataclass
@@ -130,6 +147,7 @@ class Rollout:
     instruction: str = ""  # the episode's instruction (the bridge scene names the object to take)
     other_lift_m: list = field(default_factory=list)  # the other objects' most rise while the gripper was closed
     closest_m: list = field(default_factory=list)  # the fingertips' closest approach to each object, the named one first
+    labels: np.ndarray | None = None  # with label: (steps, 7) float32, the expert's action in each state met
 
     @property
     def outcome(self) -> str:

@@ -88,6 +88,7 @@ class Scene:
         self.noise = action_noise
         self.client = _connect_quietly()
         self.client.setAdditionalSearchPath(pybullet_data.getDataPath())
+        self._observed = None  # the state measured before a `try_actions`, until the next step
 
     def close(self) -> None:
         self.client.disconnect()
@@ -162,6 +163,7 @@ class Scene:
         self.yaw_target = float(c.getEulerFromQuaternion(orn)[2])
         self.tilt_target = np.zeros(2)  # roll, pitch about the gripper's own x, y axes; 0 = top-down
         self.gripper_cmd = 1.0
+        self._observed = None
         self._drive()
         for _ in range(PHYSICS_HZ // 4):  # let objects settle
             c.stepSimulation()
@@ -245,6 +247,8 @@ class Scene:
         return encode_image(self.render())
 
     def _state(self) -> np.ndarray:
+        if self._observed is not None:  # measured before a `try_actions`, no step since
+            return self._observed.copy()
         c, r = self.client, self.robot
         js = c.getJointStates(self.arm, list(r.arm_joints))
         pos, orn = c.getLinkState(self.arm, r.ee_link, computeForwardKinematics=True)[4:6]
@@ -314,6 +318,7 @@ class Scene:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (len(ACTION_NAMES),) or not np.isfinite(a).all():
             raise ValueError(f"action must be {len(ACTION_NAMES)} finite numbers, got {a!r}")
+        self._observed = None
         self.yaw_target += float(a[5])
         self.tilt_target = self.tilt_target + a[3:5]
         self.ee_target = self.ee_target + a[:3]
@@ -322,6 +327,27 @@ class Scene:
         for _ in range(SUBSTEPS):
             self.client.stepSimulation()
         return self.lift()
+
+    def try_actions(self, actions, body: int | None = None) -> float:
+        """The most an object (the named one by default) rises while `actions` play from now; then
+        the world and the targets are put back as they were (PyBullet's saveState/restoreState),
+        so the episode goes on from here as if nothing had been tried."""
+        c = self.client
+        observed = self._state()  # restoreState leaves the joints' torques of the tried steps: keep what was measured
+        saved = c.saveState()
+        targets = (self.ee_target.copy(), self.yaw_target, self.tilt_target.copy(), self.gripper_cmd)
+        try:
+            return max(self.apply_action(a) if body is None else (self.apply_action(a), self.lift(body))[1]
+                       for a in actions)
+        finally:
+            c.restoreState(saved)
+            c.removeState(saved)
+            self.ee_target, self.yaw_target, self.tilt_target, self.gripper_cmd = targets
+            self._observed = observed
+
+    def touching(self, body: int) -> bool:
+        """Whether the arm (its fingers, in practice) touches `body` now."""
+        return bool(self.client.getContactPoints(bodyA=self.arm, bodyB=body))
 
     def lift(self, body: int | None = None) -> float:
         """An object's height above where it rested at the episode's start (m); the named one's
@@ -336,9 +362,12 @@ class Scene:
                 "place_error_m": round(self.place_error(), 4)}
 
     # --- the scripted policy -------------------------------------------------------------
-    def _plan(self, body: int) -> list[tuple[np.ndarray, float, float, int]]:
-        """Waypoints (tcp xyz, yaw, gripper, min steps to hold) of a pick-and-place of `body`."""
+    def _plan(self, body: int, rest_z: float | None = None) -> list[tuple[np.ndarray, float, float, int]]:
+        """Waypoints (tcp xyz, yaw, gripper, min steps to hold) of a pick-and-place of `body`
+        from where it is now; `rest_z`: the height it rests at, where it has been lifted."""
         obj = self._obj_pos(body)
+        if rest_z is not None:
+            obj[2] = rest_z
         obj_yaw = self.client.getEulerFromQuaternion(self.client.getBasePositionAndOrientation(body)[1])[2]
         period = self._symmetry()  # close the fingers across the object
         yaw = self.yaw_target + _wrap(obj_yaw + self.robot.grasp_yaw - self.yaw_target, period)

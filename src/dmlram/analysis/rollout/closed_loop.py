@@ -112,6 +112,8 @@ NOTES = {
                         "policy that ignores language gets by the layout alone"),
     "privileged": ("PRIVILEGED control: the headline's state regressor given the true start pose of the named object and "
                    "the place target (sim only), no frames: what perception and grounding cost"),
+    "privileged_dagger": ("PRIVILEGED control after the DAgger rounds (dagger@D): refitted on the states it visited, "
+                          "labelled by the corrective expert"),
     "headline_language_blind": "the headline with language given another episode's instruction (the blind control)",
     "spatial": "the spatial variant: keypoints on the frozen backbone's mid-level maps, with the state",
     "spatial_language": "the spatial variant with FiLM from the instruction on its keypoint maps",
@@ -130,7 +132,8 @@ PAIRS = {"headline": ("state_only", "image_only", "spatial", "end_to_end", "head
          "headline_language": ("headline_language_blind",),
          "spatial_language": ("spatial_language_blind", "spatial"),
          "end_to_end_language": ("end_to_end",),
-         "privileged": ("headline",)}
+         "privileged": ("headline",),
+         "privileged_dagger": ("privileged",)}
 SETS = {"test_episodes": "the initial conditions of the held-out test episodes (scripted: must reproduce fetch's "
                          "recorded outcome)",
         "fresh_conditions": "initial conditions no episode of any split used (sim episode indices from "
@@ -138,7 +141,7 @@ SETS = {"test_episodes": "the initial conditions of the held-out test episodes (
         "fresh_swapped": "the fresh conditions' worlds with the other object named (the instruction swap): the "
                          "policies that read the instruction or the task"}
 # the policies the instruction swap runs: the ones that can tell which object is named
-SWAP_POLICIES = ("scripted", "privileged", "headline_language", "spatial_language", "end_to_end_language")
+SWAP_POLICIES = ("scripted", "privileged", "privileged_dagger", "headline_language", "spatial_language", "end_to_end_language")
 
 
 def summarize_set(dataset: str, cfg, results: dict) -> dict:
@@ -158,6 +161,7 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
 
 
 BASELINES = ("scripted", "mean_action", "state_only", "privileged")  # rollout_baselines@D: none reads the image backbone
+DAGGER = "privileged_dagger"  # rollout_baselines@D too, where dagger@D ran its rounds
 NEARER = "scripted_nearer"  # rollout_baselines@D too, where the scene has two objects (bridge)
 BLIND = "headline_language_blind"  # rollout@D beside the headline with language
 SPATIAL, SPATIAL_LANGUAGE = "spatial", "spatial_language"  # rollout@D too (the language twin where it was fitted)

@@ -12,7 +12,7 @@ from dmlram.core import layout
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import GRIPPER_THRESHOLD
 
-POLICIES = ("scripted", "scripted_nearer", "privileged", "headline", "image_only", "state_only", "mean_action",
+POLICIES = ("scripted", "scripted_nearer", "privileged", "privileged_dagger", "headline", "image_only", "state_only", "mean_action",
             "spatial", "end_to_end", "headline_language", "headline_language_blind", "spatial_language",
             "spatial_language_blind", "end_to_end_language")
 LANGUAGE_POLICIES = ("headline_language", "spatial_language")  # the ones with a blind control
@@ -58,13 +58,18 @@ class PrivilegedPolicy:
 
     def __init__(self, states, model):
         self.states, self.model = states, model
-        if hasattr(model, "n_jobs"):
-            model.n_jobs = 1  # one row per step, bitwise alike wherever it runs (HeadlinePolicy.from_pretrained)
         self.task = None
+        self.inputs = None  # with `record`: each episode's input rows, step by step (DAgger's)
 
     def reset(self, episodes: int) -> None:
         self.states.reset(episodes)
         self.task = None
+        if self.inputs is not None:
+            self.record(episodes)
+
+    def record(self, episodes: int) -> None:
+        """Keep the input rows of every step of `episodes` episodes from now on (`inputs[i]`)."""
+        self.inputs = [[] for _ in range(episodes)]
 
     def brief(self, task: np.ndarray) -> None:
         self.task = np.asarray(task, np.float32)
@@ -76,6 +81,9 @@ class PrivilegedPolicy:
         if self.task is None:
             raise ValueError("the privileged control needs each episode's task features first (brief)")
         x = privileged_inputs(self.states.state_inputs(states, which), self.task[which])
+        if self.inputs is not None:
+            for i, row in zip(which, x):
+                self.inputs[i].append(row)
         return [to_command(a) for a in self.states.to_raw(predict_in_order(self.model, x))]
 
 
@@ -236,7 +244,7 @@ class Blind:
 
 
 def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None = None, language_model=None,
-                  language_dir=None, privileged_model=None, scene: str | None = None,
+                  language_dir=None, privileged_models: dict | None = None, scene: str | None = None,
                   spatial_models: dict | None = None) -> dict:
     """{name: policy} for the learned and baseline policies among `names` (the scripted ones are
     None: the scene's own, `SCRIPTED`). A policy has `reset(episodes)`, `needs_images` and
@@ -260,14 +268,15 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
             from dmlram.sources.tasks import instruction_vocabulary
 
             return Blind(make(name[:-len(BLIND_SUFFIX)]), instruction_vocabulary(scene))
-        if name == "privileged":
+        if name in ("privileged", "privileged_dagger"):
             from dmlram.deploy.policy import HeadlinePolicy
             from dmlram.models.state import load_estimator
 
-            path = Path(privileged_model) if privileged_model else None
-            if path is None or not path.is_file():
-                raise ContractError(f"{path}: not found; run `dvc repro` (train_privileged writes it)")
-            return PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(path))
+            path = (privileged_models or {}).get(name)
+            if path is None or not Path(path).is_file():
+                stage = "train_privileged" if name == "privileged" else "dagger, with dagger.rounds > 0,"
+                raise ContractError(f"{path}: not found; run `dvc repro` ({stage} writes it)")
+            return PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(Path(path)))
         if name in ("spatial", "spatial_language"):
             from dmlram.models.spatial import SpatialPolicy
 
