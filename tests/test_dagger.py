@@ -6,14 +6,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from dmlram.analysis.rollout.conditions import FRESH_OFFSET as FRESH  # fresh conditions: no demonstration saw them
 from dmlram.core.errors import ContractError
 from dmlram.sources.expert import CorrectiveExpert
 from dmlram.sources.lockstep import run_lockstep
 from dmlram.sources.robots import LIFT_SUCCESS_M
 from dmlram.sources.scene import Scene
 from dmlram.sources.tasks import episode_rng
-
-FRESH = 1_000_000  # fresh-condition indices: episodes the demonstrations never saw
 
 
 def expert_run(scene: Scene, index: int, shaken_steps: int = 0, shake: float = 0.0) -> float:
@@ -39,8 +38,8 @@ def test_the_corrective_expert_lifts_from_its_own_states_and_from_states_a_learn
         pushed = [expert_run(scene, FRESH + k, shaken_steps=15, shake=0.01) > LIFT_SUCCESS_M for k in range(4)]
     finally:
         scene.close()
-    # the scripted policy lifts 23 of these 30 kuka conditions and all 30 bridge ones; the
-    # expert lifts 28 and 30 of them (docs/beyond.md)
+    # on the default's 30 fresh conditions (these 4 are the first of them) the scripted policy
+    # lifts in 23 (kuka) and 30 (bridge), the expert in 28 and 30 (bench/results/dagger-curve-amd-epyc.json)
     assert sum(own) >= 3 and sum(pushed) >= 3, (own, pushed)
 
 
@@ -59,12 +58,12 @@ def test_a_tried_grasp_leaves_the_world_and_what_the_robot_measures_as_they_were
         close, up = np.r_[np.zeros(6), 0.0], np.r_[0, 0, 0.03, 0, 0, 0, 0.0]
         assert tried.try_actions([close] * 5 + [up] * 5) > LIFT_SUCCESS_M  # the try lifted the block...
         assert tried.lift() == untouched.lift() < 0.01  # ...and put it back
-        assert np.array_equal(tried.state(), untouched.state())
+        assert np.array_equal(tried.state(), untouched.state())  # what the robot measured before the try
         assert np.array_equal(tried.ee_target, untouched.ee_target) and tried.gripper_cmd == untouched.gripper_cmd
         for _ in range(8):
             tried.apply_action(close)
             untouched.apply_action(close)
-        assert np.array_equal(tried.state(), untouched.state())
+        assert np.array_equal(tried.state(), untouched.state())  # and the physics goes on as if untried
     finally:
         tried.close()
         untouched.close()
