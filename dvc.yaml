@@ -425,6 +425,40 @@ stages:
     outs:
       - data/dagger/${item.dataset}
 
+  dagger_spatial:
+    # DAgger rounds of the spatial variant (its language twin where the instructions vary): roll
+    # out, record the visited frames' maps, label with the corrective expert, refit (sim only)
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/dagger_spatial.py ${item.dataset}
+    deps:
+      - stages/dagger_spatial.py
+      - src/dmlram/__init__.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/sources/__init__.py
+      - src/dmlram/sources/scene.py
+      - src/dmlram/sources/robots.py
+      - src/dmlram/sources/expert.py
+      - src/dmlram/sources/lockstep.py
+      - src/dmlram/sources/tasks.py
+      - src/dmlram/features
+      - src/dmlram/models
+      - src/dmlram/deploy
+      - src/dmlram/analysis/__init__.py
+      - src/dmlram/analysis/rollout
+      - data/raw/${item.dataset}
+      - data/windows/${item.dataset}
+      - data/language/${item.dataset}
+      - data/spatial/${item.dataset}
+    params:
+      - seed
+      - data.${item.dataset}
+      - spatial
+      - dagger
+    outs:
+      - data/dagger_spatial/${item.dataset}
+
   rollout_baselines:
     # the policies that do not read the image backbone (scripted, mean action, the state model
     # alone): a headline backbone change leaves their inputs byte-identical, so DVC skips them
@@ -493,6 +527,8 @@ stages:
       - data/language/${item.dataset}
       # the spatial variant (and its language twin)
       - data/spatial/${item.dataset}
+      # and after its DAgger rounds
+      - data/dagger_spatial/${item.dataset}
     params:
       - data.${item.dataset}
       - rollout

@@ -170,7 +170,9 @@ evaluate:
 rollout:                        # closed-loop rollouts of sim datasets (the rollout stage)
   fresh_conditions: 30          # besides the test episodes' own: initial conditions no episode used, the same for every policy
 
-dagger:                         # DAgger on the privileged control (dagger@D): the rounds that label the states it visits
+dagger:                         # DAgger on the privileged control (dagger@D) and the spatial variant (dagger_spatial@D)
   rounds: 3                     # roll out, label with the corrective expert, refit on all; 0: off
   conditions: 30                # initial conditions per round, none of them a test or fresh one
   beta: 0.5                     # round r plays the expert's action at each step with probability beta^(r-1)
+  spatial: false                # the spatial variant's rounds too (dagger_spatial@D): ~7 min a scene on 2 cores, and on the
+                                # default they moved nothing (bench/results/dagger-curve-spatial-amd-epyc.json)

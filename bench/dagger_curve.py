@@ -1,18 +1,20 @@
-"""Closed-loop success of the privileged control against the number of DAgger rounds, and what
-the rounds would give if the expert drove every step (more clean demonstrations, no learner
-states: beta 1), on the fresh conditions the rollouts use.
+"""Closed-loop success against the number of DAgger rounds, of the privileged control and of the
+spatial variant, and, for the privileged control, what the rounds would give if the expert drove
+every step (more clean demonstrations, no learner states: beta 1), on the fresh conditions the
+rollouts use.
 
     cd <a project after `dvc repro`> && PYTHONPATH=src python <this repo>/bench/dagger_curve.py \\
-        [--datasets sim_kuka sim_bridge] [--rounds 3] [--betas 0.5 1.0] [--expert-only] [--json PATH]
+        [--datasets sim_kuka sim_bridge] [--learners privileged spatial] [--rounds 3] \\
+        [--betas 0.5 1.0] [--expert-only] [--json PATH]
 
-For each dataset, beta and k = 0..rounds: the model after k rounds (k = 0: train_privileged's
-replicate 0; `dagger.conditions` conditions per round, as dagger@D runs them) rolled out from the
-`rollout.fresh_conditions` fresh conditions. The model after `dagger.rounds` rounds at
-`dagger.beta` is the one rollout_baselines calls privileged_dagger: its count here must be the
-one in metrics/rollouts/<D>.json. Each k re-runs the rounds before it (same seeds, same models),
-so this takes minutes. First, the corrective expert's own successes from the same conditions
-(every step its label; the scripted policy's are in metrics/rollouts/<D>.json). Numbers depend on
-the CPU only through time (named in the output).
+For each dataset, learner, beta and k = 0..rounds: the model after k rounds (k = 0: the model the
+stage starts from; `dagger.conditions` conditions per round, as dagger@D and dagger_spatial@D run
+them) rolled out from the `rollout.fresh_conditions` fresh conditions. The model after
+`dagger.rounds` rounds at `dagger.beta` is the one the rollouts call privileged_dagger (and
+spatial_dagger, or spatial_language_dagger where the instructions vary): its count here must be
+the one in metrics/rollouts/<D>.json. This takes many minutes. First, the corrective expert's own
+successes from the same conditions (every step its label; the scripted policy's are in
+metrics/rollouts/<D>.json). Numbers depend on the CPU only through time (named in the output).
 """
 
 import argparse
@@ -27,39 +29,33 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from repro import cpu_name  # noqa: E402
 
 
-def curve(d: str, params, rounds: int, beta: float) -> list[int]:
+def curve(d: str, params, learner_kind: str, rounds: int, beta: float) -> list[int]:
+    import torch
+
     from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
     from dmlram.analysis.rollout.conditions import fresh_conditions
-    from dmlram.analysis.rollout.dagger import dagger_rounds, visit
-    from dmlram.analysis.rollout.policies import PrivilegedPolicy
+    from dmlram.analysis.rollout.dagger import dagger_rounds, privileged_learner, spatial_learner, visit
     from dmlram.core import layout
-    from dmlram.data.windows import WindowStore, read_norm, read_window_index
-    from dmlram.deploy.policy import HeadlinePolicy
-    from dmlram.models.privileged import PrivilegedModel, task_rows
-    from dmlram.models.state import STATE_COLUMNS, cache_parts, load_estimator, make_regressor
+    from dmlram.data.language import not_run_reason
 
+    torch.set_num_threads(1)  # as the stages
     cfg = params.dataset(d)
-    index = read_window_index(layout.windows_dir(d))
-    store = WindowStore(layout.windows_dir(d), STATE_COLUMNS, cache_parts("rf", params.state))
-    demos = PrivilegedModel("rf", store, params.state, task_rows(layout.raw_dir(d), index.episode))
-    x, y = demos.xy(demos.rows_for_fit(np.flatnonzero(index.mask("train")), params.seed))
-    first = load_estimator(layout.model_path(d, layout.PRIVILEGED))
-    norm = read_norm(layout.windows_dir(d))
+    if learner_kind == "privileged":
+        learner = privileged_learner(d, params)
+    else:
+        start = layout.SPATIAL_LANGUAGE if not_run_reason(layout.language_dir(d)) is None else layout.SPATIAL
+        learner = spatial_learner(d, params, start)
     fresh = fresh_conditions(cfg, params.rollout.fresh_conditions)
-
-    def make_policy(model):
-        return PrivilegedPolicy(HeadlinePolicy.from_pretrained(layout.headline_dir(d), "state_only"), model)
-
-    def fit(xs, ys):
-        return make_regressor("rf", params.state, params.seed).fit(xs, ys)
-
     out = []
-    for k in range(rounds + 1):
-        model = first if k == 0 else dagger_rounds(cfg, make_policy, fit, x, y, first, rounds=k,
-                                                   conditions=params.dagger.conditions, beta=beta, norm=norm,
-                                                   chunk=EPISODES_TOGETHER)[0]
-        out.append(int(sum(visit(cfg, fresh, make_policy(model), EPISODES_TOGETHER)[2])))
-        print(f"{d} beta {beta} after {k} rounds: {out[-1]} of {len(fresh)}", flush=True)
+
+    def evaluate(k: int, learner) -> None:
+        _, rollouts = visit(cfg, fresh, learner.policy(), EPISODES_TOGETHER)
+        out.append(int(sum(r.success for r in rollouts)))
+        print(f"{d} {learner_kind} beta {beta} after {k} rounds: {out[-1]} of {len(fresh)}", flush=True)
+
+    evaluate(0, learner)
+    dagger_rounds(cfg, learner, rounds=rounds, conditions=params.dagger.conditions, beta=beta, chunk=EPISODES_TOGETHER,
+                  after_round=evaluate)
     return out
 
 
@@ -86,6 +82,7 @@ def expert(d: str, params) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--datasets", nargs="+", default=["sim_kuka", "sim_bridge"])
+    ap.add_argument("--learners", nargs="+", default=["privileged", "spatial"], choices=["privileged", "spatial"])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--betas", nargs="+", type=float, default=[0.5, 1.0])
     ap.add_argument("--json", type=Path)
@@ -101,8 +98,9 @@ def main() -> None:
     if not args.expert_only:
         result.update({"conditions_per_round": params.dagger.conditions,
                        "default": {"rounds": params.dagger.rounds, "beta": params.dagger.beta},
-                       "successes_after_k_rounds": {d: {str(b): curve(d, params, args.rounds, b) for b in args.betas}
-                                                    for d in args.datasets}})
+                       "successes_after_k_rounds": {
+                           learner: {d: {str(b): curve(d, params, learner, args.rounds, b) for b in args.betas}
+                                     for d in args.datasets} for learner in args.learners}})
     result["seconds"] = round(time.perf_counter() - start, 1)
     text = json.dumps(result, indent=2) + "\n"
     print(text)

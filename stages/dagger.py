@@ -5,18 +5,15 @@ forest on the demonstrations' train rows and every label so far. Writes the last
 rounds' record, which rollout_baselines@D rolls out beside the privileged control; or only a line
 saying why there are no rounds (dagger.rounds 0, recorded data, a regressor other than the forest)."""
 
-import numpy as np
-
 from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
-from dmlram.analysis.rollout.dagger import DAGGER_OFFSET, dagger_rounds
-from dmlram.analysis.rollout.policies import PrivilegedPolicy
+from dmlram.analysis.rollout.dagger import DAGGER_OFFSET, dagger_rounds, privileged_learner
 from dmlram.core import layout, timing
 from dmlram.core.atomic import atomic_path, write_json
 from dmlram.core.cli import stage_main, stage_setup
-from dmlram.data.windows import WindowStore, read_norm, read_window_index
-from dmlram.deploy.policy import HeadlinePolicy
-from dmlram.models.privileged import PrivilegedModel, task_rows
-from dmlram.models.state import STATE_COLUMNS, cache_parts, load_estimator, make_regressor, save_estimator
+from dmlram.models.state import save_estimator
+
+NOTE = ("successes: of the mixture each round rolled out (the model fitted before that round, each step played by "
+        "the expert instead with probability expert_share), on that round's own conditions")
 
 
 def why_not(cfg, params) -> str | None:
@@ -38,26 +35,14 @@ def main() -> None:
         if reason:
             write_json(out / layout.NOT_RUN_FILE, {"reason": reason})
             return
-        index = read_window_index(layout.windows_dir(d))
-        store = WindowStore(layout.windows_dir(d), STATE_COLUMNS, cache_parts("rf", params.state))
-        demos = PrivilegedModel("rf", store, params.state, task_rows(layout.raw_dir(d), index.episode))
-        x, y = demos.xy(demos.rows_for_fit(np.flatnonzero(index.mask("train")), params.seed))
-        first = load_estimator(layout.model_path(d, layout.PRIVILEGED))  # train_privileged's replicate 0
-
-        def make_policy(model):
-            return PrivilegedPolicy(HeadlinePolicy.from_pretrained(layout.headline_dir(d), "state_only"), model)
-
-        def fit(xs, ys):
-            return make_regressor("rf", params.state, params.seed).fit(xs, ys)
-
-        model, rounds = dagger_rounds(cfg, make_policy, fit, x, y, first, rounds=hp.rounds, conditions=hp.conditions,
-                                      beta=hp.beta, norm=read_norm(layout.windows_dir(d)), chunk=EPISODES_TOGETHER)
-        save_estimator(model, out / f"{layout.PRIVILEGED_DAGGER}{layout.ESTIMATOR_SUFFIX}")
+        learner = privileged_learner(d, params)
+        rounds = dagger_rounds(cfg, learner, rounds=hp.rounds, conditions=hp.conditions, beta=hp.beta,
+                               chunk=EPISODES_TOGETHER)
+        save_estimator(learner.model, out / f"{layout.PRIVILEGED_DAGGER}{layout.ESTIMATOR_SUFFIX}")
         write_json(out / layout.DAGGER_FILE, {
             "model": layout.PRIVILEGED_DAGGER, "dataset": d, "from": layout.PRIVILEGED, "privileged": True,
-            "demonstration_rows": int(len(x)), "conditions_from_sim_index": DAGGER_OFFSET, "rounds": rounds,
-            "note": ("successes: of the mixture that round rolled out (the last model's actions, each step the "
-                     "expert's with probability expert_share), on that round's own conditions")})
+            "demonstration_rows": learner.demonstration_rows, "conditions_from_sim_index": DAGGER_OFFSET,
+            "rounds": rounds, "note": NOTE})
     timing.record(rounds=hp.rounds, conditions=hp.conditions, beta=hp.beta)
 
 

@@ -1,8 +1,9 @@
 """rollout@D: closed-loop rollouts of the headline and its image model alone (and the end-to-end
 baseline where end_to_end.enabled, and the headline with language where the language models were
 fitted, with its blind control, the spatial variant and, where the instructions vary, its language
-twin with its blind control, and the end-to-end baseline with language where both: each
-episode's instruction given before its first step) from the same
+twin with its blind control, and the end-to-end baseline with language where both, and the
+spatial variant after dagger_spatial@D's rounds where they ran: each episode's instruction given
+before its first step) from the same
 initial conditions as rollout_baselines@D, paired with the baselines' results (McNemar):
 metrics/rollouts/<D>.json and plots/<D>/rollouts.png (for a non-sim dataset both say that
 rollouts are not available)."""
@@ -18,7 +19,10 @@ from dmlram.analysis.rollout.closed_loop import (
     LEARNED,
     SPATIAL,
     SPATIAL_BLIND,
+    SPATIAL_DAGGER,
+    SPATIAL_DAGGER_BLIND,
     SPATIAL_LANGUAGE,
+    SPATIAL_LANGUAGE_DAGGER,
     WITH_LANGUAGE,
     initial_conditions,
     run_sets,
@@ -59,12 +63,15 @@ def main() -> None:
     language = varies and "late_language" in params.fusion.compare
     names = (LEARNED + (SPATIAL,) + ((END_TO_END,) if e2e else ()) + ((WITH_LANGUAGE, BLIND) if language else ())
              + ((SPATIAL_LANGUAGE, SPATIAL_BLIND) if varies else ()) + ((END_TO_END_LANGUAGE,) if e2e and varies else ()))
+    if not_run_reason(layout.spatial_dagger_dir(d)) is None:  # the DAgger rounds of the spatial variant ran
+        names += (SPATIAL_LANGUAGE_DAGGER, SPATIAL_DAGGER_BLIND) if varies else (SPATIAL_DAGGER,)
     b = params.image.backbone
     policies = load_policies(layout.headline_dir(d), names,
                              {n: layout.model_path(d, n) for n in (END_TO_END, END_TO_END_LANGUAGE)},
                              layout.strategies_dir(d, b) / layout.strategy_file("late_language", layout.NETWORK_SUFFIX),
                              layout.language_dir(d), scene=cfg.scene,  # the instructions' embeddings looked up: no text encoder loaded
-                             spatial_models={n: layout.model_path(d, n) for n in (SPATIAL, SPATIAL_LANGUAGE)})
+                             spatial_models={n: layout.model_path(d, n) for n in (SPATIAL, SPATIAL_LANGUAGE, SPATIAL_DAGGER,
+                                                                                     SPATIAL_LANGUAGE_DAGGER)})
     rows, film, seconds = run_sets(cfg, conditions, policies)
     same_conditions(baselines, rows)
     # every set the baselines ran (the swapped one may hold only theirs), with this stage's policies beside them

@@ -1,6 +1,7 @@
 """rollout_baselines@D: closed-loop rollouts of the policies that do not read the image backbone
-(the scripted one, on bridge also the scripted one taking the nearer object, the mean action,
-the state model alone, the privileged control and, after dagger@D's rounds, its DAgger refit) from the initial conditions of D's
+(the scripted one, on bridge also the scripted one taking the nearer object, the corrective expert
+that labels DAgger's states, the mean action, the state model alone, the privileged control and,
+after dagger@D's rounds, its DAgger refit) from the initial conditions of D's
 test episodes and from `rollout.fresh_conditions` fresh ones: per-episode results in
 data/rollouts/<D>/baselines.json, which rollout@D pairs with the headline's (for a non-sim
 dataset the file says that rollouts are not available)."""

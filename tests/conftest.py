@@ -77,7 +77,8 @@ def tiny_params(**overrides) -> dict:
     p["seeds"] = 2  # two replicates: every replicate path runs, at twice one's training time
     p["evaluate"]["bootstrap"] = 50
     p["rollout"]["fresh_conditions"] = 2
-    p["dagger"].update({"rounds": 2, "conditions": 2})  # two: the expert's round, then a mixed one
+    # two: the expert's round, then a mixed one; the spatial variant's rounds too
+    p["dagger"].update({"rounds": 2, "conditions": 2, "spatial": True})
     for key, value in overrides.items():
         target = p
         *path, last = key.split(".")

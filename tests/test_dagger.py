@@ -112,3 +112,36 @@ def test_each_dagger_round_starts_from_conditions_no_fetch_and_no_evaluation_use
     assert not used & {c.index for c in fresh_conditions(cfg, 10_000)}
     with pytest.raises(ContractError, match="DAgger"):
         round_conditions(SimpleNamespace(scene="kuka", seed=0, episodes=DAGGER_OFFSET + 1), 1, 30)
+
+
+def test_the_spatial_learner_appends_each_visited_episode_as_train_windows_of_its_own():
+    """Visited steps become windows: frames t-2..t padded at the episode's start as the window
+    stage pads them (the new maps after the dataset's), the expert's label standardised as the
+    target, the state window the policy acted on, the episode's instruction, split train."""
+    from dmlram.analysis.rollout.dagger import SpatialLearner
+    from dmlram.data.language import WindowInstructions
+    from dmlram.data.windows import Windows
+
+    n, a = 4, 7
+    norm = {"action_mean": [1.0] * a, "action_std": [2.0] * a}
+    windows = Windows(episode=np.array([0, 0, 1, 1]), step=np.array([0, 1, 0, 1]),
+                      split=np.array(["train", "train", "val", "val"], dtype=object), fold=np.zeros(n, np.int64),
+                      frame_rows=np.array([[0, 0, 0], [0, 0, 1], [2, 2, 2], [2, 2, 3]]), state=np.zeros((n, 2), np.float32),
+                      target=np.zeros((n, a), np.float32), prev_action=np.zeros((n, a), np.float32),
+                      action=np.zeros((n, a), np.float32), norm=norm)
+    table = SimpleNamespace(ids_of=lambda texts: np.array([{"pick red": 0, "pick blue": 1}[t] for t in texts]))
+    learner = SpatialLearner(None, np.zeros((n, 1, 2, 2), np.float16), windows, None, None, 0,
+                             (table, WindowInstructions(np.zeros(n, np.int64), np.eye(2, dtype=np.float32))))
+    visited = [[(np.full((1, 2, 2), 10 + t, np.float16), np.full(2, t, np.float32)) for t in range(3)],
+               [(np.full((1, 2, 2), 20 + t, np.float16), np.full(2, -t, np.float32)) for t in range(2)]]
+    labels = [np.full((3, a), 3.0, np.float32), np.full((2, a), 5.0, np.float32)]
+    rollouts = [SimpleNamespace(labels=lab, instruction=text) for lab, text in zip(labels, ["pick blue", "pick red"])]
+    assert learner.add(visited, rollouts) == 5
+    w = learner.windows
+    assert len(w) == n + 5 and list(w.split[n:]) == ["train"] * 5 and learner.demonstration_rows == 2
+    assert w.frame_rows[n:].tolist() == [[4, 4, 4], [4, 4, 5], [4, 5, 6], [7, 7, 7], [7, 7, 8]]
+    assert learner.maps[w.frame_rows[n:, -1], 0, 0, 0].tolist() == [10, 11, 12, 20, 21]  # each window's own frame last
+    assert np.allclose(w.target[n:], np.r_[[1.0] * 3, [2.0] * 2][:, None])  # (label - mean) / std
+    assert w.state[n:, 0].tolist() == [0, 1, 2, 0, -1] and len(set(w.episode[n:3 + n])) == 1
+    assert set(w.episode[n:]).isdisjoint(w.episode[:n]) and w.step[n:].tolist() == [0, 1, 2, 0, 1]
+    assert learner.instruction.take(np.arange(n, n + 5))[:, 1].tolist() == [1, 1, 1, 0, 0]  # "pick blue" is id 1

@@ -351,11 +351,14 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     test_eps = sorted(windows.loc[windows["split"] == "test", "episode"].unique())
     meta = json.loads((repo / "data/raw/tiny/meta.json").read_text())
     recorded = {e["source_id"]: e["success"] for e in meta["episode_info"] if e["episode"] in test_eps}
-    assert set(out) == {"scripted", "scripted_nearer", "privileged", "privileged_dagger", "headline", "image_only",
+    assert set(out) == {"scripted", "scripted_nearer", "corrective_expert", "privileged", "privileged_dagger", "headline", "image_only",
                         "state_only", "mean_action",
                         "spatial", "end_to_end", "headline_language", "headline_language_blind", "spatial_language",
-                        "spatial_language_blind", "end_to_end_language"}
+                        "spatial_language_blind", "end_to_end_language", "spatial_language_dagger",
+                        "spatial_language_dagger_blind"}
     assert set(out["spatial_language"]["paired"]) == {"vs_spatial_language_blind", "vs_spatial"}
+    # after its DAgger rounds, against its blind control and against itself before them
+    assert set(out["spatial_language_dagger"]["paired"]) == {"vs_spatial_language_dagger_blind", "vs_spatial_language"}
     assert set(out["end_to_end_language"]["paired"]) == {"vs_end_to_end"}  # with minus without language, paired
     assert set(out["headline_language"]["paired"]) == {"vs_headline_language_blind"}  # and against its blind control
     assert set(out["privileged"]["paired"]) == {"vs_headline"}
@@ -366,7 +369,7 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
         assert all(len(r["closest_m"]) == 2 and len(r["other_lift_m"]) == 1 for r in block["per_episode"]), name
     swapped = result["fresh_swapped"]
     assert set(swapped) == {"scripted", "privileged", "privileged_dagger", "headline_language", "spatial_language",
-                            "end_to_end_language"}
+                            "end_to_end_language", "spatial_language_dagger"}
     assert all(block["swap"]["conditions"] == len(block["per_episode"]) for block in swapped.values())
     flipped = {r["source_id"]: r["instruction"] for r in swapped["scripted"]["per_episode"]}
     assert all(flipped[r["source_id"]] != r["instruction"] for r in result["fresh_conditions"]["scripted"]["per_episode"])
@@ -405,8 +408,8 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
         assert timing["episodes"] == {"test_episodes": len(test_eps), "fresh_conditions": n_fresh,
                                       "fresh_swapped": n_fresh}, stage
     baselines = json.loads((repo / "data/rollouts/tiny/baselines.json").read_text())
-    assert set(baselines["test_episodes"]) == {"scripted", "scripted_nearer", "mean_action", "state_only", "privileged",
-                                               "privileged_dagger"}
+    assert set(baselines["test_episodes"]) == {"scripted", "scripted_nearer", "corrective_expert", "mean_action",
+                                               "state_only", "privileged", "privileged_dagger"}
     # the DAgger rounds behind privileged_dagger: the expert's own states, then a mixture with the
     # learner's, each round on conditions of its own, every step of every episode labelled
     dagger = json.loads((repo / "data/dagger/tiny/dagger.json").read_text())
@@ -414,6 +417,12 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert [r["expert_share"] for r in dagger["rounds"]] == [hp["beta"] ** r for r in range(hp["rounds"])]
     assert all(r["rows_added"] == hp["conditions"] * 12 for r in dagger["rounds"])  # the learner plays the budget
     assert dagger["rounds"][-1]["rows_fitted"] == dagger["demonstration_rows"] + hp["rounds"] * hp["conditions"] * 12
+    # and behind spatial_language_dagger: each visited step a window of its own, fitted beside the train episodes
+    spatial = json.loads((repo / "data/dagger_spatial/tiny/dagger.json").read_text())
+    assert spatial["model"] == "spatial_language_dagger" and spatial["from"] == "spatial_language"
+    assert [r["expert_share"] for r in spatial["rounds"]] == [hp["beta"] ** r for r in range(hp["rounds"])]
+    assert [r["rows_fitted"] for r in spatial["rounds"]] == [
+        spatial["demonstration_rows"] + r * hp["conditions"] * 12 for r in range(1, hp["rounds"] + 1)]
     assert baselines["test_episodes"]["state_only"] == out["state_only"]["per_episode"]
 
 

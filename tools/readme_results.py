@@ -31,7 +31,7 @@ COMPACT_ROWS = (
     "late_language minus late, i.e. with minus without the instruction (paired)",
     "closed loop, fresh conditions: successes of scripted / headline / image only / state only / mean action",
     "closed loop, fresh conditions: successes of privileged / privileged after DAgger / spatial / spatial with language / "
-    "scripted taking the nearer object",
+    "spatial after DAgger / scripted taking the nearer object",
     "closed loop, fresh conditions: headline vs state only, McNemar exact p",
 )
 START, END = "<!-- results: tools/readme_results.py -->", "<!-- /results -->"
@@ -145,18 +145,21 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
                 continue
             add(f"closed loop, {label}: successes of scripted / headline / image only / state only / mean action",
                 " / ".join(str(block[p]["successes"]) for p in policies) + f" of {block['headline']['episodes']}")
+            # the spatial variant after DAgger: its language twin's rounds where the instructions vary
+            dagger = "spatial_language_dagger" if "spatial_language_dagger" in block else "spatial_dagger"
             add(f"closed loop, {label}: successes of privileged / privileged after DAgger / spatial / spatial with "
-                "language / scripted taking the nearer object", " / ".join(
+                "language / spatial after DAgger / scripted taking the nearer object", " / ".join(
                     str(block[p]["successes"]) if p in block else "-"
-                    for p in ("privileged", "privileged_dagger", "spatial", "spatial_language", "scripted_nearer"))
+                    for p in ("privileged", "privileged_dagger", "spatial", "spatial_language", dagger, "scripted_nearer"))
                 + f" of {block['headline']['episodes']}")
-            for name in ("headline", "spatial", "headline_language", "spatial_language"):
+            for name in ("headline", "spatial", "headline_language", "spatial_language", "spatial_language_dagger"):
                 o = block.get(name, {}).get("outcomes")
                 if o and "scripted_nearer" in block:  # two objects: which one was lifted
                     add(f"closed loop, {label}: {name.replace('_', ' ')} lifted the named / the other / no object",
                         f"{o['named']} / {o['other']} / {o['nothing']}")
             for name, vs in (("headline_language", "headline"), ("headline_language_blind", "headline_language"),
-                             ("spatial_language_blind", "spatial_language"), ("end_to_end", "headline"),
+                             ("spatial_language_blind", "spatial_language"),
+                             ("spatial_language_dagger_blind", "spatial_language_dagger"), ("end_to_end", "headline"),
                              ("end_to_end_language", "end_to_end")):
                 mc = block.get(vs, {}).get("paired", {}).get(f"vs_{name}")
                 add(f"closed loop, {label}: {name.replace('_', ' ')}, successes ({vs.replace('_', ' ')} vs it: McNemar p)",

@@ -124,6 +124,17 @@ def dagger_dir(dataset: str) -> Path:
     PRIVILEGED_DAGGER.skops and DAGGER_FILE, or only NOT_RUN_FILE (dagger.rounds: 0, a recorded
     dataset, or a regressor the rounds do not refit)."""
     return DATA / "dagger" / dataset
+
+
+DAGGER_SUFFIX = "_dagger"  # a model after DAgger rounds: privileged_dagger, spatial_dagger, spatial_language_dagger
+
+
+def spatial_dagger_dir(dataset: str) -> Path:
+    """The DAgger rounds of a sim dataset's spatial variant (dagger_spatial@D): <model>_dagger.safetensors
+    (the language twin where the instructions vary, else spatial) and DAGGER_FILE, or only NOT_RUN_FILE."""
+    return DATA / "dagger_spatial" / dataset
+
+
 SPATIAL = "spatial"  # the spatial variant of the image model (dmlram.models.spatial)
 SPATIAL_LANGUAGE = "spatial_language"  # its language-conditioned twin, where the instructions vary
 
@@ -158,6 +169,8 @@ def model_path(dataset: str, model: str) -> Path:
     estimators (the state models, one stage each) as .skops in data/models/D/ (neither is pickle)."""
     if model == PRIVILEGED_DAGGER:
         return dagger_dir(dataset) / f"{model}{ESTIMATOR_SUFFIX}"
+    if _kind(model) == SPATIAL and model.endswith(DAGGER_SUFFIX):
+        return spatial_dagger_dir(dataset) / f"{model}{NETWORK_SUFFIX}"
     if _kind(model) == PRIVILEGED:  # a state regressor, in its own stage's folder
         return privileged_dir(dataset) / f"{model}{ESTIMATOR_SUFFIX}"
     if _kind(model) in _ONE_STAGE_PER_KIND:

@@ -284,14 +284,20 @@ class RolloutParams(_Strict):
     fresh_conditions: Annotated[int, Field(ge=0, le=10_000)]
 
 
+MAX_DAGGER_CONDITIONS = 10_000  # a round's own sim indices (dmlram.analysis.rollout.dagger.ROUND_STRIDE)
+
+
 class DaggerParams(_Strict):
-    # DAgger rounds of the privileged control (dagger@D): roll it out from `conditions` initial
-    # conditions of their own, label the states it met with the corrective expert, refit on the
-    # demonstrations and every label so far; 0: off
+    # DAgger rounds of the privileged control (dagger@D) and of the spatial variant
+    # (dagger_spatial@D): roll it out from `conditions` initial conditions of their own, label the
+    # states it met with the corrective expert, refit on the demonstrations and every label so
+    # far; 0: off
     rounds: Annotated[int, Field(ge=0, le=20)]
-    conditions: Annotated[int, Field(gt=0, le=10_000)]
+    conditions: Annotated[int, Field(gt=0, le=MAX_DAGGER_CONDITIONS)]
     # round r's steps are the expert's with probability beta ** (r - 1) (round 1: all of them)
     beta: Annotated[float, Field(ge=0.0, le=1.0)]
+    # the spatial variant's rounds too (dagger_spatial@D; off by default: see params.yaml)
+    spatial: bool
 
 
 class Params(_Strict):

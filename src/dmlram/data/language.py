@@ -69,12 +69,16 @@ class Instructions:
     def embed(self, texts: list[str]) -> np.ndarray:
         """(N, dim): the embeddings of these instructions, looked up (the closed loop's, for a sim
         scene every one it can give was embedded); a text the table lacks is one clear error."""
+        return self.embeddings[self.ids_of(texts)]
+
+    def ids_of(self, texts: list[str]) -> np.ndarray:
+        """Each instruction's row in the table (what `ids` holds per raw row)."""
         row = {t: i for i, t in enumerate(self.texts)}
         missing = [t for t in texts if t not in row]
         if missing:
             raise ContractError(f"instruction {missing[0]!r} was not embedded by embed_language (its table holds the "
                                 "dataset's instructions and its sim scene's); run `dvc repro`")
-        return self.embeddings[[row[t] for t in texts]]
+        return np.array([row[t] for t in texts], np.int64)
 
     def for_windows(self, frame_rows: np.ndarray) -> WindowInstructions:
         """The instructions of window rows (each window's at its step t, its last frame's row),

@@ -125,12 +125,8 @@ class HeadlinePolicy:
         if "state_model" in needs:
             from dmlram.models.state import load_estimator
 
-            state_model = load_estimator(folder / FILES["state_model"])
-            if hasattr(state_model, "n_jobs"):
-                # one row per step: worker threads cost more than they save, and a forest's sums
-                # differ in the last bits between thread counts
-                state_model.n_jobs = 1
-            models["state_model"] = state_model
+            # predicted through models.state.predict_in_order: no worker threads, the same bits anywhere
+            models["state_model"] = load_estimator(folder / FILES["state_model"])
         if "embedder" in needs:
             from dmlram.features.embedder import Embedder
             from dmlram.models.image import ImageHead

@@ -26,6 +26,7 @@ from sklearn.multioutput import MultiOutputRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
+from dmlram.core.errors import ContractError
 from dmlram.data.parts import part_buffered_order
 from dmlram.data.windows import state_features
 
@@ -63,6 +64,9 @@ def predict_in_order(model, x: np.ndarray) -> np.ndarray:
     its own predict."""
     if not isinstance(model, RandomForestRegressor):
         return model.predict(x)
+    if x.ndim != 2 or x.shape[1] != model.n_features_in_:  # the trees' own check is skipped below
+        raise ContractError(f"the forest reads {model.n_features_in_} features per row, not {x.shape[1:]}; "
+                            "refit it (`dvc repro`) on the inputs it is given")
     x = np.ascontiguousarray(x, dtype=np.float32)  # the trees' dtype, as predict converts it
     y = np.zeros((len(x), model.n_outputs_) if model.n_outputs_ > 1 else len(x), np.float64)
     for tree in model.estimators_:
@@ -131,8 +135,6 @@ def load_estimator(path):
     import zipfile
 
     import skops.io as sio
-
-    from dmlram.core.errors import ContractError
 
     try:
         data = Path(path).read_bytes()

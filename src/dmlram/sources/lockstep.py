@@ -37,6 +37,8 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
     child of the episode's generator, so the same episode mixes the same steps)."""
     if len(scenes) != len(rngs) or len({id(s) for s in scenes}) != len(scenes):
         raise ValueError("one distinct scene per episode")
+    if expert_share > 0 and not label:
+        raise ValueError("expert_share plays the expert's labels: it needs label=True")
     keep = list(keep_frames) if keep_frames is not None else [False] * len(scenes)
     render = list(images) if isinstance(images, (list, tuple)) else [bool(images)] * len(scenes)
     if len(keep) != len(scenes) or len(render) != len(scenes):

@@ -337,8 +337,11 @@ class Scene:
         saved = c.saveState()
         targets = (self.ee_target.copy(), self.yaw_target, self.tilt_target.copy(), self.gripper_cmd)
         try:
-            return max(self.apply_action(a) if body is None else (self.apply_action(a), self.lift(body))[1]
-                       for a in actions)
+            most = 0.0
+            for action in actions:
+                lift = self.apply_action(action)
+                most = max(most, lift if body is None else self.lift(body))
+            return most
         finally:
             c.restoreState(saved)
             c.removeState(saved)

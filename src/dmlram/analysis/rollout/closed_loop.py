@@ -7,7 +7,7 @@ import time
 
 from dmlram.analysis.rollout.conditions import FRESH_OFFSET, InitialCondition, fresh_conditions, held_out_episodes
 from dmlram.analysis.rollout.figures import plot_rollouts
-from dmlram.analysis.rollout.policies import POLICIES, SCRIPTED, Together
+from dmlram.analysis.rollout.policies import EXPERT, POLICIES, SCRIPTED, Together
 from dmlram.analysis.rollout.stats import check_scripted, mcnemar, summarize
 from dmlram.core.atomic import write_json
 from dmlram.core.errors import ContractError
@@ -53,14 +53,17 @@ def run_rollouts(cfg, episodes: list[InitialCondition], policies: dict, *, film_
 
 def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_policy: str):
     """`episodes` in one PyBullet world per (policy, episode): the scripted episodes together,
-    then every other policy's together (`Together`, one backbone call per step)."""
+    the corrective expert's (every step its own label), then every other policy's together
+    (`Together`, one backbone call per step)."""
     from dmlram.sources.lockstep import run_lockstep
     from dmlram.sources.scene import Scene
     from dmlram.sources.tasks import episode_rng
 
     n = len(episodes)
-    learned = [name for name, policy in policies.items() if policy is not None]
+    learned = [name for name, policy in policies.items() if policy is not None and name != EXPERT]
     groups = [([name], None) for name in SCRIPTED if name in policies]
+    if EXPERT in policies:
+        groups.append(([EXPERT], policies[EXPERT]))
     if learned:
         groups.append((learned, Together([policies[name] for name in learned], n)))
     scenes = [Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise) for _ in range(n * max(1, len(learned)))]
@@ -72,14 +75,15 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
             start = time.perf_counter()
             if policy is not None:
                 policy.reset()
+            expert = names == [EXPERT]
             worlds = scenes[:n * len(names)]
             keep = [names[j // n] == film_policy and j % n == 0 for j in range(len(worlds))]
             rollouts = run_lockstep(worlds, [episode_rng(episodes[j % n].seed, episodes[j % n].index)
                                              for j in range(len(worlds))], policy,
-                                    images=[policy is not None and policy.policies[j // n].needs_images
+                                    images=[isinstance(policy, Together) and policy.policies[j // n].needs_images
                                             for j in range(len(worlds))], keep_frames=keep,
                                     swaps=[episodes[j % n].swap for j in range(len(worlds))],
-                                    take=SCRIPTED.get(names[0], "named"))
+                                    take=SCRIPTED.get(names[0], "named"), label=expert, expert_share=float(expert))
             for k, name in enumerate(names):
                 results[name] = []
                 for ep, r in zip(episodes, rollouts[k * n:(k + 1) * n]):
@@ -95,8 +99,8 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
                     film = {"policy": name, "source_id": row["source_id"], "instruction": r.instruction, "frames": r.frames,
                             "success": r.success, "steps_to_success": row["steps_to_success"],
                             "final_distance_m": r.place_error_m}
-            seconds["scripted" if policy is None else "learned"] = round(
-                seconds.get("scripted" if policy is None else "learned", 0) + time.perf_counter() - start, 2)
+            kind = "learned" if isinstance(policy, Together) else "scripted"  # the expert is a scripted reference too
+            seconds[kind] = round(seconds.get(kind, 0) + time.perf_counter() - start, 2)
             log.info("%s: %s successes of %d in %.1f s", "+".join(names),
                      ", ".join(str(sum(r["success"] for r in results[name])) for name in names), n,
                      time.perf_counter() - start)
@@ -110,6 +114,8 @@ NOTES = {
     "scripted": "the scene's own scripted noisy policy (the reference)",
     "scripted_nearer": ("the scripted policy taking the object nearer the gripper, whatever the instruction says: what a "
                         "policy that ignores language gets by the layout alone"),
+    "corrective_expert": ("the corrective expert that labels DAgger's states (sources/expert.py), every step its own "
+                          "action re-planned from the state, without noise: the reference for what its labels can teach"),
     "privileged": ("PRIVILEGED control: the headline's state regressor given the true start pose of the named object and "
                    "the place target (sim only), no frames: what perception and grounding cost"),
     "privileged_dagger": ("PRIVILEGED control after the DAgger rounds (dagger@D): refitted on the states it visited, "
@@ -118,6 +124,12 @@ NOTES = {
     "spatial": "the spatial variant: keypoints on the frozen backbone's mid-level maps, with the state",
     "spatial_language": "the spatial variant with FiLM from the instruction on its keypoint maps",
     "spatial_language_blind": "the spatial variant with language given another episode's instruction (the blind control)",
+    "spatial_dagger": ("the spatial variant after the DAgger rounds (dagger_spatial@D): refitted with the frames and "
+                       "states it visited, labelled by the corrective expert"),
+    "spatial_language_dagger": ("the spatial variant with language after the DAgger rounds (dagger_spatial@D): refitted "
+                                "with the frames and states it visited, labelled by the corrective expert"),
+    "spatial_language_dagger_blind": ("the spatial variant with language after the DAgger rounds, given another "
+                                      "episode's instruction (the blind control)"),
     "headline": "HeadlinePolicy: the fused image + state models",
     "image_only": "the headline's image head alone",
     "state_only": "the headline's state regressor alone",
@@ -133,7 +145,9 @@ PAIRS = {"headline": ("state_only", "image_only", "spatial", "end_to_end", "head
          "spatial_language": ("spatial_language_blind", "spatial"),
          "end_to_end_language": ("end_to_end",),
          "privileged": ("headline",),
-         "privileged_dagger": ("privileged",)}
+         "privileged_dagger": ("privileged",),
+         "spatial_dagger": ("spatial",),
+         "spatial_language_dagger": ("spatial_language_dagger_blind", "spatial_language")}
 SETS = {"test_episodes": "the initial conditions of the held-out test episodes (scripted: must reproduce fetch's "
                          "recorded outcome)",
         "fresh_conditions": "initial conditions no episode of any split used (sim episode indices from "
@@ -141,7 +155,8 @@ SETS = {"test_episodes": "the initial conditions of the held-out test episodes (
         "fresh_swapped": "the fresh conditions' worlds with the other object named (the instruction swap): the "
                          "policies that read the instruction or the task"}
 # the policies the instruction swap runs: the ones that can tell which object is named
-SWAP_POLICIES = ("scripted", "privileged", "privileged_dagger", "headline_language", "spatial_language", "end_to_end_language")
+SWAP_POLICIES = ("scripted", "privileged", "privileged_dagger", "headline_language", "spatial_language", "end_to_end_language",
+                 "spatial_language_dagger")
 
 
 def summarize_set(dataset: str, cfg, results: dict) -> dict:
@@ -160,12 +175,17 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
     return out
 
 
-BASELINES = ("scripted", "mean_action", "state_only", "privileged")  # rollout_baselines@D: none reads the image backbone
+# rollout_baselines@D: none reads the image backbone
+BASELINES = ("scripted", "corrective_expert", "mean_action", "state_only", "privileged")
 DAGGER = "privileged_dagger"  # rollout_baselines@D too, where dagger@D ran its rounds
 NEARER = "scripted_nearer"  # rollout_baselines@D too, where the scene has two objects (bridge)
 BLIND = "headline_language_blind"  # rollout@D beside the headline with language
 SPATIAL, SPATIAL_LANGUAGE = "spatial", "spatial_language"  # rollout@D too (the language twin where it was fitted)
 SPATIAL_BLIND = "spatial_language_blind"
+# rollout@D too, where dagger_spatial@D ran its rounds: of the language twin (with its blind control) where the
+# instructions vary, else of the spatial variant
+SPATIAL_DAGGER, SPATIAL_LANGUAGE_DAGGER = "spatial_dagger", "spatial_language_dagger"
+SPATIAL_DAGGER_BLIND = "spatial_language_dagger_blind"
 LEARNED = ("headline", "image_only")  # rollout@D, paired with the baselines' results
 END_TO_END = "end_to_end"  # rollout@D too, where the end-to-end baseline was trained (end_to_end.enabled)
 WITH_LANGUAGE = "headline_language"  # and where the language models were fitted (instructions that vary)

@@ -12,12 +12,15 @@ from dmlram.core import layout
 from dmlram.core.errors import ContractError
 from dmlram.data.contract import GRIPPER_THRESHOLD
 
-POLICIES = ("scripted", "scripted_nearer", "privileged", "privileged_dagger", "headline", "image_only", "state_only", "mean_action",
+POLICIES = ("scripted", "scripted_nearer", "corrective_expert", "privileged", "privileged_dagger", "headline", "image_only",
+            "state_only", "mean_action",
             "spatial", "end_to_end", "headline_language", "headline_language_blind", "spatial_language",
-            "spatial_language_blind", "end_to_end_language")
-LANGUAGE_POLICIES = ("headline_language", "spatial_language")  # the ones with a blind control
+            "spatial_language_blind", "end_to_end_language", "spatial_dagger", "spatial_language_dagger",
+            "spatial_language_dagger_blind")
+LANGUAGE_POLICIES = ("headline_language", "spatial_language", "spatial_language_dagger")  # the ones with a blind control
 BLIND_SUFFIX = "_blind"
 SCRIPTED = {"scripted": "named", "scripted_nearer": "nearer"}  # the scene's own policies, and the object each takes
+EXPERT = "corrective_expert"  # DAgger's labeller playing its own labels (ExpertPolicy)
 
 
 def gripper_command(value: float) -> float:
@@ -30,6 +33,21 @@ def to_command(raw: np.ndarray) -> np.ndarray:
     a = np.array(raw, dtype=np.float64).reshape(-1)
     a[6] = gripper_command(a[6])
     return a
+
+
+class ExpertPolicy:
+    """The corrective expert (`dmlram.sources.expert.CorrectiveExpert`) as a policy: rolled out
+    with `run_lockstep(label=True, expert_share=1)`, every step plays its label and this policy's
+    own action is never used. The reference for what DAgger's labels can teach."""
+
+    needs_images = False
+    embedder = None
+
+    def reset(self, episodes: int | None = None) -> None:
+        pass
+
+    def __call__(self, which: list[int], rgbs, states) -> list[np.ndarray]:
+        return [np.zeros(7) for _ in which]  # each replaced by the expert's label
 
 
 class MeanActionPolicy:
@@ -59,17 +77,17 @@ class PrivilegedPolicy:
     def __init__(self, states, model):
         self.states, self.model = states, model
         self.task = None
-        self.inputs = None  # with `record`: each episode's input rows, step by step (DAgger's)
+        self.visited = None  # with `record`: each episode's input rows, step by step (DAgger's)
 
     def reset(self, episodes: int) -> None:
         self.states.reset(episodes)
         self.task = None
-        if self.inputs is not None:
+        if self.visited is not None:
             self.record(episodes)
 
     def record(self, episodes: int) -> None:
-        """Keep the input rows of every step of `episodes` episodes from now on (`inputs[i]`)."""
-        self.inputs = [[] for _ in range(episodes)]
+        """Keep the input rows of every step of `episodes` episodes from now on (`visited[i]`)."""
+        self.visited = [[] for _ in range(episodes)]
 
     def brief(self, task: np.ndarray) -> None:
         self.task = np.asarray(task, np.float32)
@@ -81,9 +99,9 @@ class PrivilegedPolicy:
         if self.task is None:
             raise ValueError("the privileged control needs each episode's task features first (brief)")
         x = privileged_inputs(self.states.state_inputs(states, which), self.task[which])
-        if self.inputs is not None:
+        if self.visited is not None:
             for i, row in zip(which, x):
-                self.inputs[i].append(row)
+                self.visited[i].append(row)
         return [to_command(a) for a in self.states.to_raw(predict_in_order(self.model, x))]
 
 
@@ -264,6 +282,8 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
     def make(name: str):
         if name in SCRIPTED:
             return None
+        if name == EXPERT:
+            return ExpertPolicy()
         if name.endswith(BLIND_SUFFIX):
             from dmlram.sources.tasks import instruction_vocabulary
 
@@ -277,12 +297,13 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
                 stage = "train_privileged" if name == "privileged" else "dagger, with dagger.rounds > 0,"
                 raise ContractError(f"{path}: not found; run `dvc repro` ({stage} writes it)")
             return PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(Path(path)))
-        if name in ("spatial", "spatial_language"):
+        if name.startswith("spatial"):  # the spatial variant, its language twin, either after the DAgger rounds
             from dmlram.models.spatial import SpatialPolicy
 
             path = (spatial_models or {}).get(name)
             if path is None or not Path(path).is_file():
-                raise ContractError(f"{path}: not found; run `dvc repro` (train_spatial writes it)")
+                stage = "dagger_spatial, with dagger.rounds > 0," if name.endswith(layout.DAGGER_SUFFIX) else "train_spatial"
+                raise ContractError(f"{path}: not found; run `dvc repro` ({stage} writes it)")
             policy = SpatialPolicy.from_files(path, norm(), language_dir, embedder=shared.get("maps"))
             shared["maps"] = policy.embedder  # Together embeds every spatial policy's frames in one call per step
             return ModelPolicy(policy)
