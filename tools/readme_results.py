@@ -30,8 +30,8 @@ COMPACT_ROWS = (
     "privileged control: the state regressor given the true object and target poses (no frames)",
     "late_language minus late, i.e. with minus without the instruction (paired)",
     "closed loop, fresh conditions: successes of scripted / headline / image only / state only / mean action",
-    "closed loop, fresh conditions: successes of privileged / privileged after DAgger / spatial / spatial with language / "
-    "spatial after DAgger / scripted taking the nearer object",
+    "closed loop, fresh conditions: successes of corrective expert / privileged / privileged after DAgger / spatial / "
+    "spatial with language / scripted taking the nearer object",
     "closed loop, fresh conditions: headline vs state only, McNemar exact p",
 )
 START, END = "<!-- results: tools/readme_results.py -->", "<!-- /results -->"
@@ -145,13 +145,15 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
                 continue
             add(f"closed loop, {label}: successes of scripted / headline / image only / state only / mean action",
                 " / ".join(str(block[p]["successes"]) for p in policies) + f" of {block['headline']['episodes']}")
-            # the spatial variant after DAgger: its language twin's rounds where the instructions vary
-            dagger = "spatial_language_dagger" if "spatial_language_dagger" in block else "spatial_dagger"
-            add(f"closed loop, {label}: successes of privileged / privileged after DAgger / spatial / spatial with "
-                "language / spatial after DAgger / scripted taking the nearer object", " / ".join(
-                    str(block[p]["successes"]) if p in block else "-"
-                    for p in ("privileged", "privileged_dagger", "spatial", "spatial_language", dagger, "scripted_nearer"))
+            add(f"closed loop, {label}: successes of corrective expert / privileged / privileged after DAgger / spatial / "
+                "spatial with language / scripted taking the nearer object", " / ".join(
+                    str(block[p]["successes"]) if p in block else "-" for p in (
+                        "corrective_expert", "privileged", "privileged_dagger", "spatial", "spatial_language", "scripted_nearer"))
                 + f" of {block['headline']['episodes']}")
+            for name in ("spatial_dagger", "spatial_language_dagger"):  # with dagger.spatial: true
+                if name in block:
+                    add(f"closed loop, {label}: {name.replace('_', ' ')}, successes", f"{block[name]['successes']} of "
+                        f"{block[name]['episodes']}")
             for name in ("headline", "spatial", "headline_language", "spatial_language", "spatial_language_dagger"):
                 o = block.get(name, {}).get("outcomes")
                 if o and "scripted_nearer" in block:  # two objects: which one was lifted
