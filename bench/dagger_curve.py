@@ -13,20 +13,17 @@ them) rolled out from the `rollout.fresh_conditions` fresh conditions. The model
 `dagger.rounds` rounds at `dagger.beta` is the one the rollouts call privileged_dagger (and
 spatial_dagger, or spatial_language_dagger where the instructions vary): its count here must be
 the one in metrics/rollouts/<D>.json. This takes many minutes. First, the corrective expert's own
-successes from the same conditions (every step its label; the scripted policy's are in
-metrics/rollouts/<D>.json). Numbers depend on the CPU only through time (named in the output).
+successes from the same conditions (every step its label, as rollout_baselines rolls out `corrective_expert`; the scripted
+policy's are in metrics/rollouts/<D>.json). Numbers depend on the CPU only through time (named in the output).
 """
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from repro import cpu_name  # noqa: E402
+from repro import cpu_name, report  # noqa: E402
 
 
 def curve(d: str, params, learner_kind: str, rounds: int, beta: float) -> list[int]:
@@ -62,6 +59,7 @@ def curve(d: str, params, learner_kind: str, rounds: int, beta: float) -> list[i
 def expert(d: str, params) -> int:
     """Successes of the corrective expert itself (every step its label) from the fresh conditions."""
     from dmlram.analysis.rollout.conditions import fresh_conditions
+    from dmlram.analysis.rollout.policies import ExpertPolicy
     from dmlram.sources.lockstep import run_lockstep
     from dmlram.sources.scene import Scene
     from dmlram.sources.tasks import episode_rng
@@ -70,8 +68,7 @@ def expert(d: str, params) -> int:
     fresh = fresh_conditions(cfg, params.rollout.fresh_conditions)
     scenes = [Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise) for _ in fresh]
     try:
-        rollouts = run_lockstep(scenes, [episode_rng(c.seed, c.index) for c in fresh],
-                                lambda which, rgbs, states: [np.zeros(7)] * len(which), images=False,
+        rollouts = run_lockstep(scenes, [episode_rng(c.seed, c.index) for c in fresh], ExpertPolicy(), images=False,
                                 label=True, expert_share=1.0)
     finally:
         for scene in scenes:
@@ -101,11 +98,7 @@ def main() -> None:
                        "successes_after_k_rounds": {
                            learner: {d: {str(b): curve(d, params, learner, args.rounds, b) for b in args.betas}
                                      for d in args.datasets} for learner in args.learners}})
-    result["seconds"] = round(time.perf_counter() - start, 1)
-    text = json.dumps(result, indent=2) + "\n"
-    print(text)
-    if args.json:
-        args.json.write_text(text)
+    report(result, start, args.json)
 
 
 if __name__ == "__main__":

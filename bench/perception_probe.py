@@ -18,7 +18,6 @@ no perception gives), and R^2 per axis. The backbone, weights and head are the d
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from repro import cpu_name  # noqa: E402
+from repro import cpu_name, report  # noqa: E402
 
 EARLY = 10  # steps from each episode's start: the expert reaches the object at ~14
 # what is probed, as columns of the task features (`Scene.task_features`): the named object's
@@ -110,11 +109,7 @@ def main() -> None:
               "early_steps": EARLY, "probes": {
                   f"{d}/{w}": probe(d, params, w) for d in args.datasets
                   for w in (*WHAT, *((BOTH,) if params.dataset(d).scene == "bridge" else ()))}}
-    result["seconds"] = round(time.perf_counter() - start, 1)
-    text = json.dumps(result, indent=2) + "\n"
-    print(text)
-    if args.json:
-        args.json.write_text(text)
+    report(result, start, args.json)
 
 
 if __name__ == "__main__":

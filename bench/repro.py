@@ -34,6 +34,16 @@ def cpu_name() -> str:
     return f"{cpu_model()} ({isa()}, {os.cpu_count()} cores)"
 
 
+def report(result: dict, started: float, path: Path | None) -> None:
+    """A bench's result with its seconds since `started` (time.perf_counter): printed, and written
+    to `path` when given."""
+    result["seconds"] = round(time.perf_counter() - started, 1)
+    text = json.dumps(result, indent=2) + "\n"
+    print(text)
+    if path:
+        path.write_text(text)
+
+
 def env(project: Path, home: Path | None = None) -> dict:
     base = {k: v for k, v in os.environ.items() if not k.startswith("RAY_") and k != "DMLRAM_ENGINE"}
     fresh = {"HOME": str(home), "XDG_CACHE_HOME": str(home / ".cache"), "XDG_CONFIG_HOME": str(home / ".config"),
