@@ -32,16 +32,13 @@ def curve(d: str, params, learner_kind: str, rounds: int, beta: float) -> list[i
     from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
     from dmlram.analysis.rollout.conditions import fresh_conditions
     from dmlram.analysis.rollout.dagger import dagger_rounds, privileged_learner, spatial_learner, visit
-    from dmlram.core import layout
-    from dmlram.data.language import not_run_reason
 
     torch.set_num_threads(1)  # as the stages
     cfg = params.dataset(d)
     if learner_kind == "privileged":
         learner = privileged_learner(d, params)
     else:
-        start = layout.SPATIAL_LANGUAGE if not_run_reason(layout.language_dir(d)) is None else layout.SPATIAL
-        learner = spatial_learner(d, params, start)
+        learner = spatial_learner(d, params)
     fresh = fresh_conditions(cfg, params.rollout.fresh_conditions)
     out = []
 
@@ -66,7 +63,7 @@ def expert(d: str, params) -> int:
 
     cfg = params.dataset(d)
     fresh = fresh_conditions(cfg, params.rollout.fresh_conditions)
-    scenes = [Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise) for _ in fresh]
+    scenes = [Scene.of(cfg) for _ in fresh]
     try:
         rollouts = run_lockstep(scenes, [episode_rng(c.seed, c.index) for c in fresh], ExpertPolicy(), images=False,
                                 label=True, expert_share=1.0)

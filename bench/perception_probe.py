@@ -43,7 +43,7 @@ def both_objects(cfg, raw_dir, episode: np.ndarray) -> np.ndarray:
     from dmlram.sources.tasks import episode_rng, parse_source_id
 
     info = {int(e["episode"]): e for e in read_index(raw_dir)["episode_info"]}
-    scene, where = Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise), {}
+    scene, where = Scene.of(cfg), {}
     try:
         for e in sorted(set(episode.tolist())):
             _, seed, index = parse_source_id(info[e]["source_id"])

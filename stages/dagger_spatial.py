@@ -15,7 +15,6 @@ from dmlram.core import layout, timing
 from dmlram.core.atomic import atomic_path, write_json
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.language import not_run_reason
-from dmlram.models.spatial import SpatialNet
 
 NOTE = ("successes: of the mixture each round rolled out (the network fitted before that round, each step played "
         "by the expert instead with probability expert_share), on that round's own conditions")
@@ -41,15 +40,12 @@ def main() -> None:
         if reason:
             write_json(out / layout.NOT_RUN_FILE, {"reason": reason})
             return
-        # the twin that reads the instruction where the instructions vary: only it can tell the objects apart
-        start = layout.SPATIAL_LANGUAGE if not_run_reason(layout.language_dir(d)) is None else layout.SPATIAL
-        learner = spatial_learner(d, params, start)
+        learner = spatial_learner(d, params)
         rounds = dagger_rounds(cfg, learner, rounds=hp.rounds, conditions=hp.conditions, beta=hp.beta,
                                chunk=EPISODES_TOGETHER)
-        name = start + layout.DAGGER_SUFFIX
-        _, info = SpatialNet.load(layout.model_path(d, start))
+        start, name = learner.start, learner.start + layout.DAGGER_SUFFIX
         learner.net.save(out / layout.model_path(d, name).name, {
-            **{k: info[k] for k in ("dataset", "spatial", "maps", "text_encoder") if k in info},
+            **{k: learner.info[k] for k in ("dataset", "spatial", "maps", "text_encoder") if k in learner.info},
             "model": name, "from": start, "refit": learner.fitted.summary(),
             "trained_on": "the train episodes and every episode the DAgger rounds visited (the expert's labels)"})
         write_json(out / layout.DAGGER_FILE, {

@@ -31,6 +31,7 @@ from dmlram.analysis.rollout.closed_loop import (
     write_rollouts,
     write_unavailable,
 )
+from dmlram.analysis.rollout.dagger import spatial_start
 from dmlram.analysis.rollout.policies import load_policies
 from dmlram.core import layout, timing
 from dmlram.core.cli import stage_main, stage_setup
@@ -64,7 +65,8 @@ def main() -> None:
     names = (LEARNED + (SPATIAL,) + ((END_TO_END,) if e2e else ()) + ((WITH_LANGUAGE, BLIND) if language else ())
              + ((SPATIAL_LANGUAGE, SPATIAL_BLIND) if varies else ()) + ((END_TO_END_LANGUAGE,) if e2e and varies else ()))
     if not_run_reason(layout.spatial_dagger_dir(d)) is None:  # the DAgger rounds of the spatial variant ran
-        names += (SPATIAL_LANGUAGE_DAGGER, SPATIAL_DAGGER_BLIND) if varies else (SPATIAL_DAGGER,)
+        dagger = spatial_start(d) + layout.DAGGER_SUFFIX
+        names += (dagger, SPATIAL_DAGGER_BLIND) if dagger == SPATIAL_LANGUAGE_DAGGER else (dagger,)
     b = params.image.backbone
     policies = load_policies(layout.headline_dir(d), names,
                              {n: layout.model_path(d, n) for n in (END_TO_END, END_TO_END_LANGUAGE)},

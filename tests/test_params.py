@@ -67,6 +67,12 @@ def test_unknown_source():
     assert "data.tiny.source" in text and "'sim', 'rlds'" in text
 
 
+def test_a_camera_the_scene_lacks_is_refused_with_the_ones_it_has():
+    text = message(**{"data.tiny.camera": "wrist"})
+    assert "data.tiny.camera='wrist': the bridge scene has no such camera; it has moving, close" in text
+    assert "it has fixed" in message(**{"data.tiny.scene": "kuka", "data.tiny.camera": "moving"})
+
+
 def test_unknown_on_bad_episode():
     assert "data.on_bad_episode: expected one of 'drop' or 'fail', got 'skip'" in message(**{"data.on_bad_episode": "skip"})
 

@@ -12,7 +12,7 @@ import pytest
 
 
 def sim_cfg(scene, episodes, **kw):
-    base = dict(source="sim", scene=scene, episodes=episodes, max_steps=45, image_size=32, action_noise=0.1, seed=3)
+    base = dict(source="sim", scene=scene, episodes=episodes, max_steps=45, image_size=32, action_noise=0.1, seed=3, camera=None)
     return SimpleNamespace(**{**base, **kw})
 
 
@@ -24,7 +24,7 @@ def test_scripted_policy_through_the_closed_loop_reproduces_fetch(scene):
 
     cfg = sim_cfg(scene, 5)
     recorded = list(iter_sim_episodes(cfg))
-    world = Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise)
+    world = Scene.of(cfg)
     try:
         for i, ep in enumerate(recorded):
             # rendering touches no physics: with or without frames the same episode

@@ -8,7 +8,7 @@ from dmlram.sources.sim import iter_sim_episodes
 
 
 def cfg(scene, episodes, **kw):
-    base = dict(scene=scene, episodes=episodes, max_steps=45, image_size=32, action_noise=0.1, seed=3)
+    base = dict(scene=scene, episodes=episodes, max_steps=45, image_size=32, action_noise=0.1, seed=3, camera=None)
     return SimpleNamespace(**{**base, **kw})
 
 
@@ -139,6 +139,40 @@ def test_the_bridge_scene_names_one_of_two_objects_and_the_script_takes_that_one
     kuka = next(iter_sim_episodes(cfg("kuka", 1, max_steps=4)))
     assert [kuka.instruction] == instruction_vocabulary("kuka") == ["pick up the block and drop it in the tray"]
     assert len(instruction_vocabulary("bridge")) == 6 * 4 * 4  # templates x colours x shape words
+
+
+def test_the_close_camera_shows_the_same_layouts_nearer_and_the_expert_still_succeeds():
+    """data.<D>.camera=close draws the camera's pose over other ranges after the same draws: each
+    episode's objects and target stand where the moving camera's do, each object covers more
+    pixels (pybullet's segmentation of the frame), the pose still varies per episode, and the
+    scripted expert still lifts the named object."""
+    import pybullet as pb
+
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import episode_rng
+
+    def pixels(scene):
+        seg = np.reshape(scene.client.getCameraImage(64, 64, scene.view, scene.proj, renderer=pb.ER_TINY_RENDERER)[4], (64, 64))
+        return [int((seg == b).sum()) for b in scene.objects]
+
+    moving, close = Scene("bridge", 32, 45, 0.1, "moving"), Scene("bridge", 32, 45, 0.1, "close")
+    try:
+        seen = {"moving": [], "close": []}
+        poses = []
+        for index in range(4):
+            for name, scene in (("moving", moving), ("close", close)):
+                scene.start_episode(episode_rng(0, index))
+                seen[name].append(pixels(scene))
+            assert np.allclose([close._obj_pos(b) for b in close.objects], [moving._obj_pos(b) for b in moving.objects], atol=1e-4)
+            assert np.allclose(close.target_xy, moving.target_xy)
+            poses.append(close.camera["distance"])
+            assert close.run_episode(episode_rng(0, index)).info["success"], index
+        assert np.mean(seen["close"]) > 1.5 * np.mean(seen["moving"]), seen
+        assert min(min(p) for p in seen["close"]) > 0  # both objects in view
+        assert len(set(poses)) == 4
+    finally:
+        moving.close()
+        close.close()
 
 
 def test_the_named_object_is_drawn_from_the_same_spots_as_the_other():

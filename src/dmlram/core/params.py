@@ -79,6 +79,7 @@ class SimData(_Strict):
     image_size: ImagePx
     action_noise: Annotated[float, Field(ge=0)]
     seed: int
+    camera: Optional[str] = None  # one of the scene's (dmlram.sources.tasks.CAMERAS, checked by DataParams); None: its first
 
 
 class RldsData(_Strict):
@@ -106,6 +107,18 @@ class DataParams(BaseModel):
     @property
     def entries(self) -> dict[str, Any]:
         return dict(self.__pydantic_extra__ or {})
+
+    @model_validator(mode="after")
+    def _check(self):
+        from dmlram.sources.tasks import camera_of  # no pybullet: the scenes' facts as data
+
+        for name, cfg in self.entries.items():
+            if isinstance(cfg, SimData):
+                try:
+                    camera_of(cfg.scene, cfg.camera)
+                except ValueError as exc:
+                    raise ValueError(f"data.{name}.{exc}") from None
+        return self
 
 
 class WindowParams(_Strict):

@@ -163,9 +163,10 @@ class SpatialPolicy(FramesPolicy):
     `embedder` (a MapEmbedder) computes the maps: the rollouts' `Together` computes them once per
     step for every policy sharing it and passes them in as `embedded`."""
 
-    def __init__(self, model: SpatialNet, norm: dict, embedder, encoder=None):
+    def __init__(self, model: SpatialNet, norm: dict, embedder, encoder=None, info: dict | None = None):
+        """`info`: what the model's file says (`from_files`), None for a network not loaded from one."""
         super().__init__(model, norm, encoder)
-        self.embedder = embedder
+        self.embedder, self.info = embedder, info
 
     @classmethod
     def from_files(cls, model_path, norm: dict, language_dir=None, embedder=None) -> SpatialPolicy:
@@ -176,7 +177,7 @@ class SpatialPolicy(FramesPolicy):
         model, info = SpatialNet.load(model_path)
         embedder = embedder or MapEmbedder.from_description(info["maps"])
         encoder = text_embedder(info["text_encoder"], language_dir) if model.config.get("text_dim") else None
-        return cls(model, norm, embedder, encoder)
+        return cls(model, norm, embedder, encoder, info)
 
     def inputs(self, images, embedded=None) -> np.ndarray:
         return self.embedder.maps(images) if embedded is None else embedded

@@ -6,10 +6,11 @@ reference policy of the rollouts).
   pybullet's KukaGymEnv) picks a block out of a tray and drops it at another spot in the tray,
   from a fixed camera, like the Kuka/QT-Opt data.
 - `bridge`: a Franka Panda does tabletop pick-and-place; object colour, size and pose, the
-  place target and the camera pose vary per episode, like BridgeData's many scenes. Two objects
-  stand on the table, of different colours and shapes (cube, cylinder), and the episode's
-  instruction names the one to put on the disc ("grab the red block", "put the green cylinder on
-  the disc", ...: `TEMPLATES`): the language scene, where only the instruction tells which. The Panda is
+  place target and the camera pose vary per episode, like BridgeData's many scenes (the pose's
+  ranges: `data.<D>.camera`, `tasks.CAMERAS`). Two objects stand on the table, of different
+  colours and shapes (cube, cylinder), and the episode's instruction names the one to put on the
+  disc ("grab the red block", "put the green cylinder on the disc", ...: `TEMPLATES`): the
+  language scene, where only the instruction tells which. The Panda is
   drawn with its collision meshes (`panda_urdf`): its visual meshes hold ~20x the triangles,
   which made each 128 px frame cost ~33 ms instead of ~5.5 ms and each world build 0.4 s, for a
   look that differs only in fine detail at these sizes (the physics uses the collision meshes
@@ -74,14 +75,25 @@ from dmlram.sources.robots import (
     _connect_quietly,
     panda_urdf,
 )
-from dmlram.sources.tasks import COLOURS, KUKA_INSTRUCTION, _two_objects, instruction_text, named_first, two_spots
+from dmlram.sources.tasks import (
+    CAMERAS,
+    COLOURS,
+    KUKA_INSTRUCTION,
+    _two_objects,
+    camera_of,
+    instruction_text,
+    named_first,
+    two_spots,
+)
 
 
 class Scene:
     """One PyBullet world; `run_episode` resets it and plays one scripted episode."""
 
-    def __init__(self, scene: str, image_size: int, max_steps: int, action_noise: float):
+    def __init__(self, scene: str, image_size: int, max_steps: int, action_noise: float, camera: str | None = None):
+        """`camera`: one of the scene's (`tasks.CAMERAS`), None for its first."""
         self.scene = scene
+        self.camera_range = CAMERAS[scene][camera_of(scene, camera)]
         self.robot = KUKA if scene == "kuka" else PANDA
         self.image_size = image_size
         self.max_steps = max_steps
@@ -89,6 +101,11 @@ class Scene:
         self.client = _connect_quietly()
         self.client.setAdditionalSearchPath(pybullet_data.getDataPath())
         self._observed = None  # the state measured before a `try_actions`, until the next step
+
+    @classmethod
+    def of(cls, cfg) -> Scene:
+        """The scene of sim dataset config `cfg` (its scene, frame size, steps, noise and camera)."""
+        return cls(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise, cfg.camera)
 
     def close(self) -> None:
         self.client.disconnect()
@@ -139,10 +156,12 @@ class Scene:
             marker = c.createVisualShape(pb.GEOM_CYLINDER, radius=0.05, length=0.002,
                                          rgbaColor=[*rng.uniform(0.1, 1.0, 3), 1.0])
             c.createMultiBody(0, baseVisualShapeIndex=marker, basePosition=[target[0], target[1], self.surface_z + 0.001])
+            cam = self.camera_range
             self.camera = dict(
-                target=[0.45 + rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), self.surface_z],
-                distance=float(rng.uniform(0.9, 1.2)), yaw=float(90 + rng.uniform(-30, 30)),
-                pitch=float(rng.uniform(-60, -35)),
+                target=[cam.centre_x + rng.uniform(-cam.jitter, cam.jitter), rng.uniform(-cam.jitter, cam.jitter),
+                        self.surface_z],
+                distance=float(rng.uniform(*cam.distance)), yaw=float(90 + rng.uniform(-cam.yaw, cam.yaw)),
+                pitch=float(rng.uniform(*cam.pitch)),
             )
         for body in self.objects:
             for link in (-1, *range(c.getNumJoints(body))):

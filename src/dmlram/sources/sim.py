@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from dmlram.data.contract import Episode
 from dmlram.sources.robots import ACTION_NAMES, CONTROL_HZ, KUKA, PANDA, state_names
 from dmlram.sources.scene import Scene
-from dmlram.sources.tasks import episode_rng, source_id
+from dmlram.sources.tasks import camera_of, episode_rng, source_id
 
 
 def sim_meta(name: str, cfg) -> dict:
@@ -18,6 +18,7 @@ def sim_meta(name: str, cfg) -> dict:
         "dataset": name,
         "source": "sim",
         "scene": cfg.scene,
+        "camera": camera_of(cfg.scene, cfg.camera),
         "robot": robot.name,
         "state_names": state_names(robot),
         "action_names": ACTION_NAMES,
@@ -32,7 +33,7 @@ def sim_meta(name: str, cfg) -> dict:
 def iter_sim_episodes(cfg, start: int = 0, stop: int | None = None) -> Iterator[Episode]:
     """Episodes start..stop-1 (default: all) in index order, in this process. Each depends only
     on (seed, index), so fetch's parts made by other processes or machines give the same bytes."""
-    scene = Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise)
+    scene = Scene.of(cfg)
     try:
         for index in range(start, cfg.episodes if stop is None else stop):
             episode = scene.run_episode(episode_rng(cfg.seed, index))

@@ -66,7 +66,7 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
         groups.append(([EXPERT], policies[EXPERT]))
     if learned:
         groups.append((learned, Together([policies[name] for name in learned], n)))
-    scenes = [Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise) for _ in range(n * max(1, len(learned)))]
+    scenes = [Scene.of(cfg) for _ in range(n * max(1, len(learned)))]
     results: dict = {}
     seconds: dict = {}
     film = None

@@ -58,7 +58,7 @@ def visit(cfg, conditions: list[InitialCondition], policy, chunk: int, expert_sh
         from dmlram.sources.tasks import episode_rng
 
         mine = conditions[start:start + chunk]
-        scenes = [Scene(cfg.scene, cfg.image_size, cfg.max_steps, cfg.action_noise) for _ in mine]
+        scenes = [Scene.of(cfg) for _ in mine]
         try:
             policy.reset(len(mine))
             policy.record(len(mine))
@@ -113,10 +113,13 @@ class SpatialLearner:
     (`SpatialModel.fit`, early stopping on the val episodes) on the train episodes and every
     episode visited so far, with the seed of train_spatial's replicate 0."""
 
-    def __init__(self, make_policy, maps: np.ndarray, windows, hp, net, seed: int, instructions=None):
+    def __init__(self, make_policy, maps: np.ndarray, windows, hp, net, seed: int, instructions=None,
+                 start: str | None = None, info: dict | None = None):
         """`instructions`: the language twin's (`data.language.Instructions`) and the window rows'
-        (`WindowInstructions`), or None for a model that reads no instruction."""
+        (`WindowInstructions`), or None for a model that reads no instruction. `start`, `info`:
+        the name of the model the rounds start from and what its file says (None: not from a file)."""
         self.make_policy, self.maps, self.windows, self.hp, self.net, self.seed = make_policy, maps, windows, hp, net, seed
+        self.start, self.info = start, info
         self.table, self.instruction = instructions if instructions is not None else (None, None)
         self.fitted = None
         self.demonstration_rows = int(windows.mask("train").sum())
@@ -240,27 +243,36 @@ def privileged_learner(d: str, params) -> PrivilegedLearner:
                              read_norm(layout.windows_dir(d)))
 
 
-def spatial_learner(d: str, params, name: str) -> SpatialLearner:
-    """train_spatial's replicate 0 of model `name` (spatial, or spatial_language where the
-    instructions vary) of dataset `d`, with the maps of every frame it was trained on (by the
-    map embedder its file describes) and the windows."""
+def spatial_start(d: str) -> str:
+    """The model the spatial variant's DAgger rounds start from and refit, of dataset `d`: the
+    language twin where the instructions vary (only it can tell the objects apart), else spatial."""
+    from dmlram.core import layout
+    from dmlram.data.language import not_run_reason
+
+    return layout.SPATIAL_LANGUAGE if not_run_reason(layout.language_dir(d)) is None else layout.SPATIAL
+
+
+def spatial_learner(d: str, params) -> SpatialLearner:
+    """train_spatial's replicate 0 of `spatial_start(d)` with the maps of every frame it was
+    trained on (by the map embedder its file describes) and the windows."""
     from dmlram.core import layout
     from dmlram.data.language import Instructions
     from dmlram.data.windows import read_norm, read_windows
-    from dmlram.models.spatial import SpatialNet, SpatialPolicy, dataset_maps
+    from dmlram.models.spatial import SpatialPolicy, dataset_maps
 
-    path = layout.model_path(d, name)
+    start = spatial_start(d)
+    path = layout.model_path(d, start)
     if not path.is_file():
         raise ContractError(f"{path}: not found; run `dvc repro` (train_spatial writes it)")
     first = SpatialPolicy.from_files(path, read_norm(layout.windows_dir(d)), layout.language_dir(d))
     windows = read_windows(layout.windows_dir(d))
     instructions = None
     if first.encoder is not None:
-        table = Instructions(layout.language_dir(d), SpatialNet.load(path)[1]["text_encoder"]["encoder"])
+        table = Instructions(layout.language_dir(d), first.info["text_encoder"]["encoder"])
         instructions = (table, table.for_windows(windows.frame_rows))
 
     def make_policy(net):
         return SpatialPolicy(net, first.norm, first.embedder, first.encoder)
 
     return SpatialLearner(make_policy, dataset_maps(layout.raw_dir(d), first.embedder), windows, params.spatial,
-                          first.model, params.seed, instructions)
+                          first.model, params.seed, instructions, start=start, info=first.info)
