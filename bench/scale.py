@@ -41,7 +41,7 @@ def project_params(episodes: int, args) -> dict:
     p["datasets"] = ["scale"]
     p["data"] = {"on_bad_episode": "drop",
                  "scale": {"source": "sim", "scene": "bridge", "episodes": episodes, "max_steps": args.steps,
-                           "image_size": args.image_size, "action_noise": 0.1, "seed": 0}}
+                           "image_size": args.image_size, "action_noise": 0.1, "seed": 0, "camera": "moving"}}
     p["image"].update({"compare": [args.backbone], "backbone": args.backbone, "weights": "random",
                        "input_size": args.image_size, "precision": "fp32", "device": "cpu"})
     p["state"].update({"compare": [args.regressor], "regressor": args.regressor})

@@ -64,7 +64,7 @@ def tiny_params(**overrides) -> dict:
     p["data"] = {
         "on_bad_episode": "drop",
         "tiny": {"source": "sim", "scene": "bridge", "episodes": 8, "max_steps": 12, "image_size": 32,
-                 "action_noise": 0.1, "seed": 0},
+                 "action_noise": 0.1, "seed": 0, "camera": "moving"},
     }
     p["window"]["folds"] = 3
     p["image"].update({"compare": ["resnet"], "backbone": "resnet", "weights": "random", "input_size": 32,

@@ -150,7 +150,7 @@ def test_stale_data_are_refused(tmp_path, monkeypatch):
     info = [{"episode": 0, "source_id": "bridge-0-0", "success": True},
             {"episode": 1, "source_id": "bridge-0-3", "success": False},
             {"episode": 2, "source_id": "bridge-0-4", "success": True}]
-    Path("data/raw/d/meta.json").write_text(json.dumps({"source": "sim", "image_shape": [32, 32, 3],
+    Path("data/raw/d/meta.json").write_text(json.dumps({"source": "sim", "image_shape": [32, 32, 3], "camera": "moving",
                                                         "episode_info": info}))
     eps = held_out_episodes("data/raw/d", "data/windows/d", sim_cfg("bridge", 5, seed=0))
     assert [(e.episode, e.index, e.recorded_success) for e in eps] == [(1, 3, False), (2, 4, True)]
@@ -158,6 +158,8 @@ def test_stale_data_are_refused(tmp_path, monkeypatch):
         held_out_episodes("data/raw/d", "data/windows/d", sim_cfg("bridge", 5, seed=1))
     with pytest.raises(ContractError, match="px"):
         held_out_episodes("data/raw/d", "data/windows/d", sim_cfg("bridge", 5, seed=0, image_size=64))
+    with pytest.raises(ContractError, match="camera 'moving', params say 'close'"):
+        held_out_episodes("data/raw/d", "data/windows/d", sim_cfg("bridge", 5, seed=0, camera="close"))
 
 
 def test_rollouts_in_chunks_bound_the_worlds_and_give_the_same_results(monkeypatch):

@@ -15,6 +15,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from dmlram.core.cameras import camera_of
 from dmlram.core.errors import ParamsError
 
 # Backbone architectures (dmlram.features.backbones documents each). `<arch>_random` is the pretraining
@@ -79,7 +80,7 @@ class SimData(_Strict):
     image_size: ImagePx
     action_noise: Annotated[float, Field(ge=0)]
     seed: int
-    camera: Optional[str] = None  # one of the scene's (dmlram.sources.tasks.CAMERAS, checked by DataParams); None: its first
+    camera: str  # one of the scene's (dmlram.core.cameras; DataParams checks it)
 
 
 class RldsData(_Strict):
@@ -110,8 +111,6 @@ class DataParams(BaseModel):
 
     @model_validator(mode="after")
     def _check(self):
-        from dmlram.sources.tasks import camera_of  # no pybullet: the scenes' facts as data
-
         for name, cfg in self.entries.items():
             if isinstance(cfg, SimData):
                 try:

@@ -7,7 +7,7 @@ reference policy of the rollouts).
   from a fixed camera, like the Kuka/QT-Opt data.
 - `bridge`: a Franka Panda does tabletop pick-and-place; object colour, size and pose, the
   place target and the camera pose vary per episode, like BridgeData's many scenes (the pose's
-  ranges: `data.<D>.camera`, `tasks.CAMERAS`). Two objects stand on the table, of different
+  ranges: `data.<D>.camera`, `dmlram.core.cameras`). Two objects stand on the table, of different
   colours and shapes (cube, cylinder), and the episode's instruction names the one to put on the
   disc ("grab the red block", "put the green cylinder on the disc", ...: `TEMPLATES`): the
   language scene, where only the instruction tells which. The Panda is
@@ -60,6 +60,7 @@ import numpy as np
 import pybullet as pb
 import pybullet_data
 
+from dmlram.core.cameras import CAMERAS, camera_of
 from dmlram.data.contract import Episode, encode_image
 from dmlram.sources.expert import ScriptedPolicy
 from dmlram.sources.lockstep import Rollout, run_lockstep
@@ -76,11 +77,9 @@ from dmlram.sources.robots import (
     panda_urdf,
 )
 from dmlram.sources.tasks import (
-    CAMERAS,
     COLOURS,
     KUKA_INSTRUCTION,
     _two_objects,
-    camera_of,
     instruction_text,
     named_first,
     two_spots,
@@ -91,7 +90,7 @@ class Scene:
     """One PyBullet world; `run_episode` resets it and plays one scripted episode."""
 
     def __init__(self, scene: str, image_size: int, max_steps: int, action_noise: float, camera: str | None = None):
-        """`camera`: one of the scene's (`tasks.CAMERAS`), None for its first."""
+        """`camera`: one of the scene's (`dmlram.core.cameras.CAMERAS`), None for its first."""
         self.scene = scene
         self.camera_range = CAMERAS[scene][camera_of(scene, camera)]
         self.robot = KUKA if scene == "kuka" else PANDA

@@ -6,10 +6,11 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
+from dmlram.core.cameras import camera_of
 from dmlram.data.contract import Episode
 from dmlram.sources.robots import ACTION_NAMES, CONTROL_HZ, KUKA, PANDA, state_names
 from dmlram.sources.scene import Scene
-from dmlram.sources.tasks import camera_of, episode_rng, source_id
+from dmlram.sources.tasks import episode_rng, source_id
 
 
 def sim_meta(name: str, cfg) -> dict:

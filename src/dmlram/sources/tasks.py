@@ -4,44 +4,7 @@ is seeded and named. No pybullet: embed_language reads the vocabulary from here.
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
-
-
-# Each scene's cameras: the per-episode distribution of the camera's pose, drawn after the objects
-# and the place target (the same draws whichever camera, so a layout does not depend on it). kuka:
-# one fixed camera, like the Kuka/QT-Opt data. bridge: `moving`, BridgeData's many viewpoints (the
-# default); `close`, the same kinds of variation over smaller ranges, nearer and higher, so that
-# each 5 cm object covers about twice the pixels and the table's depth is less foreshortened
-# (bench/results/camera-probe-amd-epyc.json: what the spatial head then locates).
-@dataclasses.dataclass(frozen=True)
-class CameraRange:
-    """Looking at (centre_x +- jitter, +- jitter) on the table from `distance` m, yaw 90 +- `yaw`
-    degrees (90: from the far side of the table, facing the arm), pitch in `pitch` degrees."""
-
-    centre_x: float
-    jitter: float
-    distance: tuple[float, float]
-    yaw: float
-    pitch: tuple[float, float]
-
-
-FIXED = "fixed"
-CAMERAS = {"kuka": {FIXED: None},
-           "bridge": {"moving": CameraRange(0.45, 0.05, (0.9, 1.2), 30.0, (-60.0, -35.0)),
-                      "close": CameraRange(0.48, 0.03, (0.6, 0.75), 20.0, (-75.0, -55.0))}}
-
-
-def camera_of(scene: str, camera: str | None) -> str:
-    """The camera's name (None: the scene's first, its default); an unknown one is one clear error."""
-    cameras = CAMERAS[scene]
-    if camera is None:
-        return next(iter(cameras))
-    if camera not in cameras:
-        raise ValueError(f"camera={camera!r}: the {scene} scene has no such camera; it has {', '.join(cameras)}")
-    return camera
-
 
 # The bridge scene's language: two objects per episode, of two different colours and shapes, and
 # an instruction naming the one to take, from paraphrase templates, so that neither the frames

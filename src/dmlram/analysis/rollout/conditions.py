@@ -41,7 +41,8 @@ def fresh_conditions(cfg, n: int) -> list[InitialCondition]:
 def held_out_episodes(raw_dir, windows_dir, cfg) -> list[InitialCondition]:
     """The held-out test episodes of the windows in `windows_dir`, mapped through `raw_dir`'s
     meta.json `source_id` to the sim episode index that seeded them; checks that the data were
-    fetched with `cfg`'s scene and seed."""
+    fetched with `cfg`'s scene, seed, frame size and camera."""
+    from dmlram.core.cameras import camera_of
     from dmlram.data.windows import read_window_columns
     from dmlram.sources.tasks import parse_source_id
 
@@ -56,6 +57,10 @@ def held_out_episodes(raw_dir, windows_dir, cfg) -> list[InitialCondition]:
         raise ContractError(f"{meta_path}: not a sim dataset")
     if list(meta.get("image_shape", []))[:1] != [cfg.image_size]:
         raise ContractError(f"{meta_path}: images are {meta.get('image_shape')}, params say {cfg.image_size} px; "
+                            "run `dvc repro`")
+    camera = camera_of(cfg.scene, cfg.camera)
+    if meta.get("camera") != camera:  # the closed loop would see the scene from another camera than the models
+        raise ContractError(f"{meta_path}: frames from camera {meta.get('camera')!r}, params say {camera!r}; "
                             "run `dvc repro`")
     info = {int(e["episode"]): e for e in meta["episode_info"]}
     out = []
