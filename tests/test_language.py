@@ -103,7 +103,7 @@ def test_embed_language_embeds_each_instruction_once_or_says_why_not(tiny_steps,
 
     params = tiny_params()
     params["datasets"] = ["tiny", "kuka"]
-    params["data"]["kuka"] = {**params["data"]["tiny"], "scene": "kuka", "episodes": 2, "max_steps": 4}
+    params["data"]["kuka"] = {**params["data"]["tiny"], "scene": "kuka", "episodes": 2, "max_steps": 4, "camera": "fixed"}
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     shutil.copytree(tiny_steps[0], tmp_path / "data/raw/tiny")
     kuka = open_source("kuka", validate_params(params).dataset("kuka"))
