@@ -27,7 +27,7 @@ data:
     image_size: 128
     action_noise: 0.1
     seed: 0
-    camera: moving              # moving (BridgeData's many viewpoints) | close: nearer, higher, less varied (src/dmlram/core/cameras.py)
+    camera: moving              # moving (BridgeData's many viewpoints) | close: nearer, higher, less varied | wrist: on the hand (src/dmlram/core/cameras.py)
   bridge:                       # Open X-Embodiment bridge 0.1.0 (not run by default)
     source: rlds
     path: gs://gresearch/robotics/bridge/0.1.0

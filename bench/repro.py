@@ -85,7 +85,8 @@ def startup(project: Path, repeats: int = 3) -> dict:
 OUTPUTS = ("dvc.lock", "metrics", "plots", "dvclive")  # what a revision commits of its outputs
 
 
-def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None, after: list[str] = ()) -> dict:
+def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None, after: list[str] = (),
+               keep_project: Path | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="dmlram-bench-") as tmp:
         clone = Path(tmp) / "project"
         subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
@@ -113,6 +114,10 @@ def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None, a
             commit = "git add -A && git commit -qm 'cold run'"
             subprocess.run(commit, shell=True, cwd=clone, env=env(clone, home), check=True, capture_output=True)
             result["after"] = [timed(command, clone, env(clone, home)) for command in after]
+        if keep_project is not None:  # the run's project, its data included, to study after the run
+            import shutil
+
+            shutil.move(str(clone), str(keep_project))
         return result
 
 
@@ -149,6 +154,7 @@ def main() -> None:
     parser.add_argument("--project", type=Path, default=ROOT)
     parser.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "repro.json")
     parser.add_argument("--outputs", type=Path, help="copy the run's dvc.lock, metrics/, plots/ and dvclive/ here")
+    parser.add_argument("--keep-project", type=Path, help="move the run's project (its data too) here when it is done")
     parser.add_argument("--after", action="append", default=[], metavar="CMD",
                         help="then, with the results committed, time this command (repeatable), e.g. "
                              "'dvc exp run -S image.backbone=vit'")
@@ -162,7 +168,7 @@ def main() -> None:
         for stage, seconds in result["startup_s"].items():
             print(f"  {stage:16s} {seconds:9.2f}s")
     else:
-        result.update(cold_repro(args.rev, args.keep_home, args.outputs, args.after))
+        result.update(cold_repro(args.rev, args.keep_home, args.outputs, args.after, args.keep_project))
         total = sum(t.get("total_s", 0) for t in result["stages"].values())
         result["stages_sum_s"] = round(total, 1)
         print(f"cold dvc repro: {result['wall_s']} s wall, {total:.1f} s inside the stages ({result['command']}, "

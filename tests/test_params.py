@@ -68,9 +68,9 @@ def test_unknown_source():
 
 
 def test_a_camera_the_scene_lacks_is_refused_with_the_ones_it_has():
-    text = message(**{"data.tiny.camera": "wrist"})
-    assert "data.tiny.camera=wrist: the bridge scene has no such camera; it has moving, close" in text
-    assert "it has fixed" in message(**{"data.tiny.scene": "kuka", "data.tiny.camera": "moving"})
+    text = message(**{"data.tiny.camera": "overhead"})
+    assert "data.tiny.camera=overhead: the bridge scene has no such camera; it has moving, close, wrist" in text
+    assert "it has fixed" in message(**{"data.tiny.scene": "kuka", "data.tiny.camera": "wrist"})
 
 
 def test_unknown_on_bad_episode():

@@ -175,6 +175,45 @@ def test_the_close_camera_shows_the_same_layouts_nearer_and_the_expert_still_suc
         close.close()
 
 
+def test_the_wrist_camera_rides_on_the_hand_and_changes_nothing_else():
+    """data.<D>.camera=wrist makes the moving camera's draws: an episode's layout, states and the
+    scripted policy's actions are the moving camera's, bit for bit, and the expert still lifts
+    the named object. Its frames show both objects larger and follow the hand: after the arm has
+    moved, an object stands elsewhere in the wrist's frame and where it stood in the moving one's."""
+    import pybullet as pb
+
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import episode_rng
+
+    def centroids(scene, view, proj):
+        seg = np.reshape(scene.client.getCameraImage(64, 64, view, proj, renderer=pb.ER_TINY_RENDERER)[4], (64, 64))
+        return [np.argwhere(seg == b).mean(axis=0) if (seg == b).any() else None for b in scene.objects]
+
+    moving, wrist = Scene("bridge", 32, 45, 0.1, "moving"), Scene("bridge", 32, 45, 0.1, "wrist")
+    try:
+        for index in range(3):
+            a, b = moving.run_episode(episode_rng(0, index)), wrist.run_episode(episode_rng(0, index))
+            assert np.array_equal(a.action, b.action) and np.array_equal(a.state, b.state)
+            assert b.info["success"], index
+            assert not np.array_equal(a.images[0], b.images[0])
+        seen = []
+        for scene in (moving, wrist):
+            scene.start_episode(episode_rng(0, 0))
+            view = scene._wrist_view() if scene is wrist else (scene.view, scene.proj)
+            seg = np.reshape(scene.client.getCameraImage(64, 64, *view, renderer=pb.ER_TINY_RENDERER)[4], (64, 64))
+            seen.append([int((seg == o).sum()) for o in scene.objects])
+            before = centroids(scene, *view)
+            for _ in range(4):
+                scene.apply_action(np.array([0.02, 0.02, 0, 0, 0, 0, 1.0]))
+            after = centroids(scene, *(scene._wrist_view() if scene is wrist else (scene.view, scene.proj)))
+            moved = max(float(np.linalg.norm(p - q)) for p, q in zip(before, after))
+            assert (moved > 3) if scene is wrist else (moved < 0.5), (scene.camera_range, moved)
+        assert min(seen[1]) > 2 * max(seen[0]), seen
+    finally:
+        moving.close()
+        wrist.close()
+
+
 def test_the_named_object_is_drawn_from_the_same_spots_as_the_other():
     """Both objects' spots come from one distribution and a coin names one: over many layouts the
     named object is nearer the gripper about half the time (before, the named one's narrower box

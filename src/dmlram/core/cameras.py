@@ -6,7 +6,11 @@ an episode's layout does not depend on it. kuka: one fixed camera, like the Kuka
 bridge: `moving`, BridgeData's many viewpoints (the default); `close`, the same kinds of variation
 over smaller ranges, nearer and higher, so that each 5 cm object covers about twice the pixels and
 the table's depth is less foreshortened (bench/results/camera-probe-amd-epyc.json: what the
-spatial head then locates)."""
+spatial head then locates); `wrist`, a camera on the hand looking down past the fingers
+(eye-in-hand, as robomimic's and many real arms' wrist cameras), so that where an object is in
+the frame is where it is from the gripper, whatever the episode. A wrist camera makes the draws the
+`moving` one does and leaves them unused: the layout, the scripted policy's noise and so every
+episode's actions are the same whichever camera."""
 
 from __future__ import annotations
 
@@ -25,10 +29,22 @@ class CameraRange:
     pitch: tuple[float, float]
 
 
-FIXED = "fixed"
-CAMERAS = {"kuka": {FIXED: None},
-           "bridge": {"moving": CameraRange(0.45, 0.05, (0.9, 1.2), 30.0, (-60.0, -35.0)),
-                      "close": CameraRange(0.48, 0.03, (0.6, 0.75), 20.0, (-75.0, -55.0))}}
+@dataclasses.dataclass(frozen=True)
+class WristCamera:
+    """On the hand: `back` m behind and `up` m above the gripper's tool point in the hand's own
+    frame, looking along the gripper's axis (down when the gripper is level), `fov` degrees; the
+    image's top is the hand's x axis, so the frame turns with the gripper's yaw."""
+
+    back: float
+    up: float
+    fov: float
+
+
+MOVING = CameraRange(0.45, 0.05, (0.9, 1.2), 30.0, (-60.0, -35.0))
+CAMERAS = {"kuka": {"fixed": None},
+           "bridge": {"moving": MOVING,
+                      "close": CameraRange(0.48, 0.03, (0.6, 0.75), 20.0, (-75.0, -55.0)),
+                      "wrist": WristCamera(0.05, 0.08, 70.0)}}
 
 
 def camera_of(scene: str, camera: str | None) -> str:

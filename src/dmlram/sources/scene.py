@@ -7,7 +7,7 @@ reference policy of the rollouts).
   from a fixed camera, like the Kuka/QT-Opt data.
 - `bridge`: a Franka Panda does tabletop pick-and-place; object colour, size and pose, the
   place target and the camera pose vary per episode, like BridgeData's many scenes (the pose's
-  ranges: `data.<D>.camera`, `dmlram.core.cameras`). Two objects stand on the table, of different
+  ranges, or a camera on the hand instead: `data.<D>.camera`, `dmlram.core.cameras`). Two objects stand on the table, of different
   colours and shapes (cube, cylinder), and the episode's instruction names the one to put on the
   disc ("grab the red block", "put the green cylinder on the disc", ...: `TEMPLATES`): the
   language scene, where only the instruction tells which. The Panda is
@@ -60,7 +60,7 @@ import numpy as np
 import pybullet as pb
 import pybullet_data
 
-from dmlram.core.cameras import CAMERAS, camera_of
+from dmlram.core.cameras import CAMERAS, MOVING, CameraRange, WristCamera, camera_of
 from dmlram.data.contract import Episode, encode_image
 from dmlram.sources.expert import ScriptedPolicy
 from dmlram.sources.lockstep import Rollout, run_lockstep
@@ -92,7 +92,7 @@ class Scene:
     def __init__(self, scene: str, image_size: int, max_steps: int, action_noise: float, camera: str | None = None):
         """`camera`: one of the scene's (`dmlram.core.cameras.CAMERAS`), None for its first."""
         self.scene = scene
-        self.camera_range = CAMERAS[scene][camera_of(scene, camera)]
+        self.camera_range = CAMERAS[scene][camera_of(scene, camera)]  # CameraRange, WristCamera or None (fixed)
         self.robot = KUKA if scene == "kuka" else PANDA
         self.image_size = image_size
         self.max_steps = max_steps
@@ -155,7 +155,8 @@ class Scene:
             marker = c.createVisualShape(pb.GEOM_CYLINDER, radius=0.05, length=0.002,
                                          rgbaColor=[*rng.uniform(0.1, 1.0, 3), 1.0])
             c.createMultiBody(0, baseVisualShapeIndex=marker, basePosition=[target[0], target[1], self.surface_z + 0.001])
-            cam = self.camera_range
+            # the wrist camera draws the moving camera's pose and leaves it unused (core.cameras)
+            cam = self.camera_range if isinstance(self.camera_range, CameraRange) else MOVING
             self.camera = dict(
                 target=[cam.centre_x + rng.uniform(-cam.jitter, cam.jitter), rng.uniform(-cam.jitter, cam.jitter),
                         self.surface_z],
@@ -257,9 +258,19 @@ class Scene:
     def render(self) -> np.ndarray:
         """The camera's HxWx3 uint8 frame now (rendering does not touch the physics)."""
         w = h = self.image_size
-        rgba = self.client.getCameraImage(w, h, self.view, self.proj, renderer=pb.ER_TINY_RENDERER,
+        view, proj = self._wrist_view() if isinstance(self.camera_range, WristCamera) else (self.view, self.proj)
+        rgba = self.client.getCameraImage(w, h, view, proj, renderer=pb.ER_TINY_RENDERER,
                                           flags=pb.ER_NO_SEGMENTATION_MASK)[2]
         return np.reshape(rgba, (h, w, 4))[:, :, :3]
+
+    def _wrist_view(self) -> tuple[list, list]:
+        """The wrist camera's view and projection where the hand is now (`WristCamera`)."""
+        cam, c = self.camera_range, self.client
+        pos, orn = c.getLinkState(self.arm, self.robot.ee_link, computeForwardKinematics=True)[4:6]
+        rot = np.reshape(c.getMatrixFromQuaternion(orn), (3, 3))
+        eye = np.array(pos) + rot @ np.array([-cam.back, 0.0, self.robot.tcp_drop - cam.up])
+        view = c.computeViewMatrix(eye.tolist(), (eye + rot[:, 2]).tolist(), rot[:, 0].tolist())
+        return view, c.computeProjectionMatrixFOV(cam.fov, 1.0, 0.02, 3.0)
 
     def _image(self) -> bytes:
         return encode_image(self.render())
