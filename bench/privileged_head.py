@@ -1,0 +1,83 @@
+"""Is the privileged control's ceiling the head's? The privileged control (the headline's forest
+given the scene's task features, `dmlram.models.privileged`) refitted with other regressors on the
+same rows (the demonstrations' train rows as train_privileged fits them), each rolled out from the
+`rollout.fresh_conditions` fresh conditions, before and after `dagger.rounds` DAgger rounds at
+`dagger.beta` (the rounds as dagger@D runs them, each refit with that regressor). The forest's
+count at 0 rounds is rollout@D's `privileged` (the same fit).
+
+    cd <a project after `dvc repro`> && PYTHONPATH=src python <this repo>/bench/privileged_head.py \\
+        [--datasets sim_bridge sim_kuka] [--heads rf mlp] [--rounds 3] [--json PATH]
+
+Heads: `rf` the forest of `state.rf`; `mlp` scikit-learn's MLPRegressor (two hidden layers of 256,
+ReLU, Adam, early stopping on a 10% split) on standardised inputs. Numbers depend on the CPU only
+through time (named in the output).
+"""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from repro import cpu_name, report  # noqa: E402
+
+
+def make_head(name: str, params):
+    from sklearn.neural_network import MLPRegressor
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    from dmlram.models.state import make_regressor
+
+    if name == "rf":
+        return make_regressor("rf", params.state, params.seed)
+    if name == "mlp":
+        return make_pipeline(StandardScaler(), MLPRegressor(hidden_layer_sizes=(256, 256), early_stopping=True, max_iter=500,
+                                                            random_state=params.seed))
+    raise SystemExit(f"--heads: {name} is not one of rf, mlp")
+
+
+def curve(d: str, params, head: str, rounds: int) -> list[int]:
+    from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
+    from dmlram.analysis.rollout.conditions import fresh_conditions
+    from dmlram.analysis.rollout.dagger import dagger_rounds, privileged_learner, visit
+
+    cfg = params.dataset(d)
+    learner = privileged_learner(d, params)
+    learner.fit = lambda x, y: make_head(head, params).fit(x, y)
+    learner.refit()  # on the demonstrations' rows alone: the stage's fit, with this head
+    fresh = fresh_conditions(cfg, params.rollout.fresh_conditions)
+    out = []
+
+    def evaluate(k: int, learner) -> None:
+        _, rollouts = visit(cfg, fresh, learner.policy(), EPISODES_TOGETHER)
+        out.append(int(sum(r.success for r in rollouts)))
+        print(f"{d} privileged {head} after {k} rounds: {out[-1]} of {len(fresh)}", flush=True)
+
+    evaluate(0, learner)
+    dagger_rounds(cfg, learner, rounds=rounds, conditions=params.dagger.conditions, beta=params.dagger.beta,
+                  chunk=EPISODES_TOGETHER, after_round=evaluate)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--datasets", nargs="+", default=["sim_bridge", "sim_kuka"])
+    ap.add_argument("--heads", nargs="+", default=["rf", "mlp"])
+    ap.add_argument("--rounds", type=int, default=None, help="DAgger rounds (default: dagger.rounds)")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    from dmlram.core.params import load_params
+
+    params = load_params()
+    rounds = params.dagger.rounds if args.rounds is None else args.rounds
+    start = time.perf_counter()
+    result = {"cpu": cpu_name(), "command": "PYTHONPATH=src python bench/privileged_head.py " + " ".join(sys.argv[1:]),
+              "fresh_conditions": params.rollout.fresh_conditions, "dagger": {"rounds": rounds, "beta": params.dagger.beta,
+                                                                             "conditions": params.dagger.conditions},
+              "successes_after_k_rounds": {h: {d: curve(d, params, h, rounds) for d in args.datasets} for h in args.heads}}
+    report(result, start, args.json)
+
+
+if __name__ == "__main__":
+    main()
