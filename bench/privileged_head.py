@@ -2,15 +2,17 @@
 given the scene's task features, `dmlram.models.privileged`) refitted with other regressors on the
 same rows (the demonstrations' train rows as train_privileged fits them), each rolled out from the
 `rollout.fresh_conditions` fresh conditions, before and after `dagger.rounds` DAgger rounds at
-`dagger.beta` (the rounds as dagger@D runs them, each refit with that regressor). The forest's
-count at 0 rounds is rollout@D's `privileged` (the same fit).
+`dagger.beta` (the rounds as dagger@D runs them, each refit with that regressor). With
+`state.regressor: rf` (the default) the forest's counts at 0 and `dagger.rounds` rounds are
+rollout@D's `privileged` and `privileged_dagger` (the same fits).
 
     cd <a project after `dvc repro`> && PYTHONPATH=src python <this repo>/bench/privileged_head.py \\
         [--datasets sim_bridge sim_kuka] [--heads rf mlp] [--rounds 3] [--json PATH]
 
 Heads: `rf` the forest of `state.rf`; `mlp` scikit-learn's MLPRegressor (two hidden layers of 256,
-ReLU, Adam, early stopping on a 10% split) on standardised inputs. Numbers depend on the CPU only
-through time (named in the output).
+ReLU, Adam, early stopping on a 10% split) on standardised inputs. The forest's numbers depend on
+the CPU only through time (named in the output); the MLP's fit goes through the CPU's BLAS, whose
+last bits can differ from one instruction set to another.
 """
 
 import argparse

@@ -159,6 +159,8 @@ def main() -> None:
                         help="then, with the results committed, time this command (repeatable), e.g. "
                              "'dvc exp run -S image.backbone=vit'")
     args = parser.parse_args()
+    if args.keep_project is not None and args.keep_project.exists():
+        raise SystemExit(f"--keep-project {args.keep_project}: it exists; name a new folder for the run's project")
     commit = subprocess.run(["git", "rev-parse", args.rev], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     result = {"cpu": cpu_name(), "rev": args.rev, "commit": commit or None}  # the commit, not a name that moves
     print(f"CPU: {result['cpu']}")

@@ -185,28 +185,28 @@ def test_the_wrist_camera_rides_on_the_hand_and_changes_nothing_else():
     from dmlram.sources.scene import Scene
     from dmlram.sources.tasks import episode_rng
 
-    def centroids(scene, view, proj):
-        seg = np.reshape(scene.client.getCameraImage(64, 64, view, proj, renderer=pb.ER_TINY_RENDERER)[4], (64, 64))
-        return [np.argwhere(seg == b).mean(axis=0) if (seg == b).any() else None for b in scene.objects]
+    def segmented(scene):
+        """Each object's pixel count and centroid in the scene's camera now (pybullet's segmentation)."""
+        seg = np.reshape(scene.client.getCameraImage(64, 64, *scene.view_proj(), renderer=pb.ER_TINY_RENDERER)[4], (64, 64))
+        assert all((seg == b).any() for b in scene.objects), "an object is out of the frame"
+        return [int((seg == b).sum()) for b in scene.objects], [np.argwhere(seg == b).mean(axis=0) for b in scene.objects]
 
     moving, wrist = Scene("bridge", 32, 45, 0.1, "moving"), Scene("bridge", 32, 45, 0.1, "wrist")
     try:
         for index in range(3):
             a, b = moving.run_episode(episode_rng(0, index)), wrist.run_episode(episode_rng(0, index))
             assert np.array_equal(a.action, b.action) and np.array_equal(a.state, b.state)
+            assert a.info["task"] == b.info["task"] and a.instruction == b.instruction
             assert b.info["success"], index
             assert not np.array_equal(a.images[0], b.images[0])
         seen = []
         for scene in (moving, wrist):
             scene.start_episode(episode_rng(0, 0))
-            view = scene._wrist_view() if scene is wrist else (scene.view, scene.proj)
-            seg = np.reshape(scene.client.getCameraImage(64, 64, *view, renderer=pb.ER_TINY_RENDERER)[4], (64, 64))
-            seen.append([int((seg == o).sum()) for o in scene.objects])
-            before = centroids(scene, *view)
+            pixels, before = segmented(scene)
+            seen.append(pixels)
             for _ in range(4):
                 scene.apply_action(np.array([0.02, 0.02, 0, 0, 0, 0, 1.0]))
-            after = centroids(scene, *(scene._wrist_view() if scene is wrist else (scene.view, scene.proj)))
-            moved = max(float(np.linalg.norm(p - q)) for p, q in zip(before, after))
+            moved = max(float(np.linalg.norm(p - q)) for p, q in zip(before, segmented(scene)[1]))
             assert (moved > 3) if scene is wrist else (moved < 0.5), (scene.camera_range, moved)
         assert min(seen[1]) > 2 * max(seen[0]), seen
     finally:

@@ -1,7 +1,8 @@
-"""The sim scenes' cameras as data (`data.<D>.camera`): the per-episode distribution of each
-camera's pose, which dmlram.sources.scene draws and params checks (no pybullet here).
+"""The sim scenes' cameras as data (`data.<D>.camera`), which dmlram.sources.scene places and
+params checks (no pybullet here): a pose range (`CameraRange`, the per-episode distribution of a
+camera's pose), a camera on the hand (`WristCamera`), or None (the scene's fixed camera).
 
-Each is drawn after the objects and the place target, with the same draws whichever camera, so
+A pose is drawn after the objects and the place target, with the same draws whichever camera, so
 an episode's layout does not depend on it. kuka: one fixed camera, like the Kuka/QT-Opt data.
 bridge: `moving`, BridgeData's many viewpoints (the default); `close`, the same kinds of variation
 over smaller ranges, nearer and higher, so that each 5 cm object covers about twice the pixels and

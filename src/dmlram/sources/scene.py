@@ -258,13 +258,15 @@ class Scene:
     def render(self) -> np.ndarray:
         """The camera's HxWx3 uint8 frame now (rendering does not touch the physics)."""
         w = h = self.image_size
-        view, proj = self._wrist_view() if isinstance(self.camera_range, WristCamera) else (self.view, self.proj)
-        rgba = self.client.getCameraImage(w, h, view, proj, renderer=pb.ER_TINY_RENDERER,
+        rgba = self.client.getCameraImage(w, h, *self.view_proj(), renderer=pb.ER_TINY_RENDERER,
                                           flags=pb.ER_NO_SEGMENTATION_MASK)[2]
         return np.reshape(rgba, (h, w, 4))[:, :, :3]
 
-    def _wrist_view(self) -> tuple[list, list]:
-        """The wrist camera's view and projection where the hand is now (`WristCamera`)."""
+    def view_proj(self) -> tuple[list, list]:
+        """The camera's view and projection matrices now: a wrist camera's where the hand is (its
+        `view` and `proj`, set when the world is built, are the unused moving camera's)."""
+        if not isinstance(self.camera_range, WristCamera):
+            return self.view, self.proj
         cam, c = self.camera_range, self.client
         pos, orn = c.getLinkState(self.arm, self.robot.ee_link, computeForwardKinematics=True)[4:6]
         rot = np.reshape(c.getMatrixFromQuaternion(orn), (3, 3))
