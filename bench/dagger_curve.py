@@ -29,23 +29,28 @@ from repro import cpu_name, report  # noqa: E402
 def curve(d: str, params, learner_kind: str, rounds: int, beta: float) -> list[int]:
     import torch
 
-    from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
-    from dmlram.analysis.rollout.conditions import fresh_conditions
-    from dmlram.analysis.rollout.dagger import dagger_rounds, privileged_learner, spatial_learner, visit
+    from dmlram.analysis.rollout.dagger import privileged_learner, spatial_learner
 
     torch.set_num_threads(1)  # as the stages
+    learner = privileged_learner(d, params) if learner_kind == "privileged" else spatial_learner(d, params)
+    return successes_by_round(d, params, learner, rounds, beta, f"{learner_kind} beta {beta}")
+
+
+def successes_by_round(d: str, params, learner, rounds: int, beta: float, label: str) -> list[int]:
+    """`learner`'s successes from the fresh conditions before and after each of `rounds` DAgger
+    rounds at `beta` (`dagger.conditions` conditions a round, as the stages run them)."""
+    from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
+    from dmlram.analysis.rollout.conditions import fresh_conditions
+    from dmlram.analysis.rollout.dagger import dagger_rounds, visit
+
     cfg = params.dataset(d)
-    if learner_kind == "privileged":
-        learner = privileged_learner(d, params)
-    else:
-        learner = spatial_learner(d, params)
     fresh = fresh_conditions(cfg, params.rollout.fresh_conditions)
     out = []
 
     def evaluate(k: int, learner) -> None:
         _, rollouts = visit(cfg, fresh, learner.policy(), EPISODES_TOGETHER)
         out.append(int(sum(r.success for r in rollouts)))
-        print(f"{d} {learner_kind} beta {beta} after {k} rounds: {out[-1]} of {len(fresh)}", flush=True)
+        print(f"{d} {label} after {k} rounds: {out[-1]} of {len(fresh)}", flush=True)
 
     evaluate(0, learner)
     dagger_rounds(cfg, learner, rounds=rounds, conditions=params.dagger.conditions, beta=beta, chunk=EPISODES_TOGETHER,

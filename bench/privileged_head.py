@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from dagger_curve import successes_by_round  # noqa: E402
 from repro import cpu_name, report  # noqa: E402
 
 
@@ -40,26 +41,12 @@ def make_head(name: str, params):
 
 
 def curve(d: str, params, head: str, rounds: int) -> list[int]:
-    from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
-    from dmlram.analysis.rollout.conditions import fresh_conditions
-    from dmlram.analysis.rollout.dagger import dagger_rounds, privileged_learner, visit
+    from dmlram.analysis.rollout.dagger import privileged_learner
 
-    cfg = params.dataset(d)
     learner = privileged_learner(d, params)
     learner.fit = lambda x, y: make_head(head, params).fit(x, y)
     learner.refit()  # on the demonstrations' rows alone: the stage's fit, with this head
-    fresh = fresh_conditions(cfg, params.rollout.fresh_conditions)
-    out = []
-
-    def evaluate(k: int, learner) -> None:
-        _, rollouts = visit(cfg, fresh, learner.policy(), EPISODES_TOGETHER)
-        out.append(int(sum(r.success for r in rollouts)))
-        print(f"{d} privileged {head} after {k} rounds: {out[-1]} of {len(fresh)}", flush=True)
-
-    evaluate(0, learner)
-    dagger_rounds(cfg, learner, rounds=rounds, conditions=params.dagger.conditions, beta=params.dagger.beta,
-                  chunk=EPISODES_TOGETHER, after_round=evaluate)
-    return out
+    return successes_by_round(d, params, learner, rounds, params.dagger.beta, f"privileged {head}")
 
 
 def main() -> None:
