@@ -3,6 +3,7 @@ replay check and McNemar's exact test on paired initial conditions."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -103,6 +104,8 @@ def design(conditions: int) -> dict:
             "conditions_for_80pct_power": conditions_for_power(first, DESIGN_AGAINST)}
 
 
+# cached: every comparison of a stage asks for the same design, and each answer takes ~0.2 s of scipy calls
+@functools.cache
 def mcnemar_power(p_first: float, p_second: float, n: int, alpha: float = 0.05) -> float:
     """The exact power of McNemar's exact test (two-sided, level `alpha`) with `n` paired
     conditions, when a condition is discordant in the first policy's favour with probability
@@ -126,6 +129,7 @@ def mcnemar_power(p_first: float, p_second: float, n: int, alpha: float = 0.05) 
     return float(power)
 
 
+@functools.cache
 def conditions_for_power(p_first: float, p_second: float, target: float = 0.8, most: int = 2000) -> int | None:
     """The fewest paired conditions at which `mcnemar_power` reaches `target` (None: not within
     `most`), by doubling then bisection (power grows with n, up to the test's discreteness)."""
