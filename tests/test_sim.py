@@ -234,6 +234,21 @@ def test_the_named_object_is_drawn_from_the_same_spots_as_the_other():
     assert 0.3 < np.mean(nearer) < 0.7 and 0.3 < np.mean(centre) < 0.7, (np.mean(nearer), np.mean(centre))
 
 
+def test_a_first_spot_in_the_middle_of_its_half_still_finds_a_second():
+    """Seed 42142 draws a first spot that leaves few valid second spots: 100 tries found none
+    (a fetch of many episodes stopped there). The two spots follow the layout's rules, and a
+    seed that found its spot before draws the same spots."""
+    from dmlram.sources.tasks import MIN_APART_M, OBJECT_BOX, two_spots
+
+    first, other = two_spots(np.random.default_rng(42142))
+    assert np.linalg.norm(other - first) >= MIN_APART_M and np.sign(other[1]) == np.sign(first[1])
+    for spot in (first, other):
+        assert np.all(spot - [0.5, 0.0] >= OBJECT_BOX[0]) and np.all(spot - [0.5, 0.0] <= OBJECT_BOX[1])
+    rng = np.random.default_rng(0)
+    expected = np.array([0.5, 0.0]) + rng.uniform(*OBJECT_BOX)
+    assert np.array_equal(two_spots(np.random.default_rng(0))[0], expected)
+
+
 def test_the_instruction_swap_is_the_same_world_with_the_other_object_named():
     """swap=True: every body where it was, the instruction naming the other object, and the
     scripted policy lifting that one; the task features follow the named object."""

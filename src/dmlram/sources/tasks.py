@@ -29,17 +29,23 @@ def _two_objects(rng: np.random.Generator) -> tuple[tuple[str, str], tuple[str, 
 OBJECT_BOX = ((-0.10, -0.20), (0.10, 0.20))  # both objects' spots: the table's centre (0.5, 0) plus this box (m)
 
 
+SPOT_TRIES = 10_000
+
+
 def two_spots(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Two spots on the same half of the table, MIN_APART_M or more apart, both from one
     distribution: which object is named is drawn afterwards (`named_first`), so that nothing
     about where an object stands (nearer the centre, the arm or the camera) tells which is named."""
     lo, hi = OBJECT_BOX
     first = np.array([0.5, 0.0]) + rng.uniform(lo, hi)
-    for _ in range(100):
+    # a first spot near the middle of its half leaves ~6% of the draws valid: 100 tries failed
+    # once in ~30,000 layouts (a fetch of many episodes stopped), 10,000 do not. A layout that
+    # found its spot within 100 tries draws the same numbers as before.
+    for _ in range(SPOT_TRIES):
         other = np.array([0.5, 0.0]) + rng.uniform(lo, hi)
         if np.linalg.norm(other - first) >= MIN_APART_M and np.sign(other[1]) == np.sign(first[1]):
             return first, other
-    raise RuntimeError("no spot for the second object")  # does not happen: the half-table is 0.2 x 0.2 m
+    raise RuntimeError(f"no spot for the second object in {SPOT_TRIES} draws")
 
 
 def named_first(rng: np.random.Generator) -> bool:
