@@ -39,7 +39,7 @@ def two_spots(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = OBJECT_BOX
     first = np.array([0.5, 0.0]) + rng.uniform(lo, hi)
     # a first spot near the middle of its half leaves ~6% of the draws valid: 100 tries failed
-    # once in ~30,000 layouts (a fetch of many episodes stopped), 10,000 do not. A layout that
+    # once in ~30,000 layouts (a fetch of many episodes would stop), 10,000 do not. A layout that
     # found its spot within 100 tries draws the same numbers as before.
     for _ in range(SPOT_TRIES):
         other = np.array([0.5, 0.0]) + rng.uniform(lo, hi)
