@@ -15,8 +15,12 @@ task features, fitted on the demonstrations (and after `--rounds` DAgger rounds 
 features, as privileged_head runs them). In the closed loop, from the `rollout.fresh_conditions`
 fresh conditions, each episode's task features are the perception head's estimate from its
 first frame and instruction: frames in, actions out, no true pose read. Beside it, the same
-policy given the next episode's instruction (of the 5 stepped together: the blind control;
-McNemar's exact test on the paired conditions), and the controller given the true features.
+policy given the previous episode's instruction (of the 5 stepped together: the blind control;
+McNemar's exact test on the paired conditions; the borrowed instruction mostly names an object
+that is not in the scene), the instruction swap (the same initial states with the other object
+named: `successes` counts lifts of the object now named), and the controller given the true
+features. The perception errors are measured on the held-out layouts that also chose the best
+epoch, so they are slightly optimistic; the closed loop's conditions are fresh.
 
     cd <a project after `dvc repro`> && PYTHONPATH=src python <this repo>/bench/perceive_then_act.py \\
         [--dataset sim_bridge] [--camera wrist] [--layouts 3000] [--rounds 3] [--json PATH]
@@ -174,7 +178,7 @@ class PerceivedPolicy:
         self.visited = self.inner.visited
 
     def instruct(self, instructions: list[str]) -> None:
-        # blind: each episode given the next one's instruction (of the episodes stepped together)
+        # blind: each episode given the previous one's instruction (of the episodes stepped together)
         self.instructions = list(np.roll(instructions, 1)) if self.blind else list(instructions)
 
     def brief(self, task) -> None:
@@ -188,6 +192,29 @@ class PerceivedPolicy:
                 i = which[j]
                 self.inner.task[i], self.known[i] = e, True
         return self.inner(which, rgbs, states)
+
+
+def swapped(cfg, conditions, policy) -> list:
+    """`policy`'s rollouts from `conditions` with the other object named (`run_lockstep`'s swaps)."""
+    from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
+    from dmlram.core.parallel import parallel_map
+
+    def run(start: int):
+        from dmlram.sources.lockstep import run_lockstep
+        from dmlram.sources.scene import Scene
+        from dmlram.sources.tasks import episode_rng
+
+        mine = conditions[start:start + EPISODES_TOGETHER]
+        scenes = [Scene.of(cfg) for _ in mine]
+        try:
+            policy.reset(len(mine))
+            return run_lockstep(scenes, [episode_rng(c.seed, c.index) for c in mine], policy,
+                                images=policy.needs_images, swaps=[True] * len(mine))
+        finally:
+            for scene in scenes:
+                scene.close()
+
+    return [r for part in parallel_map(run, list(range(0, len(conditions), EPISODES_TOGETHER))) for r in part]
 
 
 def main() -> None:
@@ -241,6 +268,7 @@ def main() -> None:
         result.setdefault("closed_loop", {})[label] = {
             "true_task_features": int(sum(r.success for r in truth)), "perceived": int(sum(r.success for r in seen)),
             "perceived_blind": int(sum(r.success for r in blind)), "conditions": len(fresh),
+            "perceived_swapped": int(sum(r.success for r in swapped(cfg, fresh, PerceivedPolicy(learner.policy(), perception)))),
             "perceived_vs_blind": mcnemar([{"source_id": c.source_id, "success": r.success} for c, r in zip(fresh, seen)],
                                           [{"source_id": c.source_id, "success": r.success} for c, r in zip(fresh, blind)])}
         print(d, label, result["closed_loop"][label], flush=True)
