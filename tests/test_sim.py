@@ -236,8 +236,9 @@ def test_the_named_object_is_drawn_from_the_same_spots_as_the_other():
 
 def test_a_first_spot_in_the_middle_of_its_half_still_finds_a_second():
     """Seed 42142 draws a first spot that leaves few valid second spots: 100 tries found none
-    (a fetch of many episodes would stop there). The two spots follow the layout's rules, and a
-    seed that found its spot before draws the same spots."""
+    (a fetch of many episodes would stop there). The two spots follow the layout's rules, and the
+    first spot is still the generator's first draw (the committed raw parts' md5s check that every
+    recorded layout is unchanged)."""
     from dmlram.sources.tasks import MIN_APART_M, OBJECT_BOX, two_spots
 
     first, other = two_spots(np.random.default_rng(42142))
