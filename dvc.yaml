@@ -459,6 +459,38 @@ stages:
     outs:
       - data/dagger_spatial/${item.dataset}
 
+  perceive:
+    # perceive, then act: a FiLM head on the frozen spatial.backbone maps of rendered layouts' first
+    # frames, taught with the simulator's labels where the named object and the target are (sim
+    # only; perception.layouts: 0 writes only why not)
+    matrix:
+      dataset: ${datasets}
+    cmd: python stages/perceive.py ${item.dataset}
+    deps:
+      - stages/perceive.py
+      - src/dmlram/__init__.py
+      - src/dmlram/core
+      - src/dmlram/data
+      - src/dmlram/features
+      - src/dmlram/models
+      - src/dmlram/sources/__init__.py
+      - src/dmlram/sources/scene.py
+      - src/dmlram/sources/robots.py
+      - src/dmlram/sources/expert.py
+      - src/dmlram/sources/lockstep.py
+      - src/dmlram/sources/tasks.py
+      - src/dmlram/sources/layouts.py
+      - data/language/${item.dataset}
+    params:
+      - seed
+      - data.${item.dataset}
+      - perception
+      - spatial.backbone
+      - image.weights
+      - language.encoder
+    outs:
+      - data/perception/${item.dataset}
+
   rollout_baselines:
     # the policies that do not read the image backbone (scripted, mean action, the state model
     # alone): a headline backbone change leaves their inputs byte-identical, so DVC skips them
@@ -488,6 +520,9 @@ stages:
       - models/${item.dataset}/headline/state_model.skops
       - data/privileged/${item.dataset}
       - data/dagger/${item.dataset}
+      # perceive, then act (and the instructions' embeddings its head reads)
+      - data/perception/${item.dataset}
+      - data/language/${item.dataset}
     params:
       - data.${item.dataset}
       - rollout

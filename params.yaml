@@ -166,6 +166,19 @@ spatial:                        # the spatial variant of the image model (models
   patience: 15
   batch_size: 128
 
+perception:                     # perceive, then act (models/perception.py, perceive@D): where the named object and the target are,
+                                # from an episode's first frame and instruction; the privileged control acts on that estimate
+  layouts: 1000                 # rendered initial layouts it is taught on (sim labels), each with each object named on bridge; 0: off
+  camera:                       # per scene, the camera it reads (the same worlds whichever camera); a scene left out: the dataset's
+    bridge: wrist               # on the hand: each object covers many pixels (bench/results/perceive-then-act-amd-epyc.json)
+  keypoints: 32                 # the 1x1 convolution's channels, each read by the spatial softmax as an x, y
+  width: 64                     # the two 3x3 convolutions' channels (the second FiLM-ed by the instruction)
+  lr: 0.001
+  weight_decay: 0.0001
+  epochs: 30
+  patience: 8
+  batch_size: 128
+
 evaluate:
   bootstrap: 1000               # two-level resamples (test episodes, then seeds) for the 95% intervals
 

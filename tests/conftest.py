@@ -79,6 +79,7 @@ def tiny_params(**overrides) -> dict:
     p["rollout"]["fresh_conditions"] = 2
     # two: the expert's round, then a mixed one; the spatial variant's rounds too
     p["dagger"].update({"rounds": 2, "conditions": 2, "spatial": True})
+    p["perception"].update({"layouts": 6, "keypoints": 4, "width": 4, "epochs": 2, "patience": 2})
     for key, value in overrides.items():
         target = p
         *path, last = key.split(".")

@@ -355,7 +355,7 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
                         "state_only", "mean_action",
                         "spatial", "end_to_end", "headline_language", "headline_language_blind", "spatial_language",
                         "spatial_language_blind", "end_to_end_language", "spatial_language_dagger",
-                        "spatial_language_dagger_blind"}
+                        "spatial_language_dagger_blind", "perceived", "perceived_blind"}
     assert set(out["spatial_language"]["paired"]) == {"vs_spatial_language_blind", "vs_spatial"}
     # after its DAgger rounds, against its blind control and against itself before them
     assert set(out["spatial_language_dagger"]["paired"]) == {"vs_spatial_language_dagger_blind", "vs_spatial_language"}
@@ -363,12 +363,14 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     assert set(out["headline_language"]["paired"]) == {"vs_headline_language_blind"}  # and against its blind control
     assert set(out["privileged"]["paired"]) == {"vs_headline"}
     assert set(out["privileged_dagger"]["paired"]) == {"vs_privileged"}  # after the DAgger rounds minus before
+    # perceive, then act: against its blind control, the controller given the true poses, the headline
+    assert set(out["perceived"]["paired"]) == {"vs_perceived_blind", "vs_privileged_dagger", "vs_privileged", "vs_headline"}
     # the grounding evaluation: which object each rollout lifted, and how near the fingers came to each
     for name, block in out.items():
         assert sum(block["outcomes"].values()) == block["episodes"] and block["outcomes"]["named"] == block["successes"]
         assert all(len(r["closest_m"]) == 2 and len(r["other_lift_m"]) == 1 for r in block["per_episode"]), name
     swapped = result["fresh_swapped"]
-    assert set(swapped) == {"scripted", "privileged", "privileged_dagger", "headline_language", "spatial_language",
+    assert set(swapped) == {"scripted", "privileged", "privileged_dagger", "perceived", "headline_language", "spatial_language",
                             "end_to_end_language", "spatial_language_dagger"}
     assert all(block["swap"]["conditions"] == len(block["per_episode"]) for block in swapped.values())
     flipped = {r["source_id"]: r["instruction"] for r in swapped["scripted"]["per_episode"]}
@@ -404,12 +406,21 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     # headline backbone change leaves alone
     for stage, kinds in (("rollout_baselines@tiny", {"scripted", "learned"}), ("rollout@tiny", {"learned"})):
         timing = json.loads((repo / f"metrics/timing/{stage}.json").read_text())
-        assert all(set(seconds) == kinds for seconds in timing["rollout_s"].values()), stage
+        # the perceived policies' worlds, rendered from their own camera, are sets of their own
+        assert all(set(seconds) == ({"learned"} if key.endswith("_perceived") else kinds)
+                   for key, seconds in timing["rollout_s"].items()), stage
         assert timing["episodes"] == {"test_episodes": len(test_eps), "fresh_conditions": n_fresh,
                                       "fresh_swapped": n_fresh}, stage
     baselines = json.loads((repo / "data/rollouts/tiny/baselines.json").read_text())
     assert set(baselines["test_episodes"]) == {"scripted", "scripted_nearer", "corrective_expert", "mean_action",
-                                               "state_only", "privileged", "privileged_dagger"}
+                                               "state_only", "privileged", "privileged_dagger", "perceived",
+                                               "perceived_blind"}
+    # the perception head behind them: taught on the rendered layouts, both namings of each, read
+    # from the wrist camera (perception.camera for the bridge scene)
+    perception = json.loads((repo / "data/perception/tiny/perception.json").read_text())
+    assert perception["camera"] == "wrist" and perception["maps"]["backbone"] == "resnet"
+    assert perception["report"]["layouts"] == 6 and perception["report"]["rows"] == 12
+    assert perception["text_encoder"]["encoder"] == "minilm"
     # the DAgger rounds behind privileged_dagger: the expert's own states, then a mixture with the
     # learner's, each round on conditions of its own, every step of every episode labelled
     dagger = json.loads((repo / "data/dagger/tiny/dagger.json").read_text())

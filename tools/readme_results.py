@@ -33,6 +33,8 @@ COMPACT_ROWS = (
     "closed loop, fresh conditions: successes of corrective expert / privileged / privileged after DAgger / spatial / "
     "spatial with language / scripted taking the nearer object",
     "closed loop, fresh conditions: headline vs state only, McNemar exact p",
+    "closed loop, fresh conditions: perceive, then act (the privileged control on poses perceived from the first frame) / "
+    "its blind control / the same control on the true poses; perceived vs blind, McNemar exact p",
 )
 START, END = "<!-- results: tools/readme_results.py -->", "<!-- /results -->"
 REAL = ROOT / "bench" / "results" / "real-bridge_debug"  # its metrics/ folder, as the experiment wrote it
@@ -150,11 +152,20 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
                     str(block[p]["successes"]) if p in block else "-" for p in (
                         "corrective_expert", "privileged", "privileged_dagger", "spatial", "spatial_language", "scripted_nearer"))
                 + f" of {block['headline']['episodes']}")
+            if "perceived" in block:  # perceive@D taught perception
+                controller = next(n for n in ("privileged_dagger", "privileged") if n in block)
+                mc = block["perceived"].get("paired", {}).get("vs_perceived_blind")
+                add(f"closed loop, {label}: perceive, then act (the privileged control on poses perceived from the first "
+                    "frame) / its blind control / the same control on the true poses; perceived vs blind, McNemar exact p",
+                    " / ".join(str(block[n]["successes"]) if n in block else "-" for n in ("perceived", "perceived_blind",
+                                                                                         controller))
+                    + f" of {block['perceived']['episodes']}" + (f"; p {mc['mcnemar_exact_p']:.4f}" if mc else ""))
             for name in ("spatial_dagger", "spatial_language_dagger"):  # with dagger.spatial: true
                 if name in block:
                     add(f"closed loop, {label}: {name.replace('_', ' ')}, successes", f"{block[name]['successes']} of "
                         f"{block[name]['episodes']}")
-            for name in ("headline", "spatial", "headline_language", "spatial_language", "spatial_language_dagger"):
+            for name in ("headline", "spatial", "headline_language", "spatial_language", "spatial_language_dagger",
+                         "perceived", "perceived_blind"):
                 o = block.get(name, {}).get("outcomes")
                 if o and "scripted_nearer" in block:  # two objects: which one was lifted
                     add(f"closed loop, {label}: {name.replace('_', ' ')} lifted the named / the other / no object",

@@ -126,6 +126,16 @@ def dagger_dir(dataset: str) -> Path:
     return DATA / "dagger" / dataset
 
 
+PERCEPTION = "perception"  # perceive, then act: the head that says where the named object is (perceive@D)
+PERCEPTION_FILE = "perception.json"  # its info and its errors on the val layouts
+
+
+def perception_dir(dataset: str) -> Path:
+    """Perceive, then act (perceive@D; dmlram.models.perception): PERCEPTION.safetensors and
+    PERCEPTION_FILE, or only NOT_RUN_FILE (perception.layouts 0, a recorded dataset)."""
+    return DATA / "perception" / dataset
+
+
 DAGGER_SUFFIX = "_dagger"  # a model after DAgger rounds: privileged_dagger, spatial_dagger, spatial_language_dagger
 
 
@@ -149,7 +159,7 @@ NOT_RUN_FILE = "not_run.json"  # what a stage whose model is switched off writes
 
 # the models whose stage writes all of a dataset's models of that kind into one folder
 _ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir, END_TO_END: end_to_end_dir, PRIVILEGED: privileged_dir,
-                       SPATIAL: spatial_dir}
+                       SPATIAL: spatial_dir, PERCEPTION: perception_dir}
 
 
 def _kind(model: str) -> str:

@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from dmlram.core.cameras import camera_of
+from dmlram.core.cameras import CAMERAS, camera_of
 from dmlram.core.errors import ParamsError
 
 # Backbone architectures (dmlram.features.backbones documents each). `<arch>_random` is the pretraining
@@ -284,6 +284,36 @@ class SpatialParams(TrainingParams):
     shift: Annotated[int, Field(ge=0)]  # random-shift augmentation while training, in map cells (a cell: 8 px)
 
 
+MAX_LAYOUTS = 100_000  # perception.layouts: the layouts' own sim indices (dmlram.sources.layouts.LAYOUT_OFFSET)
+
+
+class PerceptionParams(_Strict):
+    # perceive, then act (dmlram.models.perception, perceive@D): a head on the frozen
+    # spatial.backbone maps of an episode's first frame, taught on rendered layouts to say where
+    # the named object and the target are (sim labels); the privileged control acts on its estimate
+    layouts: Annotated[int, Field(ge=0, le=MAX_LAYOUTS)]  # 0: off
+    camera: dict[str, str]  # per scene, the camera it reads (one of the scene's; a scene left out: the dataset's)
+    keypoints: PosInt
+    width: PosInt  # the two 3x3 convolutions' channels
+    # what dmlram.models.training.fit reads (the head has no dropout)
+    lr: Annotated[float, Field(gt=0)]
+    weight_decay: Annotated[float, Field(ge=0)]
+    epochs: PosInt
+    patience: PosInt
+    batch_size: PosInt
+
+    @model_validator(mode="after")
+    def _check_cameras(self):
+        for scene, camera in self.camera.items():
+            if scene not in CAMERAS:
+                raise ValueError(f"perception.camera.{scene}: no such scene; the scenes are {', '.join(CAMERAS)}")
+            try:
+                camera_of(scene, camera)
+            except ValueError as exc:
+                raise ValueError(f"perception.{exc}") from None
+        return self
+
+
 class EvaluateParams(_Strict):
     bootstrap: PosInt
     # no `ci`: every interval is 95% (the metric keys say ci95, and each test is at the 5% level
@@ -329,6 +359,7 @@ class Params(_Strict):
     evaluate: EvaluateParams
     rollout: RolloutParams
     dagger: DaggerParams
+    perception: PerceptionParams
 
     @model_validator(mode="after")
     def _check(self):

@@ -120,6 +120,11 @@ NOTES = {
                    "the place target (sim only), no frames: what perception and grounding cost"),
     "privileged_dagger": ("PRIVILEGED control after the DAgger rounds (dagger@D): refitted on the states it visited, "
                           "labelled by the corrective expert"),
+    "perceived": ("perceive, then act: the privileged control (after dagger@D's rounds where they ran, which used true "
+                  "task features) acting on the named object's and the target's poses estimated from the episode's first "
+                  "frame and instruction by the perception head (perceive@D, taught with the simulator's labels); no true "
+                  "pose read"),
+    "perceived_blind": "perceive, then act given another episode's instruction (the blind control)",
     "headline_language_blind": "the headline with language given another episode's instruction (the blind control)",
     "spatial": "the spatial variant: keypoints on the frozen backbone's mid-level maps, with the state",
     "spatial_language": "the spatial variant with FiLM from the instruction on its keypoint maps",
@@ -146,6 +151,7 @@ PAIRS = {"headline": ("state_only", "image_only", "spatial", "end_to_end", "head
          "end_to_end_language": ("end_to_end",),
          "privileged": ("headline",),
          "privileged_dagger": ("privileged",),
+         "perceived": ("perceived_blind", "privileged_dagger", "privileged", "headline"),
          "spatial_dagger": ("spatial",),
          "spatial_language_dagger": ("spatial_language_dagger_blind", "spatial_language")}
 SETS = {"test_episodes": "the initial conditions of the held-out test episodes (scripted: must reproduce fetch's "
@@ -155,7 +161,7 @@ SETS = {"test_episodes": "the initial conditions of the held-out test episodes (
         "fresh_swapped": "the fresh conditions' worlds with the other object named (the instruction swap): the "
                          "policies that read the instruction or the task"}
 # the policies the instruction swap runs: the ones that can tell which object is named
-SWAP_POLICIES = ("scripted", "privileged", "privileged_dagger", "headline_language", "spatial_language", "end_to_end_language",
+SWAP_POLICIES = ("scripted", "privileged", "privileged_dagger", "perceived", "headline_language", "spatial_language", "end_to_end_language",
                  "spatial_language_dagger")
 
 
@@ -178,6 +184,9 @@ def summarize_set(dataset: str, cfg, results: dict) -> dict:
 # rollout_baselines@D: none reads the image backbone
 BASELINES = ("scripted", "corrective_expert", "mean_action", "state_only", "privileged")
 DAGGER = "privileged_dagger"  # rollout_baselines@D too, where dagger@D ran its rounds
+# rollout_baselines@D too, where perceive@D taught perception (its blind control where the instructions vary), in
+# worlds rendered from the camera the perception head reads
+PERCEIVED, PERCEIVED_BLIND = "perceived", "perceived_blind"
 NEARER = "scripted_nearer"  # rollout_baselines@D too, where the scene has two objects (bridge)
 BLIND = "headline_language_blind"  # rollout@D beside the headline with language
 SPATIAL, SPATIAL_LANGUAGE = "spatial", "spatial_language"  # rollout@D too (the language twin where it was fitted)

@@ -16,7 +16,7 @@ POLICIES = ("scripted", "scripted_nearer", "corrective_expert", "privileged", "p
             "state_only", "mean_action",
             "spatial", "end_to_end", "headline_language", "headline_language_blind", "spatial_language",
             "spatial_language_blind", "end_to_end_language", "spatial_dagger", "spatial_language_dagger",
-            "spatial_language_dagger_blind")
+            "spatial_language_dagger_blind", "perceived", "perceived_blind")
 LANGUAGE_POLICIES = ("headline_language", "spatial_language", "spatial_language_dagger")  # the ones with a blind control
 BLIND_SUFFIX = "_blind"
 SCRIPTED = {"scripted": "named", "scripted_nearer": "nearer"}  # the scene's own policies, and the object each takes
@@ -103,6 +103,60 @@ class PrivilegedPolicy:
             for i, row in zip(which, x):
                 self.visited[i].append(row)
         return [to_command(a) for a in self.states.to_raw(predict_in_order(self.model, x))]
+
+
+class PerceivedPolicy:
+    """Perceive, then act: the privileged control (`inner`, a PrivilegedPolicy) acting on task
+    features estimated from each episode's first frame and instruction by the perception head
+    (`dmlram.models.perception`), never on the true ones (`brief` is ignored). Frames in, actions
+    out. `camera`: the one the head was taught on, the one its rollouts must render."""
+
+    needs_images = True
+    embedder = None  # it reads each episode's first frame only: its maps are not computed every step (Together)
+
+    def __init__(self, inner, net, maps, text, camera: str):
+        self.inner, self.net, self.maps, self.text, self.camera = inner, net, maps, text, camera
+        self.known = self.instructions = None
+
+    def reset(self, episodes: int) -> None:
+        self.inner.reset(episodes)
+        self.inner.brief(np.zeros((episodes, self.net.config["out_dim"]), np.float32))
+        self.known, self.instructions = np.zeros(episodes, bool), None
+
+    def instruct(self, instructions: list[str]) -> None:
+        self.instructions = list(instructions)
+
+    def brief(self, task: np.ndarray) -> None:
+        pass  # the true task features: what this policy must not read
+
+    def __call__(self, which: list[int], rgbs, states) -> list[np.ndarray]:
+        new = [pos for pos, i in enumerate(which) if not self.known[i]]
+        if new:  # an episode's first step: where its named object and target are, from its frame
+            if self.net.film is not None and self.instructions is None:
+                raise ValueError("perceived: the perception head reads each episode's instruction first (instruct)")
+            text = self.text.embed([self.instructions[which[pos]] for pos in new]) if self.net.film is not None else None
+            estimate = self.net.estimate(self.maps.maps(np.stack([rgbs[pos] for pos in new])), text)
+            for pos, row in zip(new, estimate):
+                self.inner.task[which[pos]], self.known[which[pos]] = row, True
+        return self.inner(which, rgbs, states)
+
+
+def perceived_policy(folder, controller, perception_path, language_dir=None) -> PerceivedPolicy:
+    """The perception head saved at `perception_path` (perceive@D) with the map embedder and text
+    encoder its info names, in front of the privileged control's estimator `controller`."""
+    from dmlram.deploy.policy import HeadlinePolicy
+    from dmlram.features.maps import MapEmbedder
+    from dmlram.models.end_to_end import text_embedder
+    from dmlram.models.perception import PerceptionNet
+    from dmlram.models.state import load_estimator
+
+    for path, stage in ((perception_path, "perceive, with perception.layouts > 0,"), (controller, "train_privileged")):
+        if path is None or not Path(path).is_file():
+            raise ContractError(f"{path}: not found; run `dvc repro` ({stage} writes it)")
+    net, info = PerceptionNet.load(perception_path)
+    text = text_embedder(info["text_encoder"], language_dir) if net.film is not None else None
+    return PerceivedPolicy(PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(Path(controller))),
+                           net, MapEmbedder.from_description(info["maps"]), text, info["camera"])
 
 
 class ModelPolicy:
@@ -263,7 +317,7 @@ class Blind:
 
 def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None = None, language_model=None,
                   language_dir=None, privileged_models: dict | None = None, scene: str | None = None,
-                  spatial_models: dict | None = None) -> dict:
+                  spatial_models: dict | None = None, perception_path=None) -> dict:
     """{name: policy} for the learned and baseline policies among `names` (the scripted ones are
     None: the scene's own, `SCRIPTED`). A policy has `reset(episodes)`, `needs_images` and
     `(which, rgbs, states) -> [raw action]`, the batched form `run_lockstep` calls."""
@@ -297,6 +351,11 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
                 stage = "train_privileged" if name == "privileged" else "dagger, with dagger.rounds > 0,"
                 raise ContractError(f"{path}: not found; run `dvc repro` ({stage} writes it)")
             return PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(Path(path)))
+        if name == "perceived":  # the privileged control after its DAgger rounds where they ran
+            models = privileged_models or {}
+            controller = next((models[n] for n in ("privileged_dagger", "privileged") if n in models and Path(models[n]).is_file()),
+                              models.get("privileged"))
+            return perceived_policy(folder, controller, perception_path, language_dir)
         if name.startswith("spatial"):  # the spatial variant, its language twin, either after the DAgger rounds
             from dmlram.models.spatial import SpatialPolicy
 
