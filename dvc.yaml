@@ -492,8 +492,9 @@ stages:
       - data/perception/${item.dataset}
 
   rollout_baselines:
-    # the policies that do not read the image backbone (scripted, mean action, the state model
-    # alone): a headline backbone change leaves their inputs byte-identical, so DVC skips them
+    # the policies that do not read the headline's image backbone (scripted, mean action, the state
+    # model alone, the privileged control, perceive then act on spatial.backbone's maps): a headline
+    # backbone change leaves their inputs byte-identical, so DVC skips them
     matrix:
       dataset: ${datasets}
     cmd: python stages/rollout_baselines.py ${item.dataset}

@@ -172,7 +172,7 @@ perception:                     # perceive, then act (models/perception.py, perc
   camera:                       # per scene, the camera it reads (the same worlds whichever camera); a scene left out: the dataset's
     bridge: wrist               # on the hand: each object covers many pixels (bench/results/perceive-then-act-amd-epyc.json)
   keypoints: 32                 # the 1x1 convolution's channels, each read by the spatial softmax as an x, y
-  width: 64                     # the two 3x3 convolutions' channels (the second FiLM-ed by the instruction)
+  width: 32                     # the two 3x3 convolutions' channels (the second FiLM-ed by the instruction); 64: ~2x the fit, 0.95 vs 1.01 cm
   lr: 0.001
   weight_decay: 0.0001
   epochs: 30

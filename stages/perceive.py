@@ -34,19 +34,19 @@ def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
     d, hp, b = args.dataset, params.perception, params.spatial.backbone
     cfg = params.dataset(d)
+    torch.set_num_threads(1)  # as in the workers: the maps and the fit on one thread, so the files do not depend on the cores
     with atomic_path(layout.perception_dir(d), is_dir=True) as out:
         reason = why_not(cfg, params)
         if reason:
             write_json(out / layout.NOT_RUN_FILE, {"reason": reason})
             return
         camera = perception_camera(cfg, hp)
+        embedder = MapEmbedder(b, params.image.weights_for(b), (cfg.image_size, cfg.image_size), params.seed)
         start = time.perf_counter()
-        rendered = render_layouts(cfg.model_copy(update={"camera": camera}), hp.layouts)
-        seconds = {"render": round(time.perf_counter() - start, 1)}
-        embedder = MapEmbedder(b, params.image.weights_for(b), rendered["frames"].shape[1:3], params.seed)
-        start = time.perf_counter()
-        maps = embedder.maps(rendered["frames"])
-        seconds["maps"] = round(time.perf_counter() - start, 1)
+        # each worker's frames embedded where they were rendered
+        rendered = render_layouts(cfg.model_copy(update={"camera": camera}), hp.layouts, embed=embedder.maps)
+        maps = rendered["frames"]
+        seconds = {"render_and_maps": round(time.perf_counter() - start, 1)}
         # where the instructions vary (embed_language's table holds every one the scene can give), FiLM reads them
         text = Instructions(layout.language_dir(d), params.language.encoder) if not_run_reason(layout.language_dir(d)) is None else None
         start = time.perf_counter()
@@ -58,7 +58,7 @@ def main() -> None:
                 "labels": "the simulator's (sim only)", **({"text_encoder": text.info} if text is not None else {})}
         net.save(out / f"{layout.PERCEPTION}{layout.NETWORK_SUFFIX}", info)
         write_json(out / layout.PERCEPTION_FILE, {**info, "report": report})
-    timing.record(layouts=hp.layouts, frames=len(maps), seconds=seconds, threads=torch.get_num_threads())
+    timing.record(layouts=hp.layouts, frames=len(maps), seconds=seconds)
 
 
 if __name__ == "__main__":

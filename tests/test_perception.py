@@ -10,7 +10,7 @@ import torch
 
 from dmlram.models.perception import PerceptionNet, errors_cm, fit_perception, split_layouts
 
-HP = SimpleNamespace(keypoints=4, width=8, lr=3e-3, weight_decay=0.0, epochs=60, patience=60, batch_size=64)
+HP = SimpleNamespace(keypoints=4, width=8, lr=3e-3, weight_decay=0.0, epochs=40, patience=40, batch_size=64)
 
 
 def _two_blobs(n: int, rng):
@@ -29,7 +29,7 @@ def _two_blobs(n: int, rng):
 
 
 def _fit(with_text: bool) -> float:
-    maps, text, task = _two_blobs(600, np.random.default_rng(0))
+    maps, text, task = _two_blobs(400, np.random.default_rng(0))
     _, report = fit_perception(maps, task, text if with_text else None, np.arange(len(maps)), HP, seed=0)
     return report["named_object_xy_error_cm"]["mean"] / report["train_mean_object_xy_error_cm"]
 
@@ -87,7 +87,8 @@ def test_the_errors_are_in_cm_beside_the_train_mean_s():
 
 def test_layouts_are_rendered_with_each_object_named_and_the_scene_s_task_features():
     """Each bridge layout twice, the other object named the second time (the same frame, another
-    instruction and task); a layout's first frame does not depend on what else is rendered."""
+    instruction and task); a layout's first frame does not depend on what else is rendered, nor
+    where it is embedded."""
     from dmlram.core.params import SimData
     from dmlram.sources.layouts import render_layouts
 
@@ -97,6 +98,75 @@ def test_layouts_are_rendered_with_each_object_named_and_the_scene_s_task_featur
     assert out["frames"].shape == (6, 32, 32, 3) and out["task"].shape == (6, 7) and list(out["layout"]) == [0, 0, 1, 1, 2, 2]
     assert (out["frames"][0] == out["frames"][1]).all() and out["instruction"][0] != out["instruction"][1]
     assert not np.allclose(out["task"][0, :2], out["task"][1, :2]) and np.allclose(out["task"][0, 5:], out["task"][1, 5:])
-    again = render_layouts(cfg, 2)
-    np.testing.assert_array_equal(again["frames"], out["frames"][:4])
+    again = render_layouts(cfg, 2, embed=lambda frames: frames.mean(axis=(1, 2, 3)))  # embedded where rendered
+    np.testing.assert_array_equal(again["frames"], out["frames"][:4].mean(axis=(1, 2, 3)))
     np.testing.assert_array_equal(again["task"], out["task"][:4])
+
+
+class _Net:
+    """A perception head's interface that 'estimates' each frame's mean pixel and the instruction's length."""
+
+    film = True
+    config = {"out_dim": 7}
+
+    def estimate(self, maps, text):
+        return np.hstack([maps, text, np.zeros((len(maps), 5))]).astype(np.float32)
+
+
+class _Maps:
+    def maps(self, rgbs):
+        return np.asarray(rgbs, np.float32).mean(axis=(1, 2, 3))[:, None]
+
+
+class _Text:
+    def embed(self, texts):
+        return np.array([[len(t)] for t in texts], np.float32)
+
+
+class _Controller:
+    """What PerceivedPolicy drives: the privileged control's `task` rows, recorded at every step."""
+
+    def __init__(self):
+        self.seen = []
+
+    def reset(self, episodes):
+        self.task = None
+
+    def brief(self, task):
+        self.task = np.array(task, np.float32)
+
+    def __call__(self, which, rgbs, states):
+        self.seen.append({i: self.task[i].copy() for i in which})
+        return [np.array([0, 0, 0.0, 0, 0, 0, 1.0]) for _ in which]
+
+
+def test_the_perceived_policy_acts_on_its_estimate_from_each_episode_s_first_frame_never_on_the_truth():
+    """In the closed loop each episode's task row is the head's estimate from that episode's own
+    first frame and instruction (the true features run_lockstep `brief`s are ignored), and only
+    the first frame is rendered."""
+    from dmlram.analysis.rollout.policies import PerceivedPolicy
+    from dmlram.sources.lockstep import FIRST_FRAME, run_lockstep
+    from dmlram.sources.scene import Scene
+    from dmlram.sources.tasks import episode_rng
+
+    rendered = []
+
+    class Spy(PerceivedPolicy):
+        def __call__(self, which, rgbs, states):
+            rendered.append([rgb is not None for rgb in rgbs])
+            return super().__call__(which, rgbs, states)
+
+    controller = _Controller()
+    policy = Spy(controller, _Net(), _Maps(), _Text(), camera="wrist")
+    scenes = [Scene("bridge", 32, 4, 0.1, "wrist") for _ in range(3)]
+    try:
+        policy.reset(3)
+        out = run_lockstep(scenes, [episode_rng(0, k) for k in (5, 6, 7)], policy, images=FIRST_FRAME,
+                           keep_frames=[True] * 3)
+    finally:
+        for s in scenes:
+            s.close()
+    assert rendered[0] == [True] * 3 and all(not any(step) for step in rendered[1:]) and len(rendered) == 4
+    for i, r in enumerate(out):
+        expected = [np.asarray(r.frames[0], np.float32).mean(), len(r.instruction), 0, 0, 0, 0, 0]
+        assert all(np.allclose(step[i], expected) for step in controller.seen), i

@@ -10,6 +10,8 @@ judges a policy starts from a layout its perception was taught on."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 LAYOUT_OFFSET = 2_000_000
@@ -21,13 +23,15 @@ def namings(scene: str) -> tuple[bool, ...]:
     return (False, True) if scene == "bridge" else (False,)
 
 
-def render_layouts(cfg, n: int) -> dict:
+def render_layouts(cfg, n: int, embed: Callable | None = None) -> dict:
     """The first frames of layouts 0..n-1 of sim dataset config `cfg` (its scene, size, seed and
     camera): {"frames": (R, H, W, 3) uint8, "task": (R, 7) float32, "instruction": [R str],
-    "layout": (R,) int}, R = n x len(namings), rendered in forked workers (`parallel_map`)."""
+    "layout": (R,) int}, R = n x len(namings), rendered in worker processes of one thread each
+    (`parallel_map`). `embed` (e.g. `MapEmbedder.maps`): applied to each worker's frames where they
+    were rendered, its result in "frames" instead."""
     from dmlram.core.parallel import parallel_map
 
-    def chunk(start: int) -> list[tuple]:
+    def chunk(start: int) -> tuple:
         from dmlram.data.contract import decode_image
         from dmlram.sources.scene import Scene
         from dmlram.sources.tasks import episode_rng
@@ -41,8 +45,10 @@ def render_layouts(cfg, n: int) -> dict:
                     rows.append((decode_image(scene._image()), scene.task_features(), scene.instruction, k))
         finally:
             scene.close()
-        return rows
+        frames = np.stack([r[0] for r in rows])
+        return (embed(frames) if embed is not None else frames), rows
 
-    rows = [r for part in parallel_map(chunk, list(range(0, n, PER_WORKER_CALL))) for r in part]
-    return {"frames": np.stack([r[0] for r in rows]), "task": np.stack([r[1] for r in rows]).astype(np.float32),
+    parts = parallel_map(chunk, list(range(0, n, PER_WORKER_CALL)))
+    rows = [r for _, part in parts for r in part]
+    return {"frames": np.concatenate([frames for frames, _ in parts]), "task": np.stack([r[1] for r in rows]).astype(np.float32),
             "instruction": [r[2] for r in rows], "layout": np.array([r[3] for r in rows], np.int64)}

@@ -16,8 +16,11 @@ if TYPE_CHECKING:
     from dmlram.sources.scene import Scene
 
 
+FIRST_FRAME = "first"  # `images`: render an episode's first frame only (a policy that reads no other)
+
+
 def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: Callable | None = None, *,
-                 images: bool | list[bool] = True, keep_frames: list[bool] | None = None,
+                 images: bool | str | list = True, keep_frames: list[bool] | None = None,
                  swaps: list[bool] | None = None, take: str = "named", label: bool = False,
                  expert_share: float = 0.0) -> list[Rollout]:
     """`Scene.run_policy` for several episodes at once, one scene (PyBullet world) each, stepped
@@ -26,9 +29,10 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
     returns one action (or None: that episode stops) for each. Each episode's outcome is what
     `run_policy` on its own gives with the same actions. `policy=None`: each scene's scripted
     policy. `images` (one for all, or one per scene): whether that episode's frames are rendered
-    for the policy (its rgb is None otherwise). A policy with an `instruct(instructions)` method
-    is given each episode's instruction (one per scene) before the first step, and one with a
-    `brief(tasks)` method each episode's `Scene.task_features` (the privileged control).
+    for the policy (its rgb is None otherwise), or FIRST_FRAME: its first only. A policy with an
+    `instruct(instructions)` method is given each episode's instruction (one per scene) before the
+    first step, and one with a `brief(tasks)` method each episode's `Scene.task_features` (the
+    privileged control).
     `swaps` (one per scene): that episode's world with the other object named (bridge).
     `take`: the object the scripted policy goes for (`Scene.start_episode`). `label`: each
     rollout's `labels` hold the expert's action for every state the policy met
@@ -40,7 +44,7 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
     if expert_share > 0 and not label:
         raise ValueError("expert_share plays the expert's labels: it needs label=True")
     keep = list(keep_frames) if keep_frames is not None else [False] * len(scenes)
-    render = list(images) if isinstance(images, (list, tuple)) else [bool(images)] * len(scenes)
+    render = list(images) if isinstance(images, (list, tuple)) else [images] * len(scenes)
     if len(keep) != len(scenes) or len(render) != len(scenes):
         raise ValueError("images and keep_frames need one entry per scene")
     swap = list(swaps) if swaps is not None else [False] * len(scenes)
@@ -51,7 +55,7 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
         policy.brief(np.stack([loop.scene.task_features() for loop in loops]))
     active = list(range(len(loops)))
     while active:
-        observed = [loops[i].observe(render[i]) for i in active]
+        observed = [loops[i].observe(_renders(render[i], loops[i])) for i in active]
         rgbs, states = [o[0] for o in observed], [o[1] for o in observed]
         if policy is None:
             actions = [loops[i].script(rgb, state) for i, rgb, state in zip(active, rgbs, states)]
@@ -66,6 +70,12 @@ def run_lockstep(scenes: list[Scene], rngs: list[np.random.Generator], policy: C
             loop.act(action)
         active = [i for i in active if not loops[i].finished]
     return [loop.result(scripted=policy is None) for loop in loops]
+
+
+def _renders(mode, loop) -> bool:
+    """Whether an episode's frame is rendered this step: always (True), never (False), or only
+    before its first action (FIRST_FRAME)."""
+    return not loop.actions if mode == FIRST_FRAME else bool(mode)
 
 
 class _ClosedLoop:

@@ -80,8 +80,7 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
             keep = [names[j // n] == film_policy and j % n == 0 for j in range(len(worlds))]
             rollouts = run_lockstep(worlds, [episode_rng(episodes[j % n].seed, episodes[j % n].index)
                                              for j in range(len(worlds))], policy,
-                                    images=[isinstance(policy, Together) and policy.policies[j // n].needs_images
-                                            for j in range(len(worlds))], keep_frames=keep,
+                                    images=[frames_for(policy, j // n) for j in range(len(worlds))], keep_frames=keep,
                                     swaps=[episodes[j % n].swap for j in range(len(worlds))],
                                     take=SCRIPTED.get(names[0], "named"), label=expert, expert_share=float(expert))
             for k, name in enumerate(names):
@@ -108,6 +107,16 @@ def _run_together(cfg, episodes: list[InitialCondition], policies: dict, film_po
         for scene in scenes:
             scene.close()
     return {name: results[name] for name in policies}, film, seconds
+
+
+def frames_for(policy, k: int):
+    """What `run_lockstep` renders for a world of policy k of a Together group: every frame, the
+    first only (a policy that reads no other: FIRST_FRAME) or none."""
+    from dmlram.sources.lockstep import FIRST_FRAME
+
+    if not isinstance(policy, Together) or not policy.policies[k].needs_images:
+        return False
+    return FIRST_FRAME if getattr(policy.policies[k], "first_frame_only", False) else True
 
 
 NOTES = {

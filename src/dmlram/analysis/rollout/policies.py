@@ -112,7 +112,8 @@ class PerceivedPolicy:
     out. `camera`: the one the head was taught on, the one its rollouts must render."""
 
     needs_images = True
-    embedder = None  # it reads each episode's first frame only: its maps are not computed every step (Together)
+    first_frame_only = True  # the closed loop renders no other frame of its worlds
+    embedder = None  # nor computes their maps every step (Together)
 
     def __init__(self, inner, net, maps, text, camera: str):
         self.inner, self.net, self.maps, self.text, self.camera = inner, net, maps, text, camera
@@ -304,6 +305,7 @@ class Blind:
     def __init__(self, inner, vocabulary: list[str]):
         self.inner, self.vocabulary = inner, list(vocabulary)
         self.needs_images, self.embedder = inner.needs_images, inner.embedder
+        self.first_frame_only = getattr(inner, "first_frame_only", False)
 
     def reset(self, episodes: int) -> None:
         self.inner.reset(episodes)
