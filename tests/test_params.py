@@ -73,6 +73,12 @@ def test_a_camera_the_scene_lacks_is_refused_with_the_ones_it_has():
     assert "it has fixed" in message(**{"data.tiny.scene": "kuka", "data.tiny.camera": "wrist"})
 
 
+def test_a_perception_camera_the_scene_lacks_or_a_scene_that_is_not_is_refused():
+    text = message(**{"perception.camera": {"bridge": "overhead"}})
+    assert "perception.camera=overhead: the bridge scene has no such camera; it has moving, close, wrist" in text
+    assert "perception.camera.mars: no such scene; the scenes are kuka, bridge" in message(**{"perception.camera": {"mars": "wrist"}})
+
+
 def test_unknown_on_bad_episode():
     assert "data.on_bad_episode: expected one of 'drop' or 'fail', got 'skip'" in message(**{"data.on_bad_episode": "skip"})
 
