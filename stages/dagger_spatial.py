@@ -7,10 +7,6 @@ and every visited episode so far (early stopping on the val episodes, replicate 
 the last network (<model>_dagger.safetensors, which rollout@D rolls out beside the model it
 started from) and the rounds' record; or only a line saying why there are no rounds."""
 
-import torch
-
-from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
-from dmlram.analysis.rollout.dagger import DAGGER_OFFSET, dagger_rounds, spatial_learner
 from dmlram.core import layout, timing
 from dmlram.core.atomic import atomic_path, write_json
 from dmlram.core.cli import stage_main, stage_setup
@@ -34,12 +30,18 @@ def why_not(cfg, params, d: str) -> str | None:
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
     d, cfg, hp = args.dataset, params.dataset(args.dataset), params.dagger
-    torch.set_num_threads(1)  # as train_spatial and the rollouts: every map and fit on one thread, wherever it runs
     with atomic_path(layout.spatial_dagger_dir(d), is_dir=True) as out:
         reason = why_not(cfg, params, d)
         if reason:
-            write_json(out / layout.NOT_RUN_FILE, {"reason": reason})
+            layout.write_not_run(out, reason)
             return
+        # imported here: switched off (the default), the stage costs its check, not torch's import
+        import torch
+
+        from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
+        from dmlram.analysis.rollout.dagger import DAGGER_OFFSET, dagger_rounds, spatial_learner
+
+        torch.set_num_threads(1)  # as train_spatial and the rollouts: every map and fit on one thread, wherever it runs
         learner = spatial_learner(d, params)
         rounds = dagger_rounds(cfg, learner, rounds=hp.rounds, conditions=hp.conditions, beta=hp.beta,
                                chunk=EPISODES_TOGETHER)

@@ -6,7 +6,7 @@ episode: sim_kuka, OXE kuka) gets only a line saying so, and no encoder is loade
 import numpy as np
 
 from dmlram.core import layout, timing
-from dmlram.core.atomic import atomic_path, write_json
+from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.contract import read_steps
 from dmlram.data.language import write_embeddings, write_ids
@@ -28,7 +28,7 @@ def main() -> None:
     distinct = sorted(set(said) | set(instruction_vocabulary(cfg.scene) if cfg.source == "sim" else ()))
     with atomic_path(layout.language_dir(d), is_dir=True) as out:
         if len([t for t in said if t.strip()]) < 2:
-            write_json(out / layout.NOT_RUN_FILE, {"reason": f"{d}: {summary.get('note', 'fewer than two distinct instructions')}"})
+            layout.write_not_run(out, f"{d}: {summary.get('note', 'fewer than two distinct instructions')}")
             timing.record(instructions=len(said), encoders=0)
             return
         from dmlram.features.text import TextEncoder

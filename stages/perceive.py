@@ -38,7 +38,7 @@ def main() -> None:
     with atomic_path(layout.perception_dir(d), is_dir=True) as out:
         reason = why_not(cfg, params)
         if reason:
-            write_json(out / layout.NOT_RUN_FILE, {"reason": reason})
+            layout.write_not_run(out, reason)
             return
         camera = perception_camera(cfg, hp)
         embedder = MapEmbedder(b, params.image.weights_for(b), (cfg.image_size, cfg.image_size), params.seed)

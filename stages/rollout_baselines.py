@@ -9,8 +9,6 @@ which rollout@D pairs with the headline's (for a non-sim dataset the file says t
 not available). The perceived policies' worlds are rendered from the camera their perception
 reads; the worlds are the same whichever camera (dmlram.core.cameras)."""
 
-import json
-
 from dmlram.analysis.rollout.closed_loop import (
     BASELINES,
     DAGGER,
@@ -44,14 +42,13 @@ def main() -> None:
     names += (DAGGER,) if models[DAGGER].is_file() else ()  # dagger@D ran its rounds
     policies = load_policies(layout.headline_dir(d), names, privileged_models=models)
     rows, _, seconds = run_sets(cfg, conditions, policies)
-    perception = layout.perception_dir(d) / layout.PERCEPTION_FILE
+    perception = layout.model_path(d, layout.PERCEPTION)
     if perception.is_file():  # perceive@D taught perception: rolled out in worlds its camera renders
         varies = not_run_reason(layout.language_dir(d)) is None  # the instructions tell episodes apart: a blind control
         seen = load_policies(layout.headline_dir(d), (PERCEIVED,) + ((PERCEIVED_BLIND,) if varies else ()),
-                             privileged_models=models, perception_path=layout.model_path(d, layout.PERCEPTION),
-                             language_dir=layout.language_dir(d), scene=cfg.scene)
-        camera = json.loads(perception.read_text())["camera"]
-        more, _, more_seconds = run_sets(cfg.model_copy(update={"camera": camera}), conditions, seen)
+                             privileged_models=models, perception_path=perception, language_dir=layout.language_dir(d),
+                             scene=cfg.scene)
+        more, _, more_seconds = run_sets(cfg.model_copy(update={"camera": seen[PERCEIVED].camera}), conditions, seen)
         for key, by_policy in more.items():
             rows[key].update(by_policy)
             seconds[f"{key}_perceived"] = more_seconds[key]

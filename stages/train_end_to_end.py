@@ -6,30 +6,35 @@ also its language-conditioned twin `end_to_end_language` (FiLM from `language.en
 embedding). Replicate 0 of each is saved for the closed loop. With end_to_end.enabled false it
 writes only a line saying so (evaluate and rollout then leave it out, and say why)."""
 
-import torch
-
 from dmlram.core import layout, timing
-from dmlram.core.atomic import atomic_path, write_json, write_text
+from dmlram.core.atomic import atomic_path, write_text
 from dmlram.core.cli import stage_main, stage_setup
-from dmlram.core.parallel import available_cpus
-from dmlram.data.windows import read_windows
-from dmlram.models.crossfit import refit_replicates, save_refits
-from dmlram.models.end_to_end import EndToEndModel, Pixels, with_language_twin
 
 
 @stage_main
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
     d, hp = args.dataset, params.end_to_end
-    out_dir = layout.end_to_end_dir(d)
     if not hp.enabled:
-        with atomic_path(out_dir, is_dir=True) as out:
-            write_json(out / layout.NOT_RUN_FILE, {"reason": "end_to_end.enabled is false",
-                                                   "enable": "dvc exp run -S end_to_end.enabled=true"})
+        with atomic_path(layout.end_to_end_dir(d), is_dir=True) as out:
+            layout.write_not_run(out, "end_to_end.enabled is false", enable="dvc exp run -S end_to_end.enabled=true")
         # DVC expects the curves folder either way, and git stores no empty folder (a fresh clone's
         # `dvc status` would call it deleted): an empty curve, which `dvc plots show` draws as no epochs
         write_text(layout.curves_dir(d, layout.END_TO_END) / "plots" / "custom" / "loss.json", "[]\n")
         return
+    train(d, params)
+
+
+def train(d: str, params) -> None:
+    # imported here: switched off, the stage costs its check, not torch's import (~2.5 s on 2 cores)
+    import torch
+
+    from dmlram.core.parallel import available_cpus
+    from dmlram.data.windows import read_windows
+    from dmlram.models.crossfit import refit_replicates, save_refits
+    from dmlram.models.end_to_end import EndToEndModel, Pixels, with_language_twin
+
+    hp = params.end_to_end
     torch.set_num_threads(1)  # one fit per core (parallel_map), each bitwise reproducible
     # in memory, as the pixels are (the sims: a few MB): an epoch visits the train rows in any order
     windows = read_windows(layout.windows_dir(d))
@@ -41,7 +46,7 @@ def main() -> None:
     def kind(name: str):  # the language twin reads the instruction, the other none
         return lambda: EndToEndModel(pixels, windows, hp, models[name][0] if models[name] else None)
 
-    with atomic_path(out_dir, is_dir=True) as out:
+    with atomic_path(layout.end_to_end_dir(d), is_dir=True) as out:
         fits, seconds = refit_replicates({name: kind(name) for name in models}, windows, seed=params.seed, seeds=params.seeds,
                                 label=d)
         for name, language in models.items():

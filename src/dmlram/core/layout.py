@@ -157,6 +157,14 @@ def spatial_dir(dataset: str) -> Path:
 
 NOT_RUN_FILE = "not_run.json"  # what a stage whose model is switched off writes instead (why, and how to turn it on)
 
+
+def write_not_run(folder: Path, reason: str, **more) -> None:
+    """What a stage writes into its output `folder` instead of a model it does not make: why, and
+    how to turn it on (`more`); `dmlram.data.language.not_run_reason` reads it back."""
+    from dmlram.core.atomic import write_json
+
+    write_json(Path(folder) / NOT_RUN_FILE, {"reason": reason, **more})
+
 # the models whose stage writes all of a dataset's models of that kind into one folder
 _ONE_STAGE_PER_KIND = {"image": image_dir, "fusion": fusion_dir, END_TO_END: end_to_end_dir, PRIVILEGED: privileged_dir,
                        SPATIAL: spatial_dir, PERCEPTION: perception_dir}

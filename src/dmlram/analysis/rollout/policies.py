@@ -142,22 +142,18 @@ class PerceivedPolicy:
         return self.inner(which, rgbs, states)
 
 
-def perceived_policy(folder, controller, perception_path, language_dir=None) -> PerceivedPolicy:
-    """The perception head saved at `perception_path` (perceive@D) with the map embedder and text
-    encoder its info names, in front of the privileged control's estimator `controller`."""
-    from dmlram.deploy.policy import HeadlinePolicy
+def perceived_policy(controller: PrivilegedPolicy, perception_path, language_dir=None) -> PerceivedPolicy:
+    """The perception head saved at `perception_path` (perceive@D), with the map embedder, text
+    encoder and camera its info names, in front of the privileged control `controller`."""
     from dmlram.features.maps import MapEmbedder
     from dmlram.models.end_to_end import text_embedder
     from dmlram.models.perception import PerceptionNet
-    from dmlram.models.state import load_estimator
 
-    for path, stage in ((perception_path, "perceive, with perception.layouts > 0,"), (controller, "train_privileged")):
-        if path is None or not Path(path).is_file():
-            raise ContractError(f"{path}: not found; run `dvc repro` ({stage} writes it)")
+    if perception_path is None or not Path(perception_path).is_file():
+        raise ContractError(f"{perception_path}: not found; run `dvc repro` (perceive, with perception.layouts > 0, writes it)")
     net, info = PerceptionNet.load(perception_path)
     text = text_embedder(info["text_encoder"], language_dir) if net.film is not None else None
-    return PerceivedPolicy(PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(Path(controller))),
-                           net, MapEmbedder.from_description(info["maps"]), text, info["camera"])
+    return PerceivedPolicy(controller, net, MapEmbedder.from_description(info["maps"]), text, info["camera"])
 
 
 class ModelPolicy:
@@ -355,9 +351,8 @@ def load_policies(headline_dir, names=POLICIES, end_to_end_models: dict | None =
             return PrivilegedPolicy(HeadlinePolicy.from_pretrained(folder, "state_only"), load_estimator(Path(path)))
         if name == "perceived":  # the privileged control after its DAgger rounds where they ran
             models = privileged_models or {}
-            controller = next((models[n] for n in ("privileged_dagger", "privileged") if n in models and Path(models[n]).is_file()),
-                              models.get("privileged"))
-            return perceived_policy(folder, controller, perception_path, language_dir)
+            ran = [n for n in ("privileged_dagger", "privileged") if n in models and Path(models[n]).is_file()]
+            return perceived_policy(make(ran[0] if ran else "privileged"), perception_path, language_dir)
         if name.startswith("spatial"):  # the spatial variant, its language twin, either after the DAgger rounds
             from dmlram.models.spatial import SpatialPolicy
 
