@@ -191,7 +191,7 @@ stages:
       - data/models/${item.dataset}/state-${item.regressor}.skops
 
   train_privileged:
-    # the privileged control: the headline's regressor given the scene's task features (sim only)
+    # the privileged control: its head (privileged.regressor, else state.regressor) given the scene's task features (sim only)
     matrix:
       dataset: ${datasets}
     cmd: python stages/train_privileged.py ${item.dataset}
@@ -211,6 +211,7 @@ stages:
       - seeds
       - data.${item.dataset}
       - state
+      - privileged
     outs:
       - data/privileged/${item.dataset}
 
@@ -421,6 +422,7 @@ stages:
       - seed
       - data.${item.dataset}
       - state
+      - privileged
       - dagger
     outs:
       - data/dagger/${item.dataset}

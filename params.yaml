@@ -179,11 +179,21 @@ perception:                     # perceive, then act (models/perception.py, perc
   patience: 8
   batch_size: 128
 
+privileged:                     # the privileged control (train_privileged@D, dagger@D): given the scene's true start poses; perceive, then act drives it
+  regressor:                    # per scene, its head; a scene left out: state.regressor's (the headline's forest)
+    bridge: mlp                 # the forest is a poor closed-loop controller here (bench/results/privileged-head-amd-epyc.json)
+  mlp:                          # scikit-learn's MLPRegressor on standardised inputs, early stopping on a tenth of its rows
+    hidden: [256, 256]
+    alpha: 0.0001
+    lr: 0.001
+    max_iter: 500
+    patience: 10
+
 evaluate:
   bootstrap: 1000               # two-level resamples (test episodes, then seeds) for the 95% intervals
 
 rollout:                        # closed-loop rollouts of sim datasets (the rollout stage)
-  fresh_conditions: 30          # besides the test episodes' own: initial conditions no episode used, the same for every policy
+  fresh_conditions: 40          # besides the test episodes' own: initial conditions no episode used, the same for every policy (the stated design's 80% power needs 36)
 
 dagger:                         # DAgger on the privileged control (dagger@D) and the spatial variant (dagger_spatial@D)
   rounds: 3                     # roll out, label with the corrective expert, refit on all; 0: off

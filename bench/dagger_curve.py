@@ -36,15 +36,16 @@ def curve(d: str, params, learner_kind: str, rounds: int, beta: float) -> list[i
     return successes_by_round(d, params, learner, rounds, beta, f"{learner_kind} beta {beta}")
 
 
-def successes_by_round(d: str, params, learner, rounds: int, beta: float, label: str) -> list[int]:
-    """`learner`'s successes from the fresh conditions before and after each of `rounds` DAgger
-    rounds at `beta` (`dagger.conditions` conditions a round, as the stages run them)."""
+def successes_by_round(d: str, params, learner, rounds: int, beta: float, label: str, validation: bool = False) -> list[int]:
+    """`learner`'s successes from the fresh conditions (`validation`: as many from
+    VALIDATION_OFFSET, the ones to choose on) before and after each of `rounds` DAgger rounds at
+    `beta` (`dagger.conditions` conditions a round, as the stages run them)."""
     from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
-    from dmlram.analysis.rollout.conditions import fresh_conditions
+    from dmlram.analysis.rollout.conditions import FRESH_OFFSET, VALIDATION_OFFSET, fresh_conditions
     from dmlram.analysis.rollout.dagger import dagger_rounds, visit
 
     cfg = params.dataset(d)
-    fresh = fresh_conditions(cfg, params.rollout.fresh_conditions)
+    fresh = fresh_conditions(cfg, params.rollout.fresh_conditions, VALIDATION_OFFSET if validation else FRESH_OFFSET)
     out = []
 
     def evaluate(k: int, learner) -> None:

@@ -1,13 +1,13 @@
 """Perceive, then act, beyond the default: perceive@D's perception head (dmlram.models.perception,
-taught on `--layouts` rendered layouts from `--camera`) in front of the privileged control with
-another head (`--head`: bench/privileged_head.py's `mlp`, or `rf`, the stage's forest), before and
-after `--rounds` DAgger rounds of that controller (the rounds dagger@D runs, with true task
-features). Each is rolled out from the `rollout.fresh_conditions` fresh conditions as
-rollout_baselines@D rolls `perceived` out: beside its blind control (`perceived_blind`: another
-episode's instruction, McNemar's exact test on the paired conditions), the instruction swap (the
-same worlds with the other object named: `swapped` counts lifts of the object then named) and the
-controller given the true features. With `--head rf --rounds <dagger.rounds>` and the default
-layouts and camera it repeats the stage's numbers.
+taught on `--layouts` rendered layouts from `--camera`) in front of the privileged control with a
+head (`--head`: `mlp` or `rf`, `dmlram.models.privileged.make_controller`; default the stages'
+`privileged.regressor`), before and after `--rounds` DAgger rounds of that controller (the rounds
+dagger@D runs, with true task features). Each is rolled out from the `rollout.fresh_conditions`
+fresh conditions as rollout_baselines@D rolls `perceived` out: beside its blind control
+(`perceived_blind`: another episode's instruction, McNemar's exact test on the paired
+conditions), the instruction swap (the same worlds with the other object named: `swapped` counts
+lifts of the object then named) and the controller given the true features. With
+`--rounds <dagger.rounds>` and the default head, layouts and camera it repeats the stage's numbers.
 
     cd <a project after `dvc repro`> && PYTHONPATH=src python <this repo>/bench/perceive_then_act.py \\
         [--dataset sim_bridge] [--camera wrist] [--layouts 1000] [--head mlp] [--rounds 3] [--json PATH]
@@ -30,7 +30,7 @@ def main() -> None:
     ap.add_argument("--camera", default=None, help="the camera perception reads (default: perception.camera's for the scene)")
     ap.add_argument("--layouts", type=int, default=None, help="rendered layouts (default: perception.layouts)")
     ap.add_argument("--epochs", type=int, default=None, help="perception's epochs (default: perception.epochs)")
-    ap.add_argument("--head", default="mlp", help="the controller's head: mlp or rf (the stage's)")
+    ap.add_argument("--head", default=None, help="the controller's head: mlp or rf (default: the stages' privileged.regressor)")
     ap.add_argument("--rounds", type=int, default=3, help="DAgger rounds of the controller (true task features)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -71,7 +71,8 @@ def main() -> None:
     result["perception"]["fit_s"] = round(time.perf_counter() - t0, 1)
     print(d, "perception", result["perception"], flush=True)
     learner = privileged_learner(d, params)
-    if args.head != "rf":
+    args.head = args.head or params.controller(cfg)
+    if args.head != params.controller(cfg):
         learner.fit = lambda x, y: make_head(args.head, params).fit(x, y)
         learner.refit()  # on the demonstrations' rows alone, with this head
     fresh = fresh_conditions(cfg, params.rollout.fresh_conditions)

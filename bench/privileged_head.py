@@ -1,18 +1,19 @@
-"""Is the privileged control's ceiling the head's? The privileged control (the headline's forest
-given the scene's task features, `dmlram.models.privileged`) refitted with other regressors on the
-same rows (the demonstrations' train rows as train_privileged fits them), each rolled out from the
+"""Is the privileged control's ceiling the head's? The privileged control (a head given the
+scene's task features, `dmlram.models.privileged`) refitted with each head on the same rows (the
+demonstrations' train rows as train_privileged fits them), each rolled out from the
 `rollout.fresh_conditions` fresh conditions, before and after `dagger.rounds` DAgger rounds at
-`dagger.beta` (the rounds as dagger@D runs them, each refit with that regressor). With
-`state.regressor: rf` (the default) the forest's counts at 0 and `dagger.rounds` rounds are
-rollout@D's `privileged` and `privileged_dagger` (the same fits).
+`dagger.beta` (the rounds as dagger@D runs them, each refit with that head). The counts of the head
+`privileged.regressor` names for a scene, at 0 and `dagger.rounds` rounds, are rollout@D's
+`privileged` and `privileged_dagger` (the same fits).
 
     cd <a project after `dvc repro`> && PYTHONPATH=src python <this repo>/bench/privileged_head.py \\
-        [--datasets sim_bridge sim_kuka] [--heads rf mlp] [--rounds 3] [--json PATH]
+        [--datasets sim_bridge sim_kuka] [--heads rf mlp] [--rounds 3] [--validation] [--json PATH]
 
-Heads: `rf` the forest of `state.rf`; `mlp` scikit-learn's MLPRegressor (two hidden layers of 256,
-ReLU, Adam, early stopping on a 10% split) on standardised inputs. The forest's numbers depend on
-the CPU only through time (named in the output); the MLP's fit goes through the CPU's BLAS, whose
-last bits can differ from one instruction set to another.
+Heads (`dmlram.models.privileged.make_controller`): `rf` the forest of `state.rf`; `mlp` the MLP of
+`privileged.mlp` (scikit-learn's MLPRegressor on standardised inputs, early stopping on a 10% split).
+The forest's numbers depend on the CPU only through time (named in the output); the MLP's fit goes
+through the CPU's BLAS (one thread), whose last bits can differ from one instruction set to another.
+Whichever head `privileged.regressor` names for a scene is what train_privileged and dagger@D fit.
 """
 
 import argparse
@@ -26,27 +27,20 @@ from repro import cpu_name, report  # noqa: E402
 
 
 def make_head(name: str, params):
-    from sklearn.neural_network import MLPRegressor
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
+    from dmlram.models.privileged import make_controller
 
-    from dmlram.models.state import make_regressor
-
-    if name == "rf":
-        return make_regressor("rf", params.state, params.seed)
-    if name == "mlp":
-        return make_pipeline(StandardScaler(), MLPRegressor(hidden_layer_sizes=(256, 256), early_stopping=True, max_iter=500,
-                                                            random_state=params.seed))
-    raise SystemExit(f"--heads: {name} is not one of rf, mlp")
+    if name not in ("rf", "mlp"):
+        raise SystemExit(f"--heads: {name} is not one of rf, mlp")
+    return make_controller(name, params, params.seed)
 
 
-def curve(d: str, params, head: str, rounds: int) -> list[int]:
+def curve(d: str, params, head: str, rounds: int, validation: bool) -> list[int]:
     from dmlram.analysis.rollout.dagger import privileged_learner
 
     learner = privileged_learner(d, params)
     learner.fit = lambda x, y: make_head(head, params).fit(x, y)
     learner.refit()  # on the demonstrations' rows alone: the stage's fit, with this head
-    return successes_by_round(d, params, learner, rounds, params.dagger.beta, f"privileged {head}")
+    return successes_by_round(d, params, learner, rounds, params.dagger.beta, f"privileged {head}", validation)
 
 
 def main() -> None:
@@ -54,6 +48,8 @@ def main() -> None:
     ap.add_argument("--datasets", nargs="+", default=["sim_bridge", "sim_kuka"])
     ap.add_argument("--heads", nargs="+", default=["rf", "mlp"])
     ap.add_argument("--rounds", type=int, default=None, help="DAgger rounds (default: dagger.rounds)")
+    ap.add_argument("--validation", action="store_true",
+                    help="roll out from as many conditions from VALIDATION_OFFSET instead: the ones to choose a head on")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     from dmlram.core.params import load_params
@@ -64,7 +60,9 @@ def main() -> None:
     result = {"cpu": cpu_name(), "command": "PYTHONPATH=src python bench/privileged_head.py " + " ".join(sys.argv[1:]),
               "fresh_conditions": params.rollout.fresh_conditions, "dagger": {"rounds": rounds, "beta": params.dagger.beta,
                                                                              "conditions": params.dagger.conditions},
-              "successes_after_k_rounds": {h: {d: curve(d, params, h, rounds) for d in args.datasets} for h in args.heads}}
+              "conditions": "validation (sim indices from 1,500,000)" if args.validation else "fresh (sim indices from 1,000,000)",
+              "successes_after_k_rounds": {h: {d: curve(d, params, h, rounds, args.validation) for d in args.datasets}
+                                           for h in args.heads}}
     report(result, start, args.json)
 
 

@@ -1,9 +1,9 @@
 """dagger@D: DAgger rounds of the privileged control (dmlram.analysis.rollout.dagger): from
 train_privileged's replicate 0, `dagger.rounds` times roll it out from `dagger.conditions` initial
-conditions of the round's own, label every state it met with the corrective expert and refit the
-forest on the demonstrations' train rows and every label so far. Writes the last model and the
+conditions of the round's own, label every state it met with the corrective expert and refit its
+head on the demonstrations' train rows and every label so far. Writes the last model and the
 rounds' record, which rollout_baselines@D rolls out beside the privileged control; or only a line
-saying why there are no rounds (dagger.rounds 0, recorded data, a regressor other than the forest)."""
+saying why there are no rounds (dagger.rounds 0, recorded data, the sgd head)."""
 
 from dmlram.analysis.rollout.closed_loop import EPISODES_TOGETHER
 from dmlram.analysis.rollout.dagger import DAGGER_OFFSET, dagger_rounds, privileged_learner
@@ -21,8 +21,8 @@ def why_not(cfg, params) -> str | None:
         return "dagger.rounds is 0; `dvc exp run -S dagger.rounds=3` runs three"
     if cfg.source != "sim":
         return f"recorded ({cfg.source}) data: no scene to roll out in, no expert to label"
-    if params.state.regressor != "rf":
-        return f"state.regressor is {params.state.regressor}: the rounds refit the forest (rf) only"
+    if params.controller(cfg) == "sgd":
+        return "the privileged control's head is sgd (streamed, one regressor per action): the rounds refit rf or mlp only"
     return None
 
 
@@ -33,14 +33,15 @@ def main() -> None:
     with atomic_path(layout.dagger_dir(d), is_dir=True) as out:
         reason = why_not(cfg, params)
         if reason:
-            write_json(out / layout.NOT_RUN_FILE, {"reason": reason})
+            layout.write_not_run(out, reason)
             return
         learner = privileged_learner(d, params)
         rounds = dagger_rounds(cfg, learner, rounds=hp.rounds, conditions=hp.conditions, beta=hp.beta,
                                chunk=EPISODES_TOGETHER)
         save_estimator(learner.model, out / f"{layout.PRIVILEGED_DAGGER}{layout.ESTIMATOR_SUFFIX}")
         write_json(out / layout.DAGGER_FILE, {
-            "model": layout.PRIVILEGED_DAGGER, "dataset": d, "from": layout.PRIVILEGED, "privileged": True,
+            "model": layout.PRIVILEGED_DAGGER, "dataset": d, "from": layout.PRIVILEGED, "head": params.controller(cfg),
+            "privileged": True,
             "demonstration_rows": learner.demonstration_rows, "conditions_from_sim_index": DAGGER_OFFSET,
             "rounds": rounds, "note": NOTE})
     timing.record(rounds=hp.rounds, conditions=hp.conditions, beta=hp.beta)

@@ -1,11 +1,11 @@
-"""train_privileged@D: the privileged control (dmlram.models.privileged): the headline's state
-regressor (state.regressor) on the state window plus the scene's task features, `seeds` times,
-each replicate fitted on the train episodes and predicting every row (nothing stacks on it: no
-cross-fit); replicate 0 is saved for the closed loop. A recorded (non-sim) dataset gets only a
+"""train_privileged@D: the privileged control (dmlram.models.privileged): its head (the scene's
+privileged.regressor, else the headline's state.regressor) on the state window plus the scene's
+task features, `seeds` times, each replicate fitted on the train episodes and predicting every
+row (nothing stacks on it: no cross-fit); replicate 0 is saved for the closed loop. A recorded (non-sim) dataset gets only a
 line saying why there is none."""
 
 from dmlram.core import layout
-from dmlram.core.atomic import atomic_path, write_json
+from dmlram.core.atomic import atomic_path
 from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.preds import write_preds
 from dmlram.data.windows import WindowStore, read_window_index
@@ -17,20 +17,22 @@ from dmlram.models.state import STATE_COLUMNS, cache_parts, save_estimator
 @stage_main
 def main() -> None:
     args, params = stage_setup(__doc__, "dataset")
-    d, r = args.dataset, params.state.regressor
+    d = args.dataset
     cfg = params.dataset(d)
+    r = params.controller(cfg)
     with atomic_path(layout.privileged_dir(d), is_dir=True) as out:
         if cfg.source != "sim":
-            write_json(out / layout.NOT_RUN_FILE, {"reason": f"{d} is recorded ({cfg.source}) data: no scene knows "
-                                                             "its objects, so it has no privileged control"})
+            layout.write_not_run(out, f"{d} is recorded ({cfg.source}) data: no scene knows its objects, so it has no "
+                                      "privileged control")
             return
         index = read_window_index(layout.windows_dir(d))
         task = task_rows(layout.raw_dir(d), index.episode)
         model = PrivilegedModel(r, WindowStore(layout.windows_dir(d), STATE_COLUMNS, cache_parts(r, params.state)),
-                                params.state, task)
+                                params, task)
         results = [refit_replicate(index, model, seed=params.seed, replicate=k, label=f"{d}/{layout.PRIVILEGED}")
                    for k in range(params.seeds)]
-        info = {"model": layout.PRIVILEGED, "dataset": d, "regressor": r, "params": getattr(params.state, r).model_dump(),
+        hp = params.privileged.mlp if r == "mlp" else getattr(params.state, r)
+        info = {"model": layout.PRIVILEGED, "dataset": d, "regressor": r, "params": hp.model_dump(),
                 "task_features": list(TASK_NAMES), "privileged": True}
         save_estimator(results[0].final, out / f"{layout.PRIVILEGED}{layout.ESTIMATOR_SUFFIX}")
         write_preds(out / f"{layout.PRIVILEGED}.parquet", index,

@@ -80,6 +80,7 @@ def tiny_params(**overrides) -> dict:
     # two: the expert's round, then a mixed one; the spatial variant's rounds too
     p["dagger"].update({"rounds": 2, "conditions": 2, "spatial": True})
     p["perception"].update({"layouts": 6, "keypoints": 4, "width": 4, "epochs": 2, "patience": 2})
+    p["privileged"]["mlp"].update({"hidden": [16], "max_iter": 20})  # the tiny scene is bridge's: its head is the MLP
     for key, value in overrides.items():
         target = p
         *path, last = key.split(".")

@@ -114,6 +114,20 @@ def test_each_dagger_round_starts_from_conditions_no_fetch_and_no_evaluation_use
         round_conditions(SimpleNamespace(scene="kuka", seed=0, episodes=DAGGER_OFFSET + 1), 1, 30)
 
 
+def test_the_validation_conditions_lie_between_the_fresh_ones_and_the_perception_layouts():
+    """At rollout.fresh_conditions' largest value, the conditions bench/ chooses on never are
+    fresh conditions (which report the choice) nor layouts perception is taught on."""
+    from dmlram.analysis.rollout.conditions import VALIDATION_OFFSET, fresh_conditions
+    from dmlram.core.params import RolloutParams
+    from dmlram.sources.layouts import LAYOUT_OFFSET
+
+    most = RolloutParams.model_fields["fresh_conditions"].metadata[-1].le
+    cfg = SimpleNamespace(scene="kuka", seed=0, episodes=60)
+    fresh = [c.index for c in fresh_conditions(cfg, most)]
+    validation = [c.index for c in fresh_conditions(cfg, most, VALIDATION_OFFSET)]
+    assert fresh[0] == FRESH and fresh[-1] < validation[0] == VALIDATION_OFFSET and validation[-1] < LAYOUT_OFFSET
+
+
 def test_the_spatial_learner_appends_each_visited_episode_as_train_windows_of_its_own():
     """Visited steps become windows: frames t-2..t padded at the episode's start as the window
     stage pads them (the new maps after the dataset's), the expert's label standardised as the

@@ -425,6 +425,10 @@ def test_the_rollout_stage_runs_the_headline_and_writes_metrics_and_figure(proje
     # learner's, each round on conditions of its own, every step of every episode labelled
     dagger = json.loads((repo / "data/dagger/tiny/dagger.json").read_text())
     hp = yaml.safe_load((repo / "params.yaml").read_text())["dagger"]
+    # on the bridge scene the privileged control's head is the MLP (privileged.regressor), fitted and refitted
+    from dmlram.data.preds import read_preds_info
+
+    assert dagger["head"] == "mlp" == read_preds_info(repo / "data/privileged/tiny/privileged.parquet")["regressor"]
     assert [r["expert_share"] for r in dagger["rounds"]] == [hp["beta"] ** r for r in range(hp["rounds"])]
     assert all(r["rows_added"] == hp["conditions"] * 12 for r in dagger["rounds"])  # the learner plays the budget
     assert dagger["rounds"][-1]["rows_fitted"] == dagger["demonstration_rows"] + hp["rounds"] * hp["conditions"] * 12

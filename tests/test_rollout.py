@@ -10,6 +10,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from conftest import tiny_params
+
 
 def sim_cfg(scene, episodes, **kw):
     base = dict(source="sim", scene=scene, episodes=episodes, max_steps=45, image_size=32, action_noise=0.1, seed=3, camera=None)
@@ -314,6 +316,35 @@ def test_the_blind_control_gets_an_instruction_that_does_not_depend_on_its_batch
     blind.instruct(mine[2:4])
     assert said[0][2:4] == said[1] and set(said[0]) <= set(vocabulary)
     assert sum(a != b for a, b in zip(said[0], mine)) >= 4
+
+
+def test_the_privileged_mlp_head_learns_and_saves_as_the_same_bytes_whose_load_predicts_the_same(tmp_path):
+    """privileged.regressor's `mlp`: it fits a smooth map, two fits write the same file, and the
+    file (no optimiser state, no type outside skops' trusted ones) predicts what was fitted."""
+    from dmlram.core.params import validate_params
+    from dmlram.models.privileged import make_controller
+    from dmlram.models.state import load_estimator, save_estimator
+
+    params = validate_params(tiny_params(**{"privileged.mlp.hidden": [32], "privileged.mlp.max_iter": 300}))
+    x = np.random.default_rng(0).normal(size=(600, 6)).astype(np.float32)
+    y = np.stack([2 * x[:, 0] - x[:, 1], np.tanh(x[:, 2] * x[:, 3])], 1).astype(np.float32)
+    fitted = make_controller("mlp", params, 0).fit(x, y)
+    assert ((fitted.predict(x) - y) ** 2).mean() < 0.1 * y.var(0).mean()
+    assert fitted[-1]._optimizer is None
+    save_estimator(fitted, tmp_path / "a.skops")
+    save_estimator(make_controller("mlp", params, 0).fit(x, y), tmp_path / "b.skops")
+    assert (tmp_path / "a.skops").read_bytes() == (tmp_path / "b.skops").read_bytes()
+    np.testing.assert_array_equal(load_estimator(tmp_path / "a.skops").predict(x), fitted.predict(x))
+    assert params.controller(params.dataset("tiny")) == "mlp"  # the tiny scene is bridge's (tests/conftest.py)
+    assert validate_params(tiny_params(**{"privileged.regressor": {}})).controller(params.dataset("tiny")) == "rf"
+
+
+def test_privileged_regressor_names_a_scene_the_project_has():
+    from dmlram.core.errors import ParamsError
+    from dmlram.core.params import validate_params
+
+    with pytest.raises(ParamsError, match="privileged.regressor.brige: no such scene; the scenes are"):
+        validate_params(tiny_params(**{"privileged.regressor": {"brige": "mlp"}}))
 
 
 def test_the_privileged_control_reads_each_rows_task_and_refuses_data_without_it(tmp_path):

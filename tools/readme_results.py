@@ -27,7 +27,7 @@ COMPACT_ROWS = (
     "headline minus stack_state, the late CNN without the image input (is the gain multimodal?)",
     "{backbone} image model, ImageNet minus random weights (paired)",
     "spatial variant: keypoints on the frozen {spatial} maps, with the state",
-    "privileged control: the state regressor given the true object and target poses (no frames)",
+    "privileged control: a state head given the true object and target poses (no frames)",
     "late_language minus late, i.e. with minus without the instruction (paired)",
     "closed loop, fresh conditions: successes of scripted / headline / image only / state only / mean action",
     "closed loop, fresh conditions: successes of corrective expert / privileged / privileged after DAgger / spatial / "
@@ -122,7 +122,7 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
             add(f"spatial variant: keypoints on the frozen {spatial_backbone} maps, with the state", interval(spatial))
             add("headline minus the spatial variant (paired)", paired(head["vs_spatial"]))
         if "privileged" in m:
-            add("privileged control: the state regressor given the true object and target poses (no frames)",
+            add("privileged control: a state head given the true object and target poses (no frames)",
                 interval(m["privileged"]["privileged"]))
         ablation = m.get("pretraining", {}).get(backbone, {}).get("image")
         if ablation:

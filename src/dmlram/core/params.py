@@ -326,6 +326,32 @@ class RolloutParams(_Strict):
     fresh_conditions: Annotated[int, Field(ge=0, le=10_000)]
 
 
+CONTROLLERS = REGRESSORS + ("mlp",)  # the privileged control's heads (dmlram.models.privileged.make_controller)
+
+
+class MlpParams(_Strict):
+    # scikit-learn's MLPRegressor on standardised inputs, stopping early on a tenth of its rows
+    hidden: Annotated[list[PosInt], Field(min_length=1)]
+    alpha: Annotated[float, Field(ge=0)]
+    lr: Annotated[float, Field(gt=0)]
+    max_iter: PosInt
+    patience: PosInt
+
+
+class PrivilegedParams(_Strict):
+    # the privileged control (dmlram.models.privileged: train_privileged@D, dagger@D), which
+    # perceive, then act also drives: per scene, its head (a scene left out: state.regressor's)
+    regressor: dict[str, Literal[CONTROLLERS]]
+    mlp: MlpParams
+
+    @model_validator(mode="after")
+    def _check_scenes(self):
+        for scene in self.regressor:
+            if scene not in CAMERAS:
+                raise ValueError(f"privileged.regressor.{scene}: no such scene; the scenes are {', '.join(CAMERAS)}")
+        return self
+
+
 MAX_DAGGER_CONDITIONS = 10_000  # a round's own sim indices (dmlram.analysis.rollout.dagger.ROUND_STRIDE)
 
 
@@ -360,6 +386,7 @@ class Params(_Strict):
     rollout: RolloutParams
     dagger: DaggerParams
     perception: PerceptionParams
+    privileged: PrivilegedParams
 
     @model_validator(mode="after")
     def _check(self):
@@ -375,6 +402,10 @@ class Params(_Strict):
             raise ValueError(f"image.weights: has no entry for {arch} (spatial.backbone {self.spatial.backbone} reads its maps); "
                              f"add `{arch}: imagenet` or `{arch}: random`")
         return self
+
+    def controller(self, cfg) -> str:
+        """The privileged control's head for dataset `cfg` (a sim one): its scene's, else state.regressor."""
+        return self.privileged.regressor.get(getattr(cfg, "scene", None), self.state.regressor)
 
     def dataset(self, name: str) -> SimData | RldsData:
         entries = self.data.entries

@@ -406,10 +406,10 @@ def privileged_markdown(result: dict) -> list[str]:
         return []
     m, c = result[PRIVILEGED][PRIVILEGED], result["headline"]["vs_privileged"]
     return ["### The privileged control (sim only: not a competitor)", "",
-            "The headline's state regressor given the true start pose of the named object and the place target,",
-            "which the scene knows and a camera must show (models/privileged.py); no frames, no instruction. It bounds",
-            "what perception and grounding cost this head on these demonstrations. Headline minus it: positive means",
-            "the privileged control is better.", "",
+            "A head on the state features (privileged.regressor for the scene, else the headline's state regressor)",
+            "given the true start pose of the named object and the place target, which the scene knows and a camera",
+            "must show (models/privileged.py); no frames, no instruction. It bounds what perception and grounding cost",
+            "a policy on these demonstrations. Headline minus it: positive means the privileged control is better.", "",
             "| model | MSE | 95% CI | seed SD | headline minus it | 95% CI |", "|---|---|---|---|---|---|",
             f"| privileged (PRIVILEGED) | {_fmt(m['mse'])} | {_ci(m['ci95']['mse'])} | {_fmt(m['seeds']['mse_sd'])} | "
             f"{_fmt(c['mse_difference'])} | {_ci(c['ci95'])} |", ""]

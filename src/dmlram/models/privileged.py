@@ -1,9 +1,10 @@
-"""The privileged control: the headline's state regressor given, beside the state window, what
-the scene knows of the task at the episode's start (`dmlram.sources.scene.Scene.task_features`:
-the named object's position and turn and the place target), read from fetch's meta.json (sim
-only). It sees no frame and needs no grounding: the named object is given, so it bounds what
-perception and language cost a policy with this head and these demonstrations, offline and in
-the closed loop. Tables call it privileged."""
+"""The privileged control: a head on the state window (the scene's `privileged.regressor`, else
+the headline's state regressor: `make_controller`) given, beside it, what the scene knows of the
+task at the episode's start (`dmlram.sources.scene.Scene.task_features`: the named object's
+position and turn and the place target), read from fetch's meta.json (sim only). It sees no
+frame and needs no grounding: the named object is given, so it bounds what perception and
+language cost a policy with this head and these demonstrations, offline and in the closed loop.
+Perceive, then act drives it with estimated poses. Tables call it privileged."""
 
 from __future__ import annotations
 
@@ -30,17 +31,60 @@ def task_rows(raw_dir, episode: np.ndarray) -> np.ndarray:
     return np.asarray([task[e] for e in episode.tolist()], np.float32)
 
 
+def make_controller(name: str, params, seed: int):
+    """An unfitted head of the privileged control (`Params.controller`): the state models' `rf` or
+    `sgd` (dmlram.models.state.make_regressor), or `mlp`: scikit-learn's MLPRegressor (Adam,
+    ReLU, stopping early on a tenth of its rows) on standardised inputs, as `MlpController`."""
+    from dmlram.models.state import make_regressor
+
+    if name != "mlp":
+        return make_regressor(name, params.state, seed)
+    return MlpController(params.privileged.mlp, seed)
+
+
+class MlpController:
+    """fit(x, y) -> a fitted Pipeline(StandardScaler, MLPRegressor) of `privileged.mlp`. It fits on
+    one BLAS thread, so its bytes do not depend on the machine's cores, and drops the optimiser's
+    state (Adam's moments, twice the weights, which only a further partial_fit would read) before
+    anything saves it."""
+
+    def __init__(self, hp, seed: int):
+        self.hp, self.seed = hp, seed
+
+    def fit(self, x: np.ndarray, y: np.ndarray):
+        from sklearn.neural_network import MLPRegressor
+        from sklearn.pipeline import make_pipeline
+        from sklearn.preprocessing import StandardScaler
+        from threadpoolctl import threadpool_limits
+
+        hp = self.hp
+        model = make_pipeline(StandardScaler(), MLPRegressor(
+            hidden_layer_sizes=tuple(hp.hidden), alpha=hp.alpha, learning_rate_init=hp.lr, max_iter=hp.max_iter,
+            early_stopping=True, n_iter_no_change=hp.patience, random_state=self.seed))
+        with threadpool_limits(1, user_api="blas"):
+            model.fit(x, y)
+        model[-1]._optimizer = None
+        return model
+
+
 class PrivilegedModel(StateModel):
     """A StateModel whose rows also carry their episode's task features (`task`: one row per
-    window row), appended to the state features."""
+    window row), appended to the state features; `params` (the project's) also gives the MLP head."""
 
-    def __init__(self, name: str, store, state_params, task: np.ndarray):
-        super().__init__(name, store, state_params)
-        self.task = task
+    def __init__(self, name: str, store, params, task: np.ndarray):
+        super().__init__(name, store, params.state)
+        self.task, self.project = task, params
 
     def xy(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x, y = super().xy(rows)
         return privileged_inputs(x, self.task[rows]), y
+
+    def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int):
+        if self.name != "mlp":
+            return super().fit(train_rows, val_rows, seed)
+        # the train episodes' rows, in memory (a sim dataset's few thousand); its early stopping splits them itself
+        self.fit_rows.append({"available": int(len(train_rows)), "used": int(len(train_rows))})
+        return make_controller("mlp", self.project, seed).fit(*self.xy(train_rows))
 
 
 def privileged_inputs(state_features: np.ndarray, task: np.ndarray) -> np.ndarray:

@@ -125,8 +125,9 @@ NOTES = {
                         "policy that ignores language gets by the layout alone"),
     "corrective_expert": ("the corrective expert that labels DAgger's states (sources/expert.py), every step its own "
                           "action re-planned from the state, without noise: the reference for what its labels can teach"),
-    "privileged": ("PRIVILEGED control: the headline's state regressor given the true start pose of the named object and "
-                   "the place target (sim only), no frames: what perception and grounding cost"),
+    "privileged": ("PRIVILEGED control: a head on the state window (privileged.regressor: the headline's forest unless "
+                   "the scene names another; an MLP on bridge) given the true start pose of the named object and the place "
+                   "target (sim only), no frames: what perception and grounding cost"),
     "privileged_dagger": ("PRIVILEGED control after the DAgger rounds (dagger@D): refitted on the states it visited, "
                           "labelled by the corrective expert"),
     "perceived": ("perceive, then act: the privileged control (after dagger@D's rounds where they ran, which used true "

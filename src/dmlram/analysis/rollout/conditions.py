@@ -15,6 +15,9 @@ from dmlram.core.errors import ContractError
 # the first sim episode index of the fresh conditions: far above any dataset's `episodes`, so that
 # they stay the same conditions when a dataset grows
 FRESH_OFFSET = 1_000_000
+# conditions to choose on (a head, a number of rounds: bench/), never the fresh ones that report the
+# choice: above the fresh conditions' (rollout.fresh_conditions <= 10,000), below the layouts'
+VALIDATION_OFFSET = 1_500_000
 
 
 @dataclass(frozen=True)
@@ -27,15 +30,15 @@ class InitialCondition:
     swap: bool = False  # the same world with the other object named (the bridge scene's instruction swap)
 
 
-def fresh_conditions(cfg, n: int) -> list[InitialCondition]:
-    """`n` initial conditions of `cfg`'s scene and seed that no fetched episode used."""
+def fresh_conditions(cfg, n: int, first: int = FRESH_OFFSET) -> list[InitialCondition]:
+    """`n` initial conditions of `cfg`'s scene and seed that no fetched episode used, from sim
+    index `first` (VALIDATION_OFFSET: the ones to choose on)."""
     from dmlram.sources.tasks import source_id
 
     if cfg.episodes > FRESH_OFFSET:
         raise ContractError(f"{cfg.episodes} episodes reach the fresh rollout conditions' indices ({FRESH_OFFSET}...); "
                             f"use fewer episodes or raise FRESH_OFFSET in dmlram.analysis.rollout.conditions")
-    return [InitialCondition(None, source_id(cfg.scene, cfg.seed, FRESH_OFFSET + k), FRESH_OFFSET + k, cfg.seed, None)
-            for k in range(n)]
+    return [InitialCondition(None, source_id(cfg.scene, cfg.seed, first + k), first + k, cfg.seed, None) for k in range(n)]
 
 
 def held_out_episodes(raw_dir, windows_dir, cfg) -> list[InitialCondition]:

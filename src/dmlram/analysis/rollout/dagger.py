@@ -5,7 +5,7 @@ A policy trained only on the expert's own states drifts off them and meets state
 it; the labels of those states are what it lacks.
 
 A learner says what a visited state is to its model and how it refits: `PrivilegedLearner` (the
-privileged control's forest: the state window and the task features) and `SpatialLearner` (the
+privileged control: the state window and the task features) and `SpatialLearner` (the
 spatial variant: each visited frame's maps and the state window, appended to the train
 episodes' windows as episodes of their own).
 
@@ -83,7 +83,7 @@ def standardised_labels(rollouts, norm: dict) -> np.ndarray:
 
 
 class PrivilegedLearner:
-    """The privileged control's forest as DAgger's learner: a visited state is its input row (the
+    """The privileged control as DAgger's learner: a visited state is its input row (the
     state window and the task features, `PrivilegedPolicy.visited`); each refit is `fit(x, y)` on
     the demonstrations' rows and every label so far."""
 
@@ -219,17 +219,18 @@ def dagger_rounds(cfg, learner, *, rounds: int, conditions: int, beta: float, ch
 
 def privileged_learner(d: str, params) -> PrivilegedLearner:
     """The privileged control of dataset `d` as the rounds start from it: train_privileged's
-    replicate 0, the demonstrations' train rows as it was fitted on them, the forest's refit."""
+    replicate 0, the demonstrations' train rows as it was fitted on them, its head's refit."""
     from dmlram.analysis.rollout.policies import PrivilegedPolicy
     from dmlram.core import layout
     from dmlram.data.windows import WindowStore, read_norm, read_window_index
     from dmlram.deploy.policy import HeadlinePolicy
-    from dmlram.models.privileged import PrivilegedModel, task_rows
-    from dmlram.models.state import STATE_COLUMNS, cache_parts, load_estimator, make_regressor
+    from dmlram.models.privileged import PrivilegedModel, make_controller, task_rows
+    from dmlram.models.state import STATE_COLUMNS, cache_parts, load_estimator
 
+    head = params.controller(params.dataset(d))
     index = read_window_index(layout.windows_dir(d))
-    store = WindowStore(layout.windows_dir(d), STATE_COLUMNS, cache_parts("rf", params.state))
-    demos = PrivilegedModel("rf", store, params.state, task_rows(layout.raw_dir(d), index.episode))
+    store = WindowStore(layout.windows_dir(d), STATE_COLUMNS, cache_parts(head, params.state))
+    demos = PrivilegedModel(head, store, params, task_rows(layout.raw_dir(d), index.episode))
     x, y = demos.xy(demos.rows_for_fit(np.flatnonzero(index.mask("train")), params.seed))
     states = HeadlinePolicy.from_pretrained(layout.headline_dir(d), "state_only")  # the state window, once
 
@@ -237,7 +238,7 @@ def privileged_learner(d: str, params) -> PrivilegedLearner:
         return PrivilegedPolicy(states, model)
 
     def fit(xs, ys):
-        return make_regressor("rf", params.state, params.seed).fit(xs, ys)
+        return make_controller(head, params, params.seed).fit(xs, ys)
 
     return PrivilegedLearner(make_policy, fit, x, y, load_estimator(layout.model_path(d, layout.PRIVILEGED)),
                              read_norm(layout.windows_dir(d)))
