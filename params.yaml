@@ -181,7 +181,7 @@ perception:                     # perceive, then act (models/perception.py, perc
 
 privileged:                     # the privileged control (train_privileged@D, dagger@D): given the scene's true start poses; perceive, then act drives it
   regressor:                    # per scene, its head; a scene left out: state.regressor's (the headline's forest)
-    bridge: mlp                 # the forest is a poor closed-loop controller here (bench/results/privileged-head-amd-epyc.json)
+    bridge: mlp                 # chosen on validation conditions: 35 of 40 against the forest's 21 (bench/results/privileged-head-validation-amd-epyc.json)
   mlp:                          # scikit-learn's MLPRegressor on standardised inputs, early stopping on a tenth of its rows
     hidden: [256, 256]
     alpha: 0.0001

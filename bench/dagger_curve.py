@@ -14,7 +14,8 @@ them) rolled out from the `rollout.fresh_conditions` fresh conditions. The model
 spatial_dagger, or spatial_language_dagger where the instructions vary): its count here must be
 the one in metrics/rollouts/<D>.json. This takes many minutes. First, the corrective expert's own
 successes from the same conditions (every step its label, as rollout_baselines rolls out `corrective_expert`; the scripted
-policy's are in metrics/rollouts/<D>.json). Numbers depend on the CPU only through time (named in the output).
+policy's are in metrics/rollouts/<D>.json). The forest's numbers depend on the CPU only through time (named in
+the output); an MLP head's (privileged.regressor) on its BLAS kernels' last bits too.
 """
 
 import argparse

@@ -8,7 +8,7 @@ For each dataset and episode count, clones HEAD into a scratch folder, sets `dat
 training replicate (`seeds: 1`: replicate 0, the one the closed loop plays, is the same model
 as with more seeds) and only the models the closed loop plays (the headline backbone, late and
 late_language), runs `dvc repro <stage>@<D>` with an empty HOME and reports every policy's
-successes on the 30 fresh conditions (the same conditions whatever the count). `rollout_baselines`
+successes on the `rollout.fresh_conditions` fresh conditions (the same conditions whatever the count). `rollout_baselines`
 (the default: minutes) rolls out the policies that read no frame (the privileged control, the
 state model, the scripted ones); `rollout` adds the image policies and the spatial variant, whose
 training grows with the episodes (~4 min a scene at 60). The default's 60-episode numbers are in

@@ -57,6 +57,7 @@ def main() -> None:
     camera = args.camera or perception_camera(cfg, hp)
     seen_cfg = cfg.model_copy(update={"camera": camera})
     start = time.perf_counter()
+    args.head = args.head or params.controller(cfg)
     result = {"cpu": cpu_name(), "command": "PYTHONPATH=src python bench/perceive_then_act.py " + " ".join(sys.argv[1:]),
               "dataset": d, "camera": camera, "layouts": hp.layouts, "head": args.head}
     b = params.spatial.backbone
@@ -71,7 +72,6 @@ def main() -> None:
     result["perception"]["fit_s"] = round(time.perf_counter() - t0, 1)
     print(d, "perception", result["perception"], flush=True)
     learner = privileged_learner(d, params)
-    args.head = args.head or params.controller(cfg)
     if args.head != params.controller(cfg):
         learner.fit = lambda x, y: make_head(args.head, params).fit(x, y)
         learner.refit()  # on the demonstrations' rows alone, with this head

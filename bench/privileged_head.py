@@ -30,7 +30,7 @@ def make_head(name: str, params):
     from dmlram.models.privileged import make_controller
 
     if name not in ("rf", "mlp"):
-        raise SystemExit(f"--heads: {name} is not one of rf, mlp")
+        raise SystemExit(f"head {name}: not one of rf, mlp")
     return make_controller(name, params, params.seed)
 
 

@@ -38,7 +38,7 @@ def test_the_corrective_expert_lifts_from_its_own_states_and_from_states_a_learn
         pushed = [expert_run(scene, FRESH + k, shaken_steps=15, shake=0.01) > LIFT_SUCCESS_M for k in range(4)]
     finally:
         scene.close()
-    # on the default's 30 fresh conditions (these 4 are the first of them) the scripted policy
+    # on the first 30 of the default's fresh conditions (these 4 are the first of them) the scripted policy
     # lifts in 23 (kuka) and 30 (bridge), the expert in 28 and 30 (bench/results/dagger-curve-amd-epyc.json)
     assert sum(own) >= 3 and sum(pushed) >= 3, (own, pushed)
 

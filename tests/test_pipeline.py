@@ -752,7 +752,8 @@ def test_a_scene_change_that_changes_the_frames_remakes_every_part(own_project):
 def test_changing_the_forest_reruns_rf_stages_and_their_fusions_only(own_project):
     repo, _ = own_project
     ran, _ = repro_with(repo, **{"state.rf.n_estimators": 6})
-    # rf is the headline's regressor: its export, the hybrid fusions and the privileged control (which read it) re-run too
+    # rf is the headline's regressor: its export and the hybrid fusions re-run, and the privileged control (whose head
+    # falls back on state.regressor where the scene names none, so it lists `state`) with its DAgger rounds
     assert ran == {"train_state@tiny-rf", "train_privileged@tiny", "fuse@tiny", "fuse_strategies@tiny", "evaluate", "export@tiny",
                    "dagger@tiny", "rollout_baselines@tiny", "rollout@tiny",
                    "explain@tiny", "plot@tiny"}

@@ -318,14 +318,15 @@ def test_the_blind_control_gets_an_instruction_that_does_not_depend_on_its_batch
     assert sum(a != b for a, b in zip(said[0], mine)) >= 4
 
 
-def test_the_privileged_mlp_head_learns_and_saves_as_the_same_bytes_whose_load_predicts_the_same(tmp_path):
-    """privileged.regressor's `mlp`: it fits a smooth map, two fits write the same file, and the
-    file (no optimiser state, no type outside skops' trusted ones) predicts what was fitted."""
+def test_the_privileged_mlp_head_learns_saves_as_the_same_bytes_and_predicts_each_row_whatever_its_batch(tmp_path):
+    """privileged.regressor's `mlp`: it fits a smooth map, two fits write the same file, the file
+    (no optimiser state, no type outside skops' trusted ones) predicts what was fitted, and each
+    row's prediction does not depend on the rows beside it."""
     from dmlram.core.params import validate_params
     from dmlram.models.privileged import make_controller
-    from dmlram.models.state import load_estimator, save_estimator
+    from dmlram.models.state import load_estimator, predict_in_order, save_estimator
 
-    params = validate_params(tiny_params(**{"privileged.mlp.hidden": [32], "privileged.mlp.max_iter": 300}))
+    params = validate_params(tiny_params(**{"privileged.mlp.hidden": [32], "privileged.mlp.max_iter": 200}))
     x = np.random.default_rng(0).normal(size=(600, 6)).astype(np.float32)
     y = np.stack([2 * x[:, 0] - x[:, 1], np.tanh(x[:, 2] * x[:, 3])], 1).astype(np.float32)
     fitted = make_controller("mlp", params, 0).fit(x, y)
@@ -335,8 +336,18 @@ def test_the_privileged_mlp_head_learns_and_saves_as_the_same_bytes_whose_load_p
     save_estimator(make_controller("mlp", params, 0).fit(x, y), tmp_path / "b.skops")
     assert (tmp_path / "a.skops").read_bytes() == (tmp_path / "b.skops").read_bytes()
     np.testing.assert_array_equal(load_estimator(tmp_path / "a.skops").predict(x), fitted.predict(x))
+    # the closed loop's prediction: a row's action the same whichever rows share its batch (a
+    # plain batched predict is not: gemv for one row, gemm for several)
+    every = predict_in_order(fitted, x[:50])
+    for i in (0, 7, 49):
+        assert np.array_equal(predict_in_order(fitted, x[[i]])[0], every[i])
+        assert np.array_equal(predict_in_order(fitted, x[[i, 3, 11]])[0], every[i])
+    assert predict_in_order(fitted, x[:0]).shape == (0, 2)
     assert params.controller(params.dataset("tiny")) == "mlp"  # the tiny scene is bridge's (tests/conftest.py)
     assert validate_params(tiny_params(**{"privileged.regressor": {}})).controller(params.dataset("tiny")) == "rf"
+    # a scene left out, or recorded data (no scene): the headline's state regressor
+    sgd = validate_params(tiny_params(**{"state.compare": ["rf", "sgd"], "state.regressor": "sgd"}))
+    assert sgd.controller(SimpleNamespace(scene="kuka")) == "sgd" == sgd.controller(SimpleNamespace(source="rlds"))
 
 
 def test_privileged_regressor_names_a_scene_the_project_has():

@@ -44,9 +44,11 @@ def make_controller(name: str, params, seed: int):
 
 class MlpController:
     """fit(x, y) -> a fitted Pipeline(StandardScaler, MLPRegressor) of `privileged.mlp`. It fits on
-    one BLAS thread, so its bytes do not depend on the machine's cores, and drops the optimiser's
-    state (Adam's moments, twice the weights, which only a further partial_fit would read) before
-    anything saves it."""
+    one BLAS thread, so its bytes do not depend on the machine's cores (they do on its BLAS
+    kernels: another CPU family can move the last bits), and drops the optimiser's state (Adam's
+    moments, twice the weights, which only a further partial_fit would read) before anything saves
+    it. `dmlram.models.state.predict_in_order` predicts with it row by row. Its early stopping
+    holds out a random tenth of the rows it is given (scikit-learn's), not the val episodes."""
 
     def __init__(self, hp, seed: int):
         self.hp, self.seed = hp, seed
@@ -55,13 +57,14 @@ class MlpController:
         from sklearn.neural_network import MLPRegressor
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import StandardScaler
-        from threadpoolctl import threadpool_limits
+
+        from dmlram.models.state import one_blas_thread
 
         hp = self.hp
         model = make_pipeline(StandardScaler(), MLPRegressor(
             hidden_layer_sizes=tuple(hp.hidden), alpha=hp.alpha, learning_rate_init=hp.lr, max_iter=hp.max_iter,
             early_stopping=True, n_iter_no_change=hp.patience, random_state=self.seed))
-        with threadpool_limits(1, user_api="blas"):
+        with one_blas_thread():
             model.fit(x, y)
         model[-1]._optimizer = None
         return model

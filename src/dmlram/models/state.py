@@ -55,13 +55,34 @@ def _batches(rows: np.ndarray):
         yield rows[i:i + BATCH_ROWS]
 
 
+_BLAS = None  # threadpoolctl's controller of this process's BLAS libraries, found once (~2 ms a search)
+
+
+def one_blas_thread():
+    """A context in which numpy's BLAS runs on one thread: its results then do not depend on the
+    machine's cores, and the closed loop's forked workers do not oversubscribe them."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
+
+
 def predict_in_order(model, x: np.ndarray) -> np.ndarray:
-    """model.predict(x), the same bits on any machine: a forest's trees are summed here in their
-    order and divided by their number, as RandomForestRegressor.predict does with n_jobs=1. Its
-    own predict with n_jobs=-1 sums them in the order its threads finish, so the last bit of a
-    prediction changed from run to run (and DVC re-ran whatever read it). No joblib dispatch per
-    tree either (~0.3 ms each: most of a closed-loop step's state prediction). Any other model:
-    its own predict."""
+    """model.predict(x), each row's bits independent of the rows beside it and of the run: a
+    forest's trees are summed here in their order and divided by their number, as
+    RandomForestRegressor.predict does with n_jobs=1. Its own predict with n_jobs=-1 sums them in
+    the order its threads finish, so the last bit of a prediction changed from run to run (and DVC
+    re-ran whatever read it). No joblib dispatch per tree either (~0.3 ms each: most of a
+    closed-loop step's state prediction). An MLP (the privileged control's `mlp` head) predicts
+    row by row on one thread: numpy sends a 1-row product to BLAS's gemv and a k-row one to gemm,
+    whose last bits differ, so a batch would make one episode's action depend on which episodes
+    share its step. Any other model: its own predict."""
+    if _is_mlp(model):
+        with one_blas_thread():
+            rows = [model.predict(row[None]) for row in np.asarray(x)]
+        return np.concatenate(rows) if rows else np.zeros((0, model[-1].n_outputs_))
     if not isinstance(model, RandomForestRegressor):
         return model.predict(x)
     if x.ndim != 2 or x.shape[1] != model.n_features_in_:  # the trees' own check is skipped below
@@ -73,6 +94,13 @@ def predict_in_order(model, x: np.ndarray) -> np.ndarray:
         y += tree.predict(x, check_input=False)
     y /= len(model.estimators_)
     return y
+
+
+def _is_mlp(model) -> bool:
+    from sklearn.neural_network import MLPRegressor
+    from sklearn.pipeline import Pipeline
+
+    return isinstance(model, Pipeline) and isinstance(model[-1], MLPRegressor)
 
 
 # What a state-model file may hold beyond skops' default trust (scikit-learn's estimators, numpy):

@@ -24,8 +24,8 @@ Cost: every (policy, episode) has its own PyBullet world and all learned policie
 stepped together (`dmlram.sources.lockstep.run_lockstep`, `Together`), so that each control step
 makes one backbone call for every new frame; only the image policies' worlds render. On a
 2-core CPU a call's fixed cost dominates (a batch of 14 VGG16 frames costs less than 7 one at a
-time). The default (20 test episodes and 30 fresh conditions per scene, 40 steps, 128 px) takes
-65-90 s per scene on 2 cores (docs/performance.md).
+time). The default (20 test episodes and 40 fresh conditions per scene, 40 steps, 128 px) takes
+minutes per scene on 2 cores (docs/performance.md).
 
 Parts: `conditions` (which initial conditions), `policies` (the learned and baseline policies,
 stepped together), `closed_loop` (running and scoring them), `stats` (Wilson intervals,

@@ -23,8 +23,8 @@ FILM_POLICY = "headline"
 # Episodes stepped together: a learned policy's backbone call per step batches this many frames
 # per image policy, and memory holds (learned policies x this) PyBullet worlds of ~0.1 GB each
 # (bench/scale.py measured rollout's peak PSS at 1.7 GiB for 2 test episodes, 4.9 GiB for 10).
-# 5: the default's 20 test episodes and 30 fresh conditions are 4 and 6 chunks, whole rounds on
-# 2 cores (with 4, 5 and 8 chunks left a core idle in two of seven rounds).
+# 5: the default's 20 test episodes and 40 fresh conditions are 4 and 8 chunks, whole rounds on
+# 2 cores (with 30 fresh conditions, chunks of 4 left a core idle in two of seven rounds).
 EPISODES_TOGETHER = 5
 
 
@@ -125,9 +125,9 @@ NOTES = {
                         "policy that ignores language gets by the layout alone"),
     "corrective_expert": ("the corrective expert that labels DAgger's states (sources/expert.py), every step its own "
                           "action re-planned from the state, without noise: the reference for what its labels can teach"),
-    "privileged": ("PRIVILEGED control: a head on the state window (privileged.regressor: the headline's forest unless "
-                   "the scene names another; an MLP on bridge) given the true start pose of the named object and the place "
-                   "target (sim only), no frames: what perception and grounding cost"),
+    "privileged": ("PRIVILEGED control: a head on the state window (the scene's privileged.regressor, else the headline's "
+                   "state regressor) given the true start pose of the named object and the place target (sim only), no "
+                   "frames: what perception and grounding cost"),
     "privileged_dagger": ("PRIVILEGED control after the DAgger rounds (dagger@D): refitted on the states it visited, "
                           "labelled by the corrective expert"),
     "perceived": ("perceive, then act: the privileged control (after dagger@D's rounds where they ran, which used true "
