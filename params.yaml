@@ -175,7 +175,7 @@ perception:                     # perceive, then act (models/perception.py, perc
   width: 32                     # the two 3x3 convolutions' channels (the second FiLM-ed by the instruction); 64: ~2x the fit, 0.95 vs 1.01 cm
   lr: 0.001
   weight_decay: 0.0001
-  epochs: 30
+  epochs: 100                   # a cap early stopping (on the val layouts) stays under: at 30 the cap stopped both scenes' fits
   patience: 8
   batch_size: 128
 

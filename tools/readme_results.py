@@ -41,6 +41,11 @@ REAL = ROOT / "bench" / "results" / "real-bridge_debug"  # its metrics/ folder, 
 REAL_START, REAL_END = "<!-- real results: tools/readme_results.py -->", "<!-- /real results -->"
 
 
+
+def p_value(p: float) -> str:
+    """A p-value to four decimals, or `< 0.0001` where those would read 0."""
+    return "< 0.0001" if p < 0.0001 else f"{p:.4f}"
+
 def interval(block: dict) -> str:
     lo, hi = block["ci95"]["mse"]
     return f"{block['mse']:.3f} [{lo:.3f}, {hi:.3f}]"
@@ -159,7 +164,7 @@ def table(root: Path = ROOT, compact: bool = False) -> str:
                     "frame) / its blind control / the same control on the true poses; perceived vs blind, McNemar exact p",
                     " / ".join(str(block[n]["successes"]) if n in block else "-" for n in ("perceived", "perceived_blind",
                                                                                          controller))
-                    + f" of {block['perceived']['episodes']}" + (f"; p {mc['mcnemar_exact_p']:.4f}" if mc else ""))
+                    + f" of {block['perceived']['episodes']}" + (f"; p {p_value(mc['mcnemar_exact_p'])}" if mc else ""))
             for name in ("spatial_dagger", "spatial_language_dagger"):  # with dagger.spatial: true
                 if name in block:
                     add(f"closed loop, {label}: {name.replace('_', ' ')}, successes", f"{block[name]['successes']} of "
