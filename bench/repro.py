@@ -111,7 +111,7 @@ def cold_repro(rev: str, keep_home: bool = False, outputs: Path | None = None, a
         result = {"wall_s": round(wall, 1), "command": " ".join(Path(c).name for c in cmd),
                   "fresh_home": home is not None, "stages": stage_timings(clone)}
         if after:  # as a user after `make repro` on a clone: the results committed, then each command
-            commit = "git add -A && git commit -qm 'cold run'"
+            commit = "git add -A && git commit -q --allow-empty -m 'cold run'"
             subprocess.run(commit, shell=True, cwd=clone, env=env(clone, home), check=True, capture_output=True)
             result["after"] = [timed(command, clone, env(clone, home)) for command in after]
         if keep_project is not None:  # the run's project, its data included, to study after the run
