@@ -10,7 +10,7 @@ from dmlram.core.cli import stage_main, stage_setup
 from dmlram.data.preds import write_preds
 from dmlram.data.windows import WindowStore, read_window_index
 from dmlram.models.crossfit import refit_replicate
-from dmlram.models.privileged import TASK_NAMES, PrivilegedModel, task_rows
+from dmlram.models.privileged import TASK_NAMES, PrivilegedModel, controller_params, task_rows
 from dmlram.models.state import STATE_COLUMNS, cache_parts, save_estimator
 
 
@@ -31,8 +31,7 @@ def main() -> None:
                                 params, task)
         results = [refit_replicate(index, model, seed=params.seed, replicate=k, label=f"{d}/{layout.PRIVILEGED}")
                    for k in range(params.seeds)]
-        hp = params.privileged.mlp if r == "mlp" else getattr(params.state, r)
-        info = {"model": layout.PRIVILEGED, "dataset": d, "regressor": r, "params": hp.model_dump(),
+        info = {"model": layout.PRIVILEGED, "dataset": d, "regressor": r, "params": controller_params(r, params).model_dump(),
                 "task_features": list(TASK_NAMES), "privileged": True}
         save_estimator(results[0].final, out / f"{layout.PRIVILEGED}{layout.ESTIMATOR_SUFFIX}")
         write_preds(out / f"{layout.PRIVILEGED}.parquet", index,

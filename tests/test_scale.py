@@ -432,7 +432,9 @@ SLOW_STAGE = """stages:
 def test_a_signal_to_the_wrapper_reaches_dvc_and_stops_the_whole_head(tmp_path, signame):
     """`python -m dmlram.core.cluster dvc repro`, signalled while the stage runs: the signal goes
     to dvc and its stage, the wrapper waits for them, then the private head goes with every
-    process and its temp dir."""
+    process and its temp dir. The wrapper is started as a script's background job starts it, with
+    SIGINT ignored (what a child inherits across exec): dvc and the stage must still get it, and
+    end on it, not on the SIGKILL after the grace."""
     import psutil
 
     home = tmp_path / "home"
@@ -443,7 +445,8 @@ def test_a_signal_to_the_wrapper_reaches_dvc_and_stops_the_whole_head(tmp_path, 
     subprocess.run("git init -q && dvc init -q", shell=True, cwd=repo, env=env, check=True)
     (repo / "dvc.yaml").write_text(SLOW_STAGE)
     wrapper = subprocess.Popen([sys.executable, "-m", "dmlram.core.cluster", "dvc", "repro"], cwd=repo, env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     deadline = time.time() + 240
     while not (repo / "started").exists() and time.time() < deadline and wrapper.poll() is None:
         time.sleep(0.1)
@@ -456,7 +459,7 @@ def test_a_signal_to_the_wrapper_reaches_dvc_and_stops_the_whole_head(tmp_path, 
     assert any("dvc" in " ".join(p.cmdline()) for p in family)
     wrapper.send_signal(getattr(signal, signame))
     code = wrapper.wait(timeout=120)
-    assert code != 0
+    assert code not in (0, 128 + signal.SIGKILL), code  # stopped by the signal, not killed when the grace ran out
     alive = []
     for p in family:
         with contextlib.suppress(psutil.Error):

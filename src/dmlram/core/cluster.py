@@ -308,21 +308,34 @@ def run_forwarding_signals(argv: list[str], env: Mapping[str, str] | None = None
     """Run CMD in a process group of its own and wait for it; a SIGINT or SIGTERM this process
     gets goes to that whole group (dvc and the stage it runs, as Ctrl-C in a terminal reaches
     them), once, and CMD is given CHILD_GRACE_S to clean up before SIGKILL. Returns CMD's exit
-    status (128 + the signal's number if a signal ended it, as a shell says)."""
+    status (128 + the signal's number if a signal ended it, as a shell says).
+
+    The handlers are set before CMD starts: a child inherits an ignored signal across exec, and a
+    process started in the background of a script (or by a CI runner) ignores SIGINT, so dvc and
+    its stage would ignore the forwarded Ctrl-C and be killed only when the grace ran out.
+    A handled signal is reset to its default in the child."""
     import signal
 
-    child = subprocess.Popen(argv, env=None if env is None else dict(env), process_group=0)
-    got: list[int] = []
+    got: list[int] = []  # the first signal, once it came
+    sent: list[bool] = []
+    child: subprocess.Popen | None = None
+
+    def send() -> None:
+        if got and child is not None and not sent:
+            sent.append(True)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.pid, got[0])
 
     def forward(signum, _frame):
         if not got:
             got.append(signum)
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(child.pid, signum)
+            send()
 
     previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
     deadline = None
     try:
+        child = subprocess.Popen(argv, env=None if env is None else dict(env), process_group=0)
+        send()  # a signal that came while CMD was starting
         # short waits, not one blocking one: a wait started before the signal would go on with no
         # timeout after the handler ran, and a CMD that ignores the signal would keep the wrapper
         # (and the head) forever

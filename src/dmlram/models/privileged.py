@@ -31,6 +31,12 @@ def task_rows(raw_dir, episode: np.ndarray) -> np.ndarray:
     return np.asarray([task[e] for e in episode.tolist()], np.float32)
 
 
+def controller_params(name: str, params):
+    """The section of the project's params that configures the privileged control's head `name`
+    (what make_controller builds it from, and what its preds record)."""
+    return params.privileged.mlp if name == "mlp" else getattr(params.state, name)
+
+
 def make_controller(name: str, params, seed: int):
     """An unfitted head of the privileged control (`Params.controller`): the state models' `rf` or
     `sgd` (dmlram.models.state.make_regressor), or `mlp`: scikit-learn's MLPRegressor (Adam,
@@ -39,7 +45,7 @@ def make_controller(name: str, params, seed: int):
 
     if name != "mlp":
         return make_regressor(name, params.state, seed)
-    return MlpController(params.privileged.mlp, seed)
+    return MlpController(controller_params(name, params), seed)
 
 
 class MlpController:
@@ -82,12 +88,8 @@ class PrivilegedModel(StateModel):
         x, y = super().xy(rows)
         return privileged_inputs(x, self.task[rows]), y
 
-    def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int):
-        if self.name != "mlp":
-            return super().fit(train_rows, val_rows, seed)
-        # the train episodes' rows, in memory (a sim dataset's few thousand); its early stopping splits them itself
-        self.fit_rows.append({"available": int(len(train_rows)), "used": int(len(train_rows))})
-        return make_controller("mlp", self.project, seed).fit(*self.xy(train_rows))
+    def make_head(self, seed: int):
+        return make_controller(self.name, self.project, seed)
 
 
 def privileged_inputs(state_features: np.ndarray, task: np.ndarray) -> np.ndarray:

@@ -195,13 +195,20 @@ class StateModel:
         return np.sort(np.random.default_rng(seed).choice(train_rows, limit, replace=False))
 
     def fit(self, train_rows: np.ndarray, val_rows: np.ndarray, seed: int):
+        """A fitted head on the train rows. SGD streams them from the window parts (`_fit_sgd`);
+        every other head is fitted on them in memory, as `make_head` builds it. val is unused:
+        the forest does not stop early, and the MLP holds out rows of its own."""
         rows = self.rows_for_fit(train_rows, seed)
         record = {"available": int(len(train_rows)), "used": int(len(rows))}
         self.fit_rows.append(record)
-        if self.name == "rf":  # no early stopping: val is unused
-            return make_regressor(self.name, self.params, seed).fit(*self.xy(rows))
-        model, record["epochs"] = self._fit_sgd(rows, seed)
-        return model
+        if self.name == "sgd":
+            model, record["epochs"] = self._fit_sgd(rows, seed)
+            return model
+        return self.make_head(seed).fit(*self.xy(rows))
+
+    def make_head(self, seed: int):
+        """An unfitted in-memory head (anything with fit(x, y) returning the fitted model)."""
+        return make_regressor(self.name, self.params, seed)
 
     def _fit_sgd(self, rows: np.ndarray, seed: int):
         """SGDRegressor.fit's algorithm over batches: one pass for the scaler, then epochs of

@@ -224,7 +224,7 @@ def privileged_learner(d: str, params) -> PrivilegedLearner:
     from dmlram.core import layout
     from dmlram.data.windows import WindowStore, read_norm, read_window_index
     from dmlram.deploy.policy import HeadlinePolicy
-    from dmlram.models.privileged import PrivilegedModel, make_controller, task_rows
+    from dmlram.models.privileged import PrivilegedModel, task_rows
     from dmlram.models.state import STATE_COLUMNS, cache_parts, load_estimator
 
     head = params.controller(params.dataset(d))
@@ -238,7 +238,7 @@ def privileged_learner(d: str, params) -> PrivilegedLearner:
         return PrivilegedPolicy(states, model)
 
     def fit(xs, ys):
-        return make_controller(head, params, params.seed).fit(xs, ys)
+        return demos.make_head(params.seed).fit(xs, ys)
 
     return PrivilegedLearner(make_policy, fit, x, y, load_estimator(layout.model_path(d, layout.PRIVILEGED)),
                              read_norm(layout.windows_dir(d)))
