@@ -444,9 +444,10 @@ def test_a_signal_to_the_wrapper_reaches_dvc_and_stops_the_whole_head(tmp_path, 
     env = fresh_env(home, DVC_NO_ANALYTICS="1", PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
     subprocess.run("git init -q && dvc init -q", shell=True, cwd=repo, env=env, check=True)
     (repo / "dvc.yaml").write_text(SLOW_STAGE)
-    wrapper = subprocess.Popen([sys.executable, "-m", "dmlram.core.cluster", "dvc", "repro"], cwd=repo, env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    # `trap "" INT` and exec: the wrapper starts with SIGINT ignored, as a background job does
+    wrapper = subprocess.Popen(["sh", "-c", 'trap "" INT; exec "$@"', "sh", sys.executable, "-m", "dmlram.core.cluster",
+                                "dvc", "repro"], cwd=repo, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               text=True)
     deadline = time.time() + 240
     while not (repo / "started").exists() and time.time() < deadline and wrapper.poll() is None:
         time.sleep(0.1)

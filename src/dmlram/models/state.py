@@ -207,7 +207,8 @@ class StateModel:
         return self.make_head(seed).fit(*self.xy(rows))
 
     def make_head(self, seed: int):
-        """An unfitted in-memory head (anything with fit(x, y) returning the fitted model)."""
+        """An unfitted in-memory head, for every head but sgd (which `_fit_sgd` builds per action
+        dimension): anything with fit(x, y) returning the fitted model."""
         return make_regressor(self.name, self.params, seed)
 
     def _fit_sgd(self, rows: np.ndarray, seed: int):
