@@ -1,12 +1,13 @@
 """The compute floor of a finished run: what its work would take at this CPU's measured peak.
 
-    python bench/floor.py bench/results/repro-final-intel-amx.json [--project PATH]
+    python bench/floor.py bench/results/repro.json [--timings DIR] [--rollouts DIR] [--json FILE]
 
 For each featurize stage: its frames x the backbone's GFLOP per frame (torch's count, at the
 stage's input size) at the matmul peak measured now, in the precision the stage ran (bf16 where
 the CPU has AMX or AVX512-BF16, else fp32), on every core. The simulator's floor is its measured
 time, spread over the cores: fetch (render and physics of every recorded step) and the
-rollouts' scripted policy (one world per episode), once per policy that steps a world. The
+rollouts' scripted policy (one world per episode, physics only), once per policy that stepped
+that set's worlds (counted in the run's metrics/rollouts). The
 training stages' FLOPs (heads of a few hundred thousand weights, forests) are left out of the
 floor: it is the floor of the hot paths, and the ratio says how far the run is above it. The
 run's JSON (bench/repro.py) gives the wall and the stages' times; params.yaml the sizes.
@@ -33,6 +34,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="bench/repro.py's JSON of a cold run")
     parser.add_argument("--timings", type=Path, help="that run's metrics/timing folder (default: bench's --outputs copy)")
+    parser.add_argument("--rollouts", type=Path, help="that run's metrics/rollouts folder (default: beside --timings)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     run = json.loads(args.run.read_text())
@@ -55,10 +57,17 @@ def main() -> None:
         floor += seconds
     sim = sum(json.loads(p.read_text())["total_s"] for p in timing_dir.glob("fetch@*.json")) / cores
     scripted = 0.0
+    rollouts_dir = args.rollouts or timing_dir.parent / "rollouts"
     for path in timing_dir.glob("rollout_baselines@*.json"):
         t = json.loads(path.read_text())
-        per_policy = sum(s.get("scripted", 0) for s in t.get("rollout_s", {}).values())
-        scripted += per_policy * 5 / cores  # 5 policies step a world each: scripted, mean action, state, image, headline
+        d = t["stage"].split("@", 1)[1]
+        result = json.loads((rollouts_dir / f"{d}.json").read_text())[d]
+        for key, seconds in t.get("rollout_s", {}).items():
+            if "scripted" not in seconds or key not in result:
+                continue
+            # the scripted policy's own world-steps (physics, no frame) once per policy that stepped this set's worlds
+            policies = [name for name, block in result[key].items() if isinstance(block, dict) and "per_episode" in block]
+            scripted += seconds["scripted"] * len(policies) / cores
     out = {"cpu": run.get("cpu"), "precision": precision, "cores": cores, "matmul_peak_gflops": round(peak / 1e9, 1),
            "featurize_floor_s": round(floor, 1), "simulator_floor_s": round(sim + scripted, 1),
            "floor_s": round(floor + sim + scripted, 1), "wall_s": run["wall_s"],
