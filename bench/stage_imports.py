@@ -45,7 +45,8 @@ def measure(project: Path) -> dict:
     stages = {}
     for name, stage in yaml.safe_load((project / "dvc.lock").read_text())["stages"].items():
         cmd = stage["cmd"].split()
-        assert cmd[0] == "python", stage["cmd"]
+        if cmd[0] != "python":  # every stage of dvc.yaml is `python stages/X.py ARGS`
+            raise SystemExit(f"{project / 'dvc.lock'}: stage {name} runs `{stage['cmd']}`, not a `python stages/X.py` script")
         start = time.perf_counter()
         done = subprocess.run([sys.executable, "-X", "importtime", *cmd[1:]], cwd=project, env=env(project),
                               capture_output=True, text=True)
